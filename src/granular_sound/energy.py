@@ -1,0 +1,68 @@
+"""Harmonic contact energy and forces of frictionless disks (paper Sec. II A, eq. A2).
+
+E = sum_{i<j} k_n xi_ij^2 / 2 with overlap xi_ij = (d_i + d_j)/2 - r_ij > 0, k_n = 1.
+Forces in k_n d0, energies in k_n d0^2.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .box import Box
+
+
+@njit(parallel=True, cache=True)
+def harmonic_forces_kernel(pos, diam, offsets, neighbors, lx, ly, forces, energy_i):
+    """Forces [n, 2] and per-particle energies [n] over a full neighbour list.
+
+    Each pair is visited from both ends, so every particle sums only its own force
+    (no write conflicts) and gets half of each pair energy.
+    """
+    n = pos.shape[0]
+    for i in prange(n):
+        fx = 0.0
+        fy = 0.0
+        e = 0.0
+        for p in range(offsets[i], offsets[i + 1]):
+            j = neighbors[p]
+            dx = pos[i, 0] - pos[j, 0]
+            dy = pos[i, 1] - pos[j, 1]
+            dx -= lx * np.floor(dx / lx + 0.5)
+            dy -= ly * np.floor(dy / ly + 0.5)
+            s = 0.5 * (diam[i] + diam[j])
+            r2 = dx * dx + dy * dy
+            if r2 < s * s:
+                r = np.sqrt(r2)
+                xi = s - r
+                fx += xi * dx / r
+                fy += xi * dy / r
+                e += 0.25 * xi * xi
+        forces[i, 0] = fx
+        forces[i, 1] = fy
+        energy_i[i] = e
+
+
+def harmonic_forces(positions: np.ndarray, diameters: np.ndarray, box: Box):
+    """Forces [n, 2] and total energy of a configuration (builds its own neighbour list)."""
+    from .neighbors import neighbor_list
+
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    diam = np.ascontiguousarray(diameters, dtype=np.float64)
+    offsets, nbr = neighbor_list(pos, diam, box, 0.0)
+    forces = np.empty_like(pos)
+    e_i = np.empty(pos.shape[0])
+    harmonic_forces_kernel(pos, diam, offsets, nbr, box.lx, box.ly, forces, e_i)
+    return forces, float(e_i.sum())
+
+
+def harmonic_energy_naive(positions: np.ndarray, diameters: np.ndarray, box: Box) -> float:
+    """O(N^2) reference energy in plain numpy (for tests)."""
+    pos = np.asarray(positions, dtype=np.float64)
+    d = np.asarray(diameters, dtype=np.float64)
+    dr = box.minimum_image(pos[:, None, :] - pos[None, :, :])
+    r = np.sqrt((dr**2).sum(-1))
+    s = 0.5 * (d[:, None] + d[None, :])
+    iu = np.triu_indices(len(d), 1)
+    xi = (s - r)[iu]
+    return float(0.5 * np.sum(np.where(xi > 0, xi, 0.0) ** 2))

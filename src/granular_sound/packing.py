@@ -1,0 +1,216 @@
+"""Disordered jammed packings of bidisperse disks (paper Sec. II A).
+
+A 50:50 mixture of disks with d_L = 1.4 d_S and mean diameter d0 = (d_L + d_S)/2 = 1,
+equal masses m = 1, placed at random in a periodic box whose size gives the area
+fraction phi = pi sum_i d_i^2 / (4 Lx Ly) (the paper's formula lacks the pi: PHYSICS.md),
+then relaxed by FIRE until max_i |F_i|/m < tolerance.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import numbers
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import __version__
+from .box import Box
+from .contacts import (
+    Contacts,
+    contact_forces,
+    coordination,
+    find_contacts,
+    find_rattlers,
+    pressure,
+)
+from .errors import InputError
+from .fire import FireParams, FireState, fire_minimize
+from .neighbors import check_box_for_cutoff
+from .ordering import morton_order
+
+PHI_JAMMING = 0.8433  # bidisperse 1:1.4 disks, O'Hern et al. (2003)
+
+
+@dataclass
+class Packing:
+    """Positions [n, 2] (d0), diameters [n] (d0), the box, and what made it."""
+
+    positions: np.ndarray
+    diameters: np.ndarray
+    box: Box
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return int(len(self.diameters))
+
+    @property
+    def phi(self) -> float:
+        """Area fraction pi sum d_i^2 / (4 A) (with the pi of PHYSICS.md's erratum)."""
+        return float(np.pi * np.sum(self.diameters**2) / (4.0 * self.box.area))
+
+    @property
+    def identity(self) -> str:
+        """SHA-256 of positions, diameters and box: names the packing in every output."""
+        h = hashlib.sha256()
+        for a in (self.positions, self.diameters, self.box.lengths):
+            h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+        return h.hexdigest()
+
+    def reordered(self, order: np.ndarray) -> Packing:
+        return Packing(self.positions[order], self.diameters[order], self.box, dict(self.metadata))
+
+
+@dataclass(frozen=True)
+class PackingState:
+    """The mechanical state of a packing: contacts, rattlers and derived numbers."""
+
+    contacts: Contacts
+    rattlers: np.ndarray
+    z: float
+    pressure: float
+    energy: float  # per particle, k_n d0^2
+    max_force: float  # max_i |F_i| (k_n d0), from the contact list alone
+
+    @property
+    def n_rattlers(self) -> int:
+        return int(self.rattlers.sum())
+
+    def jammed(self, tolerance: float) -> bool:
+        """Mechanically stable and rigid: forces balanced, positive pressure, Z >= 2d."""
+        return bool(self.max_force < tolerance and self.pressure > 0 and self.z >= 4.0 - 1e-12)
+
+
+def analyse(packing: Packing) -> PackingState:
+    """Contacts, rattlers, Z of non-rattlers, pressure, energy per particle, max force."""
+    c = find_contacts(packing.positions, packing.diameters, packing.box)
+    n = packing.n
+    rattlers = find_rattlers(n, c)
+    f = contact_forces(n, c)
+    return PackingState(
+        contacts=c,
+        rattlers=rattlers,
+        z=coordination(c, rattlers),
+        pressure=pressure(c, packing.box),
+        energy=float(0.5 * np.sum(c.overlap**2) / n),
+        max_force=float(np.sqrt((f**2).sum(1)).max()) if n else 0.0,
+    )
+
+
+def bidisperse_diameters(n: int, size_ratio: float, fraction_large: float) -> np.ndarray:
+    """Diameters [n]: round(n f) large disks d_L = r d_S, the rest small, (d_L + d_S)/2 = 1."""
+    d_small = 2.0 / (1.0 + size_ratio)
+    n_large = int(round(n * fraction_large))
+    return np.concatenate([np.full(n - n_large, d_small), np.full(n_large, size_ratio * d_small)])
+
+
+def box_for(diameters: np.ndarray, phi: float, aspect_ratio: float = 1.0) -> Box:
+    """The box Lx x Ly with Ly = aspect_ratio Lx that holds ``diameters`` at area fraction phi."""
+    area = np.pi * np.sum(diameters**2) / (4.0 * phi)
+    lx = math.sqrt(area / aspect_ratio)
+    return Box(lx, aspect_ratio * lx)
+
+
+def validate_packing_parameters(
+    n, phi, size_ratio, fraction_large, aspect_ratio, tolerance, max_iterations
+) -> None:
+    """Check every parameter of ``make_packing`` before any work; raise InputError."""
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 2:
+        raise InputError(f"N = {n!r}: the number of disks must be an integer >= 2")
+    for name, v in (("phi", phi), ("size ratio", size_ratio), ("fraction large", fraction_large),
+                    ("aspect ratio", aspect_ratio), ("tolerance", tolerance)):
+        if not isinstance(v, numbers.Real) or not math.isfinite(v):
+            raise InputError(f"{name} = {v!r}: must be a finite number")
+    if not 0.0 < phi < 1.0:
+        raise InputError(f"phi = {phi!r}: the area fraction must lie in (0, 1)")
+    if size_ratio < 1.0:
+        raise InputError(f"size ratio = {size_ratio!r}: must be >= 1 (d_L / d_S)")
+    if not 0.0 <= fraction_large <= 1.0:
+        raise InputError(f"fraction large = {fraction_large!r}: must lie in [0, 1]")
+    if aspect_ratio <= 0:
+        raise InputError(f"aspect ratio = {aspect_ratio!r}: must be > 0 (Ly / Lx)")
+    if tolerance <= 0:
+        raise InputError(f"tolerance = {tolerance!r}: must be > 0 (max |F|/m in d0/t0^2)")
+    if not isinstance(max_iterations, numbers.Integral) or max_iterations < 1:
+        raise InputError(f"max iterations = {max_iterations!r}: must be an integer >= 1")
+
+
+class MinimizationFailed(RuntimeError):
+    """FIRE ran out of its iteration budget before reaching the tolerance."""
+
+
+def make_packing(
+    n: int,
+    seed: int = 0,
+    phi: float = 0.9,
+    size_ratio: float = 1.4,
+    fraction_large: float = 0.5,
+    aspect_ratio: float = 1.0,
+    tolerance: float = 1e-9,
+    max_iterations: int = 2_000_000,
+    fire_params: FireParams | None = None,
+    observer: Callable[[FireState], None] | None = None,
+) -> Packing:
+    """A packing relaxed by FIRE 2.0 from uniformly random positions drawn from ``seed``.
+
+    The same seed and parameters give a bit-identical packing on the same machine
+    (and the same number of threads). Particles come out in Morton order.
+    Raises ``MinimizationFailed`` when ``max_iterations`` is not enough.
+    """
+    validate_packing_parameters(
+        n, phi, size_ratio, fraction_large, aspect_ratio, tolerance, max_iterations
+    )
+    diam = bidisperse_diameters(n, size_ratio, fraction_large)
+    box = box_for(diam, phi, aspect_ratio)
+    check_box_for_cutoff(box, diam, (fire_params or FireParams()).skin)
+    rng = np.random.default_rng(seed)
+    pos = rng.random((n, 2)) * box.lengths
+    order = morton_order(pos, box)
+    pos, diam = pos[order], diam[order]
+    t0 = time.perf_counter()
+    result = fire_minimize(
+        pos, diam, box, tolerance, max_iterations, fire_params, observer=observer
+    )
+    if not result.converged:
+        raise MinimizationFailed(
+            f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
+            f"(max |F| = {result.max_force:.3e}); raise --max-iterations"
+        )
+    order = morton_order(result.positions, box)
+    packing = Packing(result.positions[order], diam[order], box)
+    packing.metadata.update(
+        seed=int(seed),
+        n=int(n),
+        phi=float(phi),
+        size_ratio=float(size_ratio),
+        fraction_large=float(fraction_large),
+        aspect_ratio=float(aspect_ratio),
+        tolerance=float(tolerance),
+        max_iterations=int(max_iterations),
+        iterations=int(result.iterations),
+        neighbor_builds=int(result.neighbor_builds),
+        fire_max_force=float(result.max_force),
+        wall_time=float(time.perf_counter() - t0),
+        minimizer="FIRE 2.0 (semi-implicit Euler)",
+        version=__version__,
+    )
+    return packing
+
+
+def relax(packing: Packing, tolerance: float = 1e-9, max_iterations: int = 2_000_000) -> Packing:
+    """Relax a configuration (e.g. a file made elsewhere) by FIRE to ``tolerance``."""
+    result = fire_minimize(
+        packing.positions, packing.diameters, packing.box, tolerance, max_iterations
+    )
+    if not result.converged:
+        raise MinimizationFailed(
+            f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
+            f"(max |F| = {result.max_force:.3e})"
+        )
+    meta = dict(packing.metadata)
+    meta.update(relaxed_iterations=int(result.iterations), tolerance=float(tolerance))
+    return Packing(result.positions, packing.diameters.copy(), packing.box, meta)
