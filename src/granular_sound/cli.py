@@ -37,7 +37,9 @@ for _name in ("matrix_commands", "dynamics_commands", "analysis_commands", "stud
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the app, turning InputError into a one-line message and exit 2."""
     try:
-        app(args=argv, standalone_mode=False)
+        rv = app(args=argv, standalone_mode=False)
+        if isinstance(rv, int) and rv:
+            return _exit(rv)
     except InputError as exc:
         typer.echo(f"error: {exc}", err=True)
         return _exit(2)

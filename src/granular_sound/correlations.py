@@ -1,16 +1,17 @@
 """Velocity autocorrelation functions and power spectra of standing waves (paper Sec. III A).
 
-The paper's Fourier transform of the disk velocities, u_dot(k, t) = sum_i u_dot_i(t) e^{-I k.r_i(t)},
-is split into its longitudinal part u_L = u_dot . k_hat and transverse part u_T = u_dot . t_hat.
+The paper's Fourier transform of the disk velocities,
+u_dot(k, t) = sum_i u_dot_i(t) e^{-I k.r_i(t)}, is split into its longitudinal part
+u_L = u_dot . k_hat and transverse part u_T = u_dot . t_hat.
 One run *member* is one recorded complex series u_a(k, t_n) (one packing, one direction of k).
 
-- Eq. (6), one member: C_a(k, t) = Re[u_a(k, t) conj(u_a(k, 0))] / |u_a(k, 0)|^2.
+- Eq. (5), one member: C_a(k, t) = Re[u_a(k, t) conj(u_a(k, 0))] / |u_a(k, 0)|^2.
   Because the velocities are real, u_dot(-k, 0) = conj(u_dot(k, 0)), so the paper's
   u_a(k, t) . u_a(-k, 0) is u_a(k, t) conj(u_a(k, 0)); its real part is taken because the
   ensemble average of the imaginary part vanishes by the k -> -k symmetry.
-- Eq. (6), ensemble: the *ratio of averages* <num>/<den> over members (samples x equivalent
+- Eq. (5), ensemble: the *ratio of averages* <num>/<den> over members (samples x equivalent
   directions of k), with its standard error (see :func:`ensemble_vaf`).
-- Eq. (7): S_a(k, omega) = < |int_0^inf u_a(k, t) e^{I omega t} dt|^2 >, evaluated as a
+- Eq. (6): S_a(k, omega) = < |int_0^inf u_a(k, t) e^{I omega t} dt|^2 >, evaluated as a
   one-sided discrete time Fourier transform of the recorded samples (see :func:`power_spectrum`).
 
 Units: t in t0, omega in 1/t0, u_a in d0/t0 (summed over disks), S_a in (d0/t0)^2 t0^2.
@@ -61,7 +62,7 @@ def _as_members(u) -> np.ndarray:
 
 
 def vaf_parts(u) -> tuple[np.ndarray, np.ndarray]:
-    """Numerator and denominator of Eq. (6) for each member.
+    """Numerator and denominator of Eq. (5) for each member.
 
     Parameters
     ----------
@@ -86,7 +87,7 @@ def vaf_parts(u) -> tuple[np.ndarray, np.ndarray]:
 
 
 def member_vaf(u) -> np.ndarray:
-    """Normalised VAF of each member, Eq. (6) without the average.
+    """Normalised VAF of each member, Eq. (5) without the average.
 
     C_a(k, t) = Re[u_a(k, t) conj(u_a(k, 0))] / |u_a(k, 0)|^2, so C_a(k, 0) = 1.
 
@@ -106,7 +107,7 @@ def member_vaf(u) -> np.ndarray:
 
 @dataclass(frozen=True)
 class VAFEnsemble:
-    """Ensemble-averaged VAF of Eq. (6).
+    """Ensemble-averaged VAF of Eq. (5).
 
     Attributes
     ----------
@@ -125,7 +126,7 @@ class VAFEnsemble:
 
 
 def ensemble_vaf(u, *, method: str = "delta") -> VAFEnsemble:
-    """Ensemble average of Eq. (6) over members, as a ratio of averages, with its error.
+    """Ensemble average of Eq. (5) over members, as a ratio of averages, with its error.
 
     R(t) = <N_m(t)> / <D_m>,  N_m(t) = Re[u_m(t) conj(u_m(0))],  D_m = |u_m(0)|^2,
     where <.> is the plain mean over the ``n`` members (samples x equivalent k directions).
@@ -166,7 +167,7 @@ def ensemble_vaf(u, *, method: str = "delta") -> VAFEnsemble:
 
 @dataclass(frozen=True)
 class PowerSpectrum:
-    """Power spectrum of Eq. (7) on a frequency grid.
+    """Power spectrum of Eq. (6) on a frequency grid.
 
     Attributes
     ----------
@@ -223,7 +224,7 @@ def fourier_transform(
     rule: str = "trapezoid",
     two_sided: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One-sided time Fourier transform u~(omega) = int_0^T u(t) e^{I omega t} dt (Eq. 7).
+    """One-sided time Fourier transform u~(omega) = int_0^T u(t) e^{I omega t} dt (Eq. 6).
 
     The integral over the record t_n = n dt, n = 0..n_time-1, is the quadrature sum
     dt * sum_n w_n u(t_n) e^{I omega t_n} (trapezoid: w_0 = w_{N-1} = 1/2; rectangle: w_n = 1),
@@ -290,7 +291,7 @@ def power_spectrum(
     two_sided: bool = False,
     average: bool = True,
 ) -> PowerSpectrum:
-    """Power spectrum S_a(k, omega) = <|int_0^inf u_a(k, t) e^{I omega t} dt|^2> (Eq. 7).
+    """Power spectrum S_a(k, omega) = <|int_0^inf u_a(k, t) e^{I omega t} dt|^2> (Eq. 6).
 
     The average <.> is the plain mean over members (first axis). The infinite integral is
     approximated by the recorded window [0, T]; see :func:`fourier_transform` for the

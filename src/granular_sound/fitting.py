@@ -2,7 +2,7 @@
 
 Models of the normalised VAF C(t) (dimensionless, t in t0, Omega and Gamma in 1/t0):
 
-- ``"paper"`` (default), Eq. (8):  C(t) = exp(-Gamma t) cos(Omega t).
+- ``"paper"`` (default), Eq. (7):  C(t) = exp(-Gamma t) cos(Omega t).
 - ``"dho"``: the exact VAF of one damped mode  m x'' = -lambda x - beta x'  started at
   x = 0, x' = v0:  C(t) = exp(-Gamma t) [cos(Omega t) - (Gamma/Omega) sin(Omega t)],
   Gamma = beta / 2m, Omega = sqrt(lambda/m - Gamma^2). The two differ by O(Gamma/Omega).
@@ -15,7 +15,7 @@ the fit is repeated with the window of the last fit until the window changes by 
 sample or 2 % (at most ``max_window_iter`` fits). Beyond the 5 % envelope the VAF of a finite
 ensemble is mostly noise and carries little information about Omega and Gamma.
 
-Eq. (9): the damped oscillation is meaningful only while pi Gamma / Omega < 1; the wave
+Eq. (8): the damped oscillation is meaningful only while pi Gamma / Omega < 1; the wave
 number where the ratio reaches 1 is k_IR and Omega_IR = Omega(k_IR) the Ioffe-Regel limit.
 """
 
@@ -36,6 +36,7 @@ __all__ = [
     "PowerLaw",
     "vaf_model",
     "fit_vaf",
+    "check_window",
     "ir_ratio",
     "ioffe_regel",
     "phase_speed",
@@ -69,7 +70,7 @@ def _model_and_jac(t: np.ndarray, omega: float, gamma: float, model: str):
 
 
 def vaf_model(t, omega: float, gamma: float, model: str = "paper") -> np.ndarray:
-    """Evaluate a VAF model at times ``t`` (t0): Eq. (8) for "paper", the exact DHO for "dho".
+    """Evaluate a VAF model at times ``t`` (t0): Eq. (7) for "paper", the exact DHO for "dho".
 
     Parameters
     ----------
@@ -121,7 +122,7 @@ class FitResult:
 
     @property
     def ir_ratio(self) -> float:
-        """pi Gamma / Omega (Eq. 9); check ``ok`` first."""
+        """pi Gamma / Omega (Eq. 8); check ``ok`` first."""
         return ir_ratio(self.omega, self.gamma)
 
     def as_dict(self) -> dict:
@@ -221,6 +222,35 @@ def _nan_result(model, t_lo, t_hi, n, reason, n_fits=0) -> FitResult:
                      model, False, reason, n_fits)
 
 
+def check_window(
+    t_first: float, t_last: float, t_min: float | None, t_max: float | None
+) -> tuple[float, float | None]:
+    """Validate a fit window against the recorded time [t_first, t_last] (t0).
+
+    Returns ``(t_min, t_max)`` with t_min defaulting to t_first and t_max left None (the
+    default envelope rule). Raises :class:`InputError` naming the value when the window is
+    outside the record or empty.
+    """
+    t0, t1 = float(t_first), float(t_last)
+    tol = 1e-9 * max(t1 - t0, 1e-300)
+    accepted = f"accepted: {t0:g} <= t_min < t_max <= {t1:g}"
+    lo = t0 if t_min is None else float(t_min)
+    if not (np.isfinite(lo) and t0 - tol <= lo < t1):
+        raise InputError(
+            f"fit window t_min = {lo:g} is outside the recorded time [{t0:g}, {t1:g}]; {accepted}"
+        )
+    if t_max is None:
+        return lo, None
+    hi = float(t_max)
+    if not (np.isfinite(hi) and t0 - tol <= hi <= t1 + tol):
+        raise InputError(
+            f"fit window t_max = {hi:g} is outside the recorded time [{t0:g}, {t1:g}]; {accepted}"
+        )
+    if not hi > lo:
+        raise InputError(f"fit window t_min = {lo:g} >= t_max = {hi:g} is empty; {accepted}")
+    return lo, hi
+
+
 def fit_vaf(
     t,
     c,
@@ -231,21 +261,21 @@ def fit_vaf(
     envelope_fraction: float = 0.05,
     min_points: int = 8,
     max_gamma_over_omega: float = 1.0,
-    max_window_iter: int = 6,
+    max_window_iter: int = 12,
 ) -> FitResult:
-    """Fit Omega, Gamma of a VAF model (Eq. 8 or the exact DHO) to C(t) by least squares.
+    """Fit Omega, Gamma of a VAF model (Eq. 7 or the exact DHO) to C(t) by least squares.
 
     Parameters
     ----------
     t : ``[n_time]`` increasing times (t0), uniformly or not uniformly spaced.
-    c : ``[n_time]`` normalised VAF (Eq. 6), dimensionless.
-    model : "paper" (Eq. 8, default) or "dho".
+    c : ``[n_time]`` normalised VAF (Eq. 5), dimensionless.
+    model : "paper" (Eq. 7, default) or "dho".
     t_min, t_max : fit window (t0). Default t_min = t[0]; default t_max: the envelope rule of
         the module docstring. Both must lie in [t[0], t[-1]] with t_min < t_max.
     envelope_fraction : f of the default window rule, 0 < f < 1.
     min_points : fewer samples than this in the window gives ok=False, "too few points".
     max_gamma_over_omega : above this Gamma/Omega the fit is flagged "overdamped" (1 means
-        pi Gamma/Omega > pi, far beyond the IR limit of Eq. 9).
+        pi Gamma/Omega > pi, far beyond the IR limit of Eq. 8).
     max_window_iter : most fits of the iterative window.
 
     Starting points come from the zero crossings of C (spacing pi/Omega, or Omega t = pi/2 at
@@ -278,32 +308,23 @@ def fit_vaf(
         raise InputError(f"min_points = {min_points!r} is not accepted; accepted: >= 3")
     t0, t1 = float(t[0]), float(t[-1])
     tol = 1e-9 * (t1 - t0)
-    lo = t0 if t_min is None else float(t_min)
-    if t_max is not None:
-        t_max = float(t_max)
-    if not (np.isfinite(lo) and t0 - tol <= lo <= t1 + tol):
-        raise InputError(
-            f"fit window t_min = {lo} is outside the recorded time [{t0}, {t1}]; "
-            f"accepted: {t0} <= t_min < t_max <= {t1}"
-        )
-    if t_max is not None and not (np.isfinite(t_max) and lo < t_max <= t1 + tol):
-        raise InputError(
-            f"fit window t_max = {t_max} (t_min = {lo}) is outside the recorded time "
-            f"[{t0}, {t1}]; accepted: {t0} <= t_min < t_max <= {t1}"
-        )
+    lo, t_max = check_window(t0, t1, t_min, t_max)
     nyquist = math.pi / float(dts.min())
 
     def select(t_hi):
         m = (t >= lo - tol) & (t <= t_hi + tol)
         return t[m], c[m]
 
-    # Initial window: the user's, or from the envelope of the whole record after t_min.
+    # Initial window: the user's, or about two periods (up to the 4th zero crossing after
+    # t_min); it then grows by at most a factor 2 per fit towards the envelope rule, so that
+    # Omega is refined before long windows with many oscillations (and local minima) are fit.
     if t_max is not None:
         t_hi = t_max
     else:
         tt, cc = select(t1)
-        g0 = _envelope_gamma(tt, cc)
-        t_hi = _window_end(g0, envelope_fraction, t1)
+        tz = _zero_crossings(tt, cc)
+        t_hi = float(tz[3]) if tz.size >= 4 else t1
+        t_hi = max(t_hi, float(tt[min(int(min_points), tt.size) - 1]))
 
     n_fits = 0
     res = None
@@ -327,9 +348,10 @@ def fit_vaf(
         start = (float(res.x[0]), float(res.x[1]))
         if t_max is not None:
             break
-        new_hi = _window_end(res.x[1], envelope_fraction, t1)
+        target = _window_end(res.x[1], envelope_fraction, t1)
+        new_hi = min(target, lo + 2.0 * (t_hi - lo))
         n_new = int(np.count_nonzero((t >= lo - tol) & (t <= new_hi + tol)))
-        if abs(n_new - tw.size) <= 1 or abs(new_hi - t_hi) <= 0.02 * t_hi:
+        if new_hi == target and (abs(n_new - tw.size) <= 1 or abs(new_hi - t_hi) <= 0.02 * t_hi):
             converged = True
             break
         t_hi = new_hi
@@ -355,7 +377,7 @@ def fit_vaf(
         reasons.append(f"fit failed: {res.message}")
     if _zero_crossings(tw, cw).size == 0:
         reasons.append("no oscillation: C(t) does not change sign in the window")
-    if res.active_mask[0] != 0 or om >= nyquist * (1 - 1e-9):
+    if res.active_mask[0] != 0 or om <= 1e-9 * nyquist or om >= nyquist * (1 - 1e-9):
         reasons.append(f"hit bound: Omega = {om:.6g} (allowed 0 < Omega <= {nyquist:.6g})")
     if res.active_mask[1] != 0 or ga <= 0.0:
         reasons.append(f"hit bound: Gamma = {ga:.6g} (allowed Gamma >= 0)")
@@ -375,7 +397,7 @@ def fit_vaf(
 
 
 def ir_ratio(omega, gamma):
-    """Ioffe-Regel ratio pi Gamma / Omega (Eq. 9), elementwise; < 1 means a meaningful mode."""
+    """Ioffe-Regel ratio pi Gamma / Omega (Eq. 8), elementwise; < 1 means a meaningful mode."""
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.pi * np.asarray(gamma, dtype=np.float64) / np.asarray(omega, dtype=np.float64)
 
@@ -394,7 +416,7 @@ def gamma_over_omega3(omega, gamma):
 
 @dataclass(frozen=True)
 class IoffeRegel:
-    """Ioffe-Regel limit of one branch (Eq. 9). Read ``bracketed`` before k_ir / omega_ir.
+    """Ioffe-Regel limit of one branch (Eq. 8). Read ``bracketed`` before k_ir / omega_ir.
 
     Attributes
     ----------
@@ -406,7 +428,7 @@ class IoffeRegel:
         bracketed, the one-sided bound that the data give (the other is NaN): k_lo = largest
         k when the ratio stays below, k_hi = smallest k when it is above everywhere.
     ratio_lo, ratio_hi : pi Gamma/Omega at k_lo, k_hi.
-    n_points : valid points used; threshold : the level (1 for Eq. 9).
+    n_points : valid points used; threshold : the level (1 for Eq. 8).
     reason : "" when bracketed with monotone data, else an explanation.
     """
 
@@ -426,7 +448,7 @@ class IoffeRegel:
 
 
 def ioffe_regel(k, omega, gamma, ok=None, *, threshold: float = 1.0) -> IoffeRegel:
-    """Find k_IR, Omega_IR where pi Gamma(k)/Omega(k) = 1 (Eq. 9) by linear interpolation.
+    """Find k_IR, Omega_IR where pi Gamma(k)/Omega(k) = 1 (Eq. 8) by linear interpolation.
 
     Points with ``ok`` False, non-finite values or Omega <= 0 are dropped; the rest are
     sorted by k. The first upward crossing r_i < threshold <= r_{i+1} of r = pi Gamma/Omega is

@@ -1,0 +1,149 @@
+import h5py
+import numpy as np
+import pytest
+
+from granular_sound.box import Box
+from granular_sound.errors import InputError
+from granular_sound.io import (
+    load_configuration,
+    save_packing,
+    write_gsd,
+    write_xyz,
+)
+from granular_sound.packing import Packing, analyse
+
+
+@pytest.fixture(scope="module")
+def rect_packing():
+    from granular_sound.packing import make_packing
+
+    return make_packing(150, seed=2, aspect_ratio=1.5)
+
+
+def test_hdf5_round_trip_exact(tmp_path, rect_packing):
+    p = rect_packing
+    path = tmp_path / "p.h5"
+    save_packing(path, p)
+    q = load_configuration(path)
+    assert np.array_equal(q.positions, p.positions)
+    assert np.array_equal(q.diameters, p.diameters)
+    assert (q.box.lx, q.box.ly) == (p.box.lx, p.box.ly)
+    st = analyse(p)
+    with h5py.File(path) as f:
+        assert f.attrs["seed"] == 2 and f.attrs["version"]
+        assert f.attrs["z"] == pytest.approx(st.z)
+        assert np.array_equal(f["contacts/i"][:], st.contacts.i)
+        assert f["rattlers"][:].sum() == st.n_rattlers
+        for key in ("iterations", "max_force", "pressure", "energy", "wall_time", "tolerance"):
+            assert key in f.attrs
+    assert not list(tmp_path.glob(".*tmp"))  # the temporary file was renamed away
+
+
+def test_xyz_round_trip_exact(tmp_path, rect_packing):
+    p = rect_packing
+    write_xyz(tmp_path / "p.xyz", p)
+    q = load_configuration(tmp_path / "p.xyz")
+    assert np.array_equal(q.positions, p.positions)
+    assert np.array_equal(q.diameters, p.diameters)
+    assert q.box == p.box
+
+
+def test_gsd_round_trip_float32(tmp_path, rect_packing):
+    p = rect_packing
+    write_gsd(tmp_path / "p.gsd", p)
+    q = load_configuration(tmp_path / "p.gsd")
+    err = np.abs(p.box.minimum_image(q.positions - p.positions)).max()
+    assert 0 < err < 1e-5  # float32 storage, by the GSD specification
+    assert np.allclose(q.diameters, p.diameters, rtol=1e-7)
+    assert q.box.lx == pytest.approx(p.box.lx, rel=1e-7)
+
+
+def test_file_written_by_gsd_package_reads(tmp_path):
+    import gsd.hoomd
+
+    frame = gsd.hoomd.Frame()
+    frame.particles.N = 3
+    frame.particles.position = np.array([[-1, -1, 0], [0.5, 0, 0], [2, 1, 0]], np.float32)
+    frame.particles.diameter = np.array([1.0, 1.2, 0.8], np.float32)
+    frame.particles.types = ["A"]
+    frame.configuration.box = [6, 4, 0, 0, 0, 0]
+    with gsd.hoomd.open(str(tmp_path / "h.gsd"), "w") as f:
+        f.append(frame)
+    q = load_configuration(tmp_path / "h.gsd")
+    assert np.allclose(q.positions, [[2, 1], [3.5, 2], [5, 3]])
+    assert q.box == Box(6.0, 4.0)
+
+
+def test_gsd_without_diameters_refused(tmp_path):
+    import gsd.hoomd
+
+    frame = gsd.hoomd.Frame()
+    frame.particles.N = 2
+    frame.particles.position = np.zeros((2, 3), np.float32)
+    frame.particles.types = ["A"]
+    frame.configuration.box = [6, 4, 0, 0, 0, 0]
+    with gsd.hoomd.open(str(tmp_path / "nod.gsd"), "w") as f:
+        f.append(frame)
+    with pytest.raises(InputError, match="diameter"):
+        load_configuration(tmp_path / "nod.gsd")
+
+
+def test_file_written_by_ase_reads(tmp_path):
+    ase = pytest.importorskip("ase")
+    from ase.io import write
+
+    atoms = ase.Atoms("H3", positions=[[0.5, 0.5, 0], [1.5, 0.7, 0], [3.0, 2.5, 0]],
+                      cell=[4.0, 3.0, 1.0], pbc=[True, True, False])
+    atoms.new_array("diameter", np.array([1.0, 1.25, 0.75]))
+    write(tmp_path / "ase.xyz", atoms, format="extxyz")
+    q = load_configuration(tmp_path / "ase.xyz")
+    assert np.allclose(q.positions, [[0.5, 0.5], [1.5, 0.7], [3.0, 2.5]], atol=1e-12)
+    assert np.allclose(q.diameters, [1.0, 1.25, 0.75])
+    assert q.box == Box(4.0, 3.0)
+
+
+def test_radius_column_and_wrapping(tmp_path):
+    (tmp_path / "r.xyz").write_text(
+        '2\nLattice="5 0 0 0 4 0 0 0 1" Properties=species:S:1:pos:R:3:radius:R:1\n'
+        "A -0.5 1 0 0.5\nA 6 2 0 0.6\n"
+    )
+    q = load_configuration(tmp_path / "r.xyz")
+    assert np.allclose(q.positions, [[4.5, 1], [1, 2]])
+    assert np.allclose(q.diameters, [1.0, 1.2])
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (b"", "empty"),
+        (b"\x89HDF\r\n\x1a\n" + b"\0" * 40, "truncated or corrupt"),
+        ((0x65DF65DF65DF65DF).to_bytes(8, "little") + b"\1" * 20, "unreadable"),
+        (b"3\nLattice=\"5 0 0 0 4 0 0 0 1\" Properties=species:S:1:pos:R:3:diameter:R:1\n"
+         b"A 1 1 0 1\n", "truncated"),
+        (b"2\nno lattice here\nA 1 1 0\nA 2 2 0\n", "Lattice"),
+        (b"2\nLattice=\"5 0 0 0 4 0 0 0 1\" Properties=species:S:1:pos:R:3\nA 1 1 0\nA 2 2 0\n",
+         "diameter"),
+        (b"hello world\n", "not HDF5, GSD or extended XYZ"),
+    ],
+)
+def test_bad_files_give_clear_errors(tmp_path, content, match):
+    path = tmp_path / "bad"
+    path.write_bytes(content)
+    with pytest.raises(InputError, match=match):
+        load_configuration(path)
+
+
+def test_hdf5_that_is_not_a_packing(tmp_path):
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["x"] = 1
+    with pytest.raises(InputError, match="not a granular-sound packing"):
+        load_configuration(tmp_path / "other.h5")
+
+
+def test_any_diameters_accepted(tmp_path):
+    rng = np.random.default_rng(0)
+    box = Box(12.0, 8.0)
+    p = Packing(rng.random((50, 2)) * box.lengths, rng.uniform(0.5, 1.5, 50), box)
+    write_xyz(tmp_path / "poly.xyz", p)
+    q = load_configuration(tmp_path / "poly.xyz")
+    assert np.array_equal(q.diameters, p.diameters)
