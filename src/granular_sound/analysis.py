@@ -27,6 +27,9 @@ Dataset (dims ``eps``, ``pol``, ``k``, ``time``, ``omega``):
   ``ir_ratio_hi``, ``ir_reason`` [eps, pol].
 
 Groups without members hold NaN, ``n_members = 0`` and ``fit_ok = False``.
+Equation numbers follow the paper's LaTeX source, Sec. III: Eq. (5) = eq:VAF, (6) =
+eq:spectrum, (7) = eq:damped, (8) = eq:fit_limit (docs/FORMATS.md calls the VAF "Eq. (6)").
+
 Units: k in 1/d0, t in t0, omega, Omega, Gamma in 1/t0, v in d0/t0.
 """
 

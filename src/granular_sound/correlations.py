@@ -14,6 +14,9 @@ One run *member* is one recorded complex series u_a(k, t_n) (one packing, one di
 - Eq. (6): S_a(k, omega) = < |int_0^inf u_a(k, t) e^{I omega t} dt|^2 >, evaluated as a
   one-sided discrete time Fourier transform of the recorded samples (see :func:`power_spectrum`).
 
+Equation numbers follow the paper's LaTeX source, Sec. III: Eq. (5) = eq:VAF, (6) =
+eq:spectrum, (7) = eq:damped, (8) = eq:fit_limit (docs/FORMATS.md calls the VAF "Eq. (6)").
+
 Units: t in t0, omega in 1/t0, u_a in d0/t0 (summed over disks), S_a in (d0/t0)^2 t0^2.
 Arrays: members along the first axis and time along the last, ``u[n_members, n_time]``.
 """
@@ -76,7 +79,8 @@ def vaf_parts(u) -> tuple[np.ndarray, np.ndarray]:
     arr = _as_members(u)
     u0 = arr[:, 0]
     num = (arr * np.conj(u0)[:, np.newaxis]).real
-    den = np.abs(u0) ** 2
+    # NOTE: the same product as num[:, 0], so that C(0) = 1 exactly (not abs(u0)**2).
+    den = num[:, 0].copy()
     if np.any(den <= 0.0):
         bad = int(np.flatnonzero(den <= 0.0)[0])
         raise InputError(

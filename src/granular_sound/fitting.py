@@ -10,10 +10,16 @@ Models of the normalised VAF C(t) (dimensionless, t in t0, Omega and Gamma in 1/
 Default fit window (used when ``t_max`` is not given): from ``t_min`` (default: the first
 record, t = 0) to t_end = ln(1/f)/Gamma, the time where the fitted envelope exp(-Gamma t) falls
 to the fraction f = ``envelope_fraction`` (default 0.05, about three decay times), capped at the
-recorded end. Gamma starts from an envelope estimate (ratio of successive extrema of |C|) and
-the fit is repeated with the window of the last fit until the window changes by at most one
-sample or 2 % (at most ``max_window_iter`` fits). Beyond the 5 % envelope the VAF of a finite
-ensemble is mostly noise and carries little information about Omega and Gamma.
+recorded end. The first fit uses about two periods (up to the 4th zero crossing of C after
+t_min, at least ``min_points`` samples); each refit moves the window end towards ln(1/f)/Gamma
+of the last fit, growing it by at most a factor 2 per step so that Omega is refined before
+long windows (with many local minima in Omega) are fit; it stops when the end is reached and
+changes by at most one sample or 2 % (at most ``max_window_iter`` fits, else ok=False).
+Beyond the 5 % envelope the VAF of a finite ensemble is mostly noise and carries little
+information about Omega and Gamma.
+
+Equation numbers follow the paper's LaTeX source, Sec. III: Eq. (5) = eq:VAF, (6) =
+eq:spectrum, (7) = eq:damped, (8) = eq:fit_limit (docs/FORMATS.md calls the VAF "Eq. (6)").
 
 Eq. (8): the damped oscillation is meaningful only while pi Gamma / Omega < 1; the wave
 number where the ratio reaches 1 is k_IR and Omega_IR = Omega(k_IR) the Ioffe-Regel limit.

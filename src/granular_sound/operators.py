@@ -11,7 +11,10 @@ particles (non-rattlers by default), so that a parallel loop over particles comp
 (D q)_i and (B v)_i without write conflicts, and B needs only the scalar eta_n on top of
 the contact data of D. Degrees of freedom are ordered particle-major:
 ``q = (u_1x, u_1y, u_2x, u_2y, ...)``, i.e. the 2N vector is ``u.reshape(-1)`` of ``u[n, 2]``.
-Active particles keep the packing's (Morton) order.
+Active particles keep the packing's order by default (packings made here are already in
+Morton order); ``reorder=True`` sorts them along the Morton curve when they are not, so the
+gathers of the kernels stay local in memory. Either way ``active[k]`` is the packing index
+of operator particle ``k``: map every per-particle array through it.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .contacts import Contacts
+from .ordering import morton_keys
 from .packing import Packing, PackingState, analyse
 
 
@@ -54,20 +59,52 @@ class ContactOperator:
         return int(sum(x.nbytes for x in (self.offsets, self.neighbors, self.nx, self.ny, self.a)))
 
 
+def active_particles(
+    packing: Packing, state: PackingState, exclude_rattlers: bool = True, reorder: bool = False
+) -> np.ndarray:
+    """Packing indices of the active particles (int64 [n]), in operator order.
+
+    Non-rattlers (all particles with ``exclude_rattlers=False``) in packing order, or, with
+    ``reorder``, sorted along the Morton curve unless already sorted (stable sort).
+    """
+    keep = ~state.rattlers if exclude_rattlers else np.ones(packing.n, dtype=bool)
+    active = np.flatnonzero(keep).astype(np.int64)
+    if reorder and len(active) > 1:
+        keys = morton_keys(packing.positions[active], packing.box)
+        if np.any(keys[1:] < keys[:-1]):
+            active = active[np.argsort(keys, kind="stable")]
+    return active
+
+
+def local_contacts(
+    active: np.ndarray, n_total: int, contacts: Contacts
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The contacts among active particles, in operator indices.
+
+    Returns ``(keep, i, j)``: a boolean mask [m] over ``contacts`` and the operator indices
+    (int64 [m_kept]) of both ends; the normal of contact k points from j[k] to i[k].
+    """
+    new_index = np.full(n_total, -1, dtype=np.int64)
+    new_index[active] = np.arange(len(active))
+    keep = (new_index[contacts.i] >= 0) & (new_index[contacts.j] >= 0)
+    return keep, new_index[contacts.i[keep]], new_index[contacts.j[keep]]
+
+
 def build_operator(
-    packing: Packing, state: PackingState | None = None, exclude_rattlers: bool = True
+    packing: Packing,
+    state: PackingState | None = None,
+    exclude_rattlers: bool = True,
+    reorder: bool = False,
 ) -> ContactOperator:
-    """The contact operator of a packing (rattlers and their contacts removed by default)."""
+    """The contact operator of a packing (rattlers and their contacts removed by default).
+
+    ``reorder``: put the active particles in Morton order (see ``active_particles``).
+    """
     st = state if state is not None else analyse(packing)
     c = st.contacts
     n_total = packing.n
-    keep_p = ~st.rattlers if exclude_rattlers else np.ones(n_total, dtype=bool)
-    active = np.flatnonzero(keep_p).astype(np.int64)
-    new_index = np.full(n_total, -1, dtype=np.int64)
-    new_index[active] = np.arange(len(active))
-    keep_c = keep_p[c.i] & keep_p[c.j]
-    i = new_index[c.i[keep_c]]
-    j = new_index[c.j[keep_c]]
+    active = active_particles(packing, st, exclude_rattlers, reorder)
+    keep_c, i, j = local_contacts(active, n_total, c)
     nrm = c.normal[keep_c]
     a = c.overlap[keep_c] / c.distance[keep_c]
     # both directions: row i sees n_ij, row j sees n_ji = -n_ij (K and B are even in n)
