@@ -41,12 +41,18 @@ def make_modes(n_max=4, pols=("L", "T"), rng=None, noise=0.0, time=TIME):
                 amp = rng.uniform(0.5, 2.0) * np.exp(1j * rng.uniform(0, 2 * math.pi))
                 sig = amp * (dho(time, om, ga) + noise * rng.standard_normal(time.size))
                 decoy = 0.3 * amp * np.cos(3.7 * time)
-                modes.append({
-                    "kx": k if direction == "x" else 0.0, "ky": k if direction == "y" else 0.0,
-                    "nx": n if direction == "x" else 0, "ny": n if direction == "y" else 0,
-                    "pol": pol, "direction": direction,
-                    "u_l": sig if pol == "L" else decoy, "u_t": decoy if pol == "L" else sig,
-                })
+                modes.append(
+                    {
+                        "kx": k if direction == "x" else 0.0,
+                        "ky": k if direction == "y" else 0.0,
+                        "nx": n if direction == "x" else 0,
+                        "ny": n if direction == "y" else 0,
+                        "pol": pol,
+                        "direction": direction,
+                        "u_l": sig if pol == "L" else decoy,
+                        "u_t": decoy if pol == "L" else sig,
+                    }
+                )
     return modes
 
 
@@ -58,26 +64,45 @@ def write_run(path, modes, *, eps=0.1, packing_id="p0", time=TIME, **attrs):
     u_t = np.stack([m["u_t"] for m in modes])
     ds = xr.Dataset(
         {
-            "kx": ("mode", col["kx"]), "ky": ("mode", col["ky"]),
+            "kx": ("mode", col["kx"]),
+            "ky": ("mode", col["ky"]),
             "k": ("mode", np.hypot(col["kx"], col["ky"])),
             "k_index_x": ("mode", col["nx"].astype(np.int64)),
             "k_index_y": ("mode", col["ny"].astype(np.int64)),
             "pol": ("mode", np.array([m["pol"] for m in modes], dtype=object)),
             "direction": ("mode", np.array([m["direction"] for m in modes], dtype=object)),
-            "u_l_real": (("mode", "time"), u_l.real), "u_l_imag": (("mode", "time"), u_l.imag),
-            "u_t_real": (("mode", "time"), u_t.real), "u_t_imag": (("mode", "time"), u_t.imag),
+            "u_l_real": (("mode", "time"), u_l.real),
+            "u_l_imag": (("mode", "time"), u_l.imag),
+            "u_t_real": (("mode", "time"), u_t.real),
+            "u_t_imag": (("mode", "time"), u_t.imag),
             "kinetic_energy": (("mode", "time"), 0.5 * np.abs(u_l) ** 2),
             "potential_energy": (("mode", "time"), np.zeros((n_mode, time.size))),
         },
         coords={"time": time, "mode": np.arange(n_mode, dtype=np.int64)},
     )
     ds.attrs = {
-        "format": "granular-sound run", "format_version": 1, "version": "0.1.0", "eps": eps,
-        "dt": DT, "sample_every": SAMPLE_EVERY, "t_max": float(time[-1]), "amplitude": 1e-3,
-        "n": 512, "n_active": 500, "rattlers_excluded": 1, "n_rattlers": 12,
-        "fixed_positions": 0, "lx": LBOX, "ly": LBOX, "packing": f"/data/{packing_id}.h5",
-        "packing_id": packing_id, "packing_seed": 1, "integrator": "velocity-verlet",
-        "backend": "numpy", "steps_done": int(time[-1] / DT), "complete": 1,
+        "format": "granular-sound run",
+        "format_version": 1,
+        "version": "0.1.0",
+        "eps": eps,
+        "dt": DT,
+        "sample_every": SAMPLE_EVERY,
+        "t_max": float(time[-1]),
+        "amplitude": 1e-3,
+        "n": 512,
+        "n_active": 500,
+        "rattlers_excluded": 1,
+        "n_rattlers": 12,
+        "fixed_positions": 0,
+        "lx": LBOX,
+        "ly": LBOX,
+        "packing": f"/data/{packing_id}.h5",
+        "packing_id": packing_id,
+        "packing_seed": 1,
+        "integrator": "velocity-verlet",
+        "backend": "numpy",
+        "steps_done": int(time[-1] / DT),
+        "complete": 1,
     }
     ds.attrs.update(attrs)
     ds.to_netcdf(path, engine="h5netcdf")
@@ -102,8 +127,13 @@ def analysed(two_packings, tmp_path_factory):
 
 def test_dataset_dims_and_members(analysed):
     ds, _, _ = analysed
-    assert dict(ds.sizes) == {"eps": 1, "pol": 2, "k": 4, "time": TIME.size,
-                              "omega": TIME.size // 2 + 1}
+    assert dict(ds.sizes) == {
+        "eps": 1,
+        "pol": 2,
+        "k": 4,
+        "time": TIME.size,
+        "omega": TIME.size // 2 + 1,
+    }
     assert list(ds["pol"].values) == ["L", "T"]
     np.testing.assert_allclose(ds["k"], 2 * np.pi * np.arange(1, 5) / LBOX, rtol=1e-12)
     # 2 packings x 2 directions of k, x and y merged into one |k|
@@ -134,10 +164,10 @@ def test_fits_recover_synthetic_dispersion(analysed):
         om, ga = omega_gamma(pol, k)
         np.testing.assert_allclose(ds["fit_omega"].sel(pol=pol).isel(eps=0), om, rtol=1e-6)
         np.testing.assert_allclose(ds["fit_gamma"].sel(pol=pol).isel(eps=0), ga, rtol=1e-6)
-        np.testing.assert_allclose(ds["phase_speed"].sel(pol=pol).isel(eps=0), V[pol],
-                                   rtol=1e-6)
-        np.testing.assert_allclose(ds["ir_ratio"].sel(pol=pol).isel(eps=0),
-                                   np.pi * B[pol] * k / V[pol], rtol=1e-6)
+        np.testing.assert_allclose(ds["phase_speed"].sel(pol=pol).isel(eps=0), V[pol], rtol=1e-6)
+        np.testing.assert_allclose(
+            ds["ir_ratio"].sel(pol=pol).isel(eps=0), np.pi * B[pol] * k / V[pol], rtol=1e-6
+        )
 
 
 def test_ioffe_regel_in_dataset(analysed):
@@ -158,11 +188,14 @@ def test_spectrum_is_member_average(analysed, two_packings):
     ds, _, _ = analysed
     runs = [read_run(p) for p in two_packings]
     k1 = ds["k"].values[1]
-    u = [r.u_t[m] for r in runs for m in range(r.k.size)
-         if r.pol[m] == "T" and abs(r.k[m] - k1) < 1e-9]
+    u = [
+        r.u_t[m]
+        for r in runs
+        for m in range(r.k.size)
+        if r.pol[m] == "T" and abs(r.k[m] - k1) < 1e-9
+    ]
     sp = power_spectrum(np.stack(u), DT * SAMPLE_EVERY)
-    np.testing.assert_allclose(ds["spectrum"].sel(pol="T", k=k1).isel(eps=0), sp.power,
-                               rtol=1e-12)
+    np.testing.assert_allclose(ds["spectrum"].sel(pol="T", k=k1).isel(eps=0), sp.power, rtol=1e-12)
     np.testing.assert_allclose(ds["omega"], sp.omega)
     om, ga = omega_gamma("T", k1)
     w_peak = sp.omega[np.argmax(sp.power)]
@@ -174,8 +207,19 @@ def test_summary_json(analysed):
     text = json.dumps(summary, allow_nan=False)
     back = json.loads(text)
     assert len(back["modes"]) == 8 and len(back["ir"]) == 2
-    keys = {"eps", "pol", "k", "omega", "gamma", "omega_err", "gamma_err", "v", "ir_ratio",
-            "model", "ok"}
+    keys = {
+        "eps",
+        "pol",
+        "k",
+        "omega",
+        "gamma",
+        "omega_err",
+        "gamma_err",
+        "v",
+        "ir_ratio",
+        "model",
+        "ok",
+    }
     for mode in back["modes"]:
         assert keys <= set(mode)
         om, ga = omega_gamma(mode["pol"], mode["k"])
@@ -196,8 +240,7 @@ def test_written_file_round_trips(analysed):
     assert [p.name for p in out.parent.iterdir()] == [out.name]  # no temporary left
     with xr.open_dataset(out, engine="h5netcdf") as back:
         back = back.load()
-    xr.testing.assert_allclose(back[["vaf", "fit_omega", "k_ir"]], ds[["vaf", "fit_omega",
-                                                                       "k_ir"]])
+    xr.testing.assert_allclose(back[["vaf", "fit_omega", "k_ir"]], ds[["vaf", "fit_omega", "k_ir"]])
     assert back["fit_ok"].dtype == bool
     assert str(back["ir_reason"].sel(pol="T").isel(eps=0).values).startswith("pi*Gamma/Omega")
 
@@ -240,14 +283,85 @@ def test_user_window_recorded(two_packings):
     assert np.all(ds["n_members"].values == 2) and np.all(ds["n_samples"].values == 1)
 
 
+def _mixed_sampling(tmp_path):
+    """k index 1 sampled every 0.1 to t = 300, k index 2 every 0.05 to t = 150."""
+    t2 = np.arange(0, 3001) * 0.05
+    paths = []
+    for i, pid in enumerate(("pa", "pb")):
+        rng = np.random.default_rng(i)
+        m1 = [m for m in make_modes(n_max=1, rng=rng)]
+        m2 = [m for m in make_modes(n_max=2, rng=rng, time=t2) if m["nx"] + m["ny"] == 2]
+        paths.append(write_run(tmp_path / f"k1_{pid}.nc", m1, packing_id=pid))
+        paths.append(write_run(tmp_path / f"k2_{pid}.nc", m2, packing_id=pid, time=t2, dt=0.025))
+    return paths, t2
+
+
+def test_groups_sampled_differently(tmp_path):
+    paths, t2 = _mixed_sampling(tmp_path)
+    ds, summary = analyze_runs(paths, model="dho")
+    assert ds.sizes["k"] == 2
+    # union of the two grids: TIME (0.1 spacing to 300) contains every other point of t2
+    assert ds.sizes["time"] == TIME.size + (t2.size - 1) // 2
+    assert ds.attrs["time_grid"].startswith("union of 2 grids")
+    k1, k2 = ds["k"].values
+    for k, t_g in ((k1, TIME), (k2, t2)):
+        for pol in ("L", "T"):
+            c = ds["vaf"].sel(pol=pol, k=k).isel(eps=0)
+            good = np.isfinite(c.values)
+            np.testing.assert_allclose(c["time"].values[good], t_g, atol=1e-9)
+            om, ga = omega_gamma(pol, k)
+            np.testing.assert_allclose(c.values[good], dho(t_g, om, ga), atol=1e-12)
+            assert float(ds["fit_omega"].sel(pol=pol, k=k).isel(eps=0)) == pytest.approx(
+                om, rel=1e-6
+            )
+    assert bool(ds["fit_ok"].all())
+    # spectra on the common grid: spacing of the finer grid, up to the higher Nyquist
+    assert float(ds["spectrum_nyquist"].sel(k=k2).max()) == pytest.approx(math.pi / 0.05)
+    assert float(ds["spectrum_nyquist"].sel(k=k1).max()) == pytest.approx(math.pi / 0.1)
+    om_c = ds["omega"].values
+    assert om_c[-1] == pytest.approx(math.pi / 0.05)
+    assert om_c[1] - om_c[0] == pytest.approx(2 * math.pi / (TIME.size * 0.1))
+    s1 = ds["spectrum"].sel(pol="L", k=k1).isel(eps=0).values
+    assert np.all(np.isnan(s1[om_c > math.pi / 0.1 + 1e-9]))
+    for k in (k1, k2):
+        s = ds["spectrum"].sel(pol="T", k=k).isel(eps=0).values
+        om, ga = omega_gamma("T", k)
+        d_own = float(ds["spectrum_d_omega"].sel(pol="T", k=k).isel(eps=0))
+        assert abs(om_c[np.nanargmax(s)] - math.hypot(om, ga)) <= d_own
+    with pytest.raises(InputError, match=r"t_max = 200 is outside .*\(group eps = 0.1, pol L"):
+        analyze_runs(paths, t_max=200.0)
+
+
+def test_coarse_common_grid_bin_averages(tmp_path, monkeypatch):
+    import granular_sound.analysis as analysis
+
+    paths, _ = _mixed_sampling(tmp_path)
+    fine, _ = analyze_runs(paths, model="dho")
+    monkeypatch.setattr(analysis, "MAX_OMEGA_POINTS", 400)
+    coarse, _ = analyze_runs(paths, model="dho")
+    assert coarse.sizes["omega"] == 400
+    om_f, om_c = fine["omega"].values, coarse["omega"].values
+    for k in coarse["k"].values:
+        sf = fine["spectrum"].sel(pol="L", k=k).isel(eps=0).values
+        sc = coarse["spectrum"].sel(pol="L", k=k).isel(eps=0).values
+        # bin averaging keeps the integrated power
+        area_f = np.nansum(sf) * (om_f[1] - om_f[0])
+        area_c = np.nansum(sc) * (om_c[1] - om_c[0])
+        assert area_c == pytest.approx(area_f, rel=2e-3)
+
+
 # ---------------------------------------------------------------- bad input
 
 
-def _pair(tmp_path, second=None, first=None):
-    """A good run file and a second one from another packing with changed attributes."""
-    a = write_run(tmp_path / "a.nc", make_modes(n_max=1), packing_id="pa", **(first or {}))
+@pytest.fixture(scope="module")
+def good_run(tmp_path_factory):
+    return write_run(tmp_path_factory.mktemp("good") / "a.nc", make_modes(n_max=1), packing_id="pa")
+
+
+def _pair(good_run, tmp_path, second=None):
+    """The good run file and a second one from another packing with changed attributes."""
     b = write_run(tmp_path / "b.nc", make_modes(n_max=1), packing_id="pb", **(second or {}))
-    return [a, b]
+    return [good_run, b]
 
 
 @pytest.mark.parametrize(
@@ -260,18 +374,16 @@ def _pair(tmp_path, second=None, first=None):
         ({"n": 1024}, r"differ in n: n = 512 .* but 1024"),
     ],
 )
-def test_mixed_attributes_refused(tmp_path, attrs, match):
+def test_mixed_attributes_refused(good_run, tmp_path, attrs, match):
     with pytest.raises(InputError, match=match):
-        analyze_runs(_pair(tmp_path, second=attrs))
+        analyze_runs(_pair(good_run, tmp_path, second=attrs))
 
 
-def test_different_time_grid_refused(tmp_path):
-    a = write_run(tmp_path / "a.nc", make_modes(n_max=1), packing_id="pa")
+def test_different_time_grid_refused(good_run, tmp_path):
     short = TIME[:2001]
-    b = write_run(tmp_path / "b.nc", make_modes(n_max=1, time=short), packing_id="pb",
-                  time=short)
-    with pytest.raises(InputError, match="time grid"):
-        analyze_runs([a, b])
+    b = write_run(tmp_path / "b.nc", make_modes(n_max=1, time=short), packing_id="pb", time=short)
+    with pytest.raises(InputError, match="time grid .*within one group"):
+        analyze_runs([good_run, b])
 
 
 def test_truncated_file_refused(tmp_path):
@@ -314,28 +426,32 @@ def test_nan_in_record_refused(tmp_path):
 
 @pytest.mark.parametrize(
     "kw, match",
-    [({"t_max": 1000.0}, "t_max = 1000 is outside the recorded time"),
-     ({"t_min": -5.0}, "t_min = -5 is outside"), ({"t_min": 20.0, "t_max": 10.0}, "empty"),
-     ({"model": "gauss"}, "model 'gauss'")],
+    [
+        ({"t_max": 1000.0}, "t_max = 1000 is outside the recorded time"),
+        ({"t_min": -5.0}, "t_min = -5 is outside"),
+        ({"t_min": 20.0, "t_max": 10.0}, "empty"),
+        ({"model": "gauss"}, "model 'gauss'"),
+        ({"window": "hamming"}, "window 'hamming'"),
+        ({"pad_factor": 0}, "pad_factor = 0"),
+    ],
 )
-def test_bad_window_or_model_refused(tmp_path, kw, match):
+def test_bad_window_or_model_refused(good_run, tmp_path, kw, match):
     out = tmp_path / "analysis.nc"
     out.write_text("precious")
     with pytest.raises(InputError, match=match):
-        analyze_runs(_pair(tmp_path), out=out, **kw)
+        analyze_runs([good_run], out=out, **kw)
     assert out.read_text() == "precious"  # nothing on disk damaged
 
 
-def test_duplicate_member_refused(tmp_path):
-    a = write_run(tmp_path / "a.nc", make_modes(n_max=1), packing_id="same")
-    b = write_run(tmp_path / "b.nc", make_modes(n_max=1), packing_id="same")
-    with pytest.raises(InputError, match="duplicate member: packing_id same"):
-        analyze_runs([a, b])
+def test_duplicate_member_refused(good_run, tmp_path):
+    b = write_run(tmp_path / "b.nc", make_modes(n_max=1), packing_id="pa")
+    with pytest.raises(InputError, match="duplicate member: packing_id pa"):
+        analyze_runs([good_run, b])
 
 
-def test_missing_output_folder_refused(tmp_path):
+def test_missing_output_folder_refused(good_run, tmp_path):
     with pytest.raises(InputError, match="output folder .* does not exist"):
-        analyze_runs(_pair(tmp_path), out=tmp_path / "no" / "analysis.nc")
+        analyze_runs([good_run], out=tmp_path / "no" / "analysis.nc")
 
 
 def test_no_files_refused():

@@ -229,8 +229,11 @@ def test_member_average_of_spectra():
 
 @pytest.mark.parametrize(
     "kwargs, match",
-    [({"window": "hamming"}, "hamming"), ({"rule": "simpson"}, "simpson"),
-     ({"pad_factor": 0}, "pad_factor")],
+    [
+        ({"window": "hamming"}, "hamming"),
+        ({"rule": "simpson"}, "simpson"),
+        ({"pad_factor": 0}, "pad_factor"),
+    ],
 )
 def test_bad_spectrum_options(kwargs, match):
     with pytest.raises(InputError, match=match):

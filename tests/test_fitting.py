@@ -142,6 +142,14 @@ def test_undamped_cosine_hits_gamma_bound():
     assert res.omega == pytest.approx(0.5, rel=1e-8)  # the number is still there, flagged
 
 
+def test_window_not_converged_is_flagged():
+    res = fit_vaf(T, vaf_model(T, 1.0, 0.01), max_window_iter=2)
+    assert not res.ok
+    assert "did not converge" in res.reason
+    assert res.n_points == np.count_nonzero(T <= res.t_max + 1e-9)  # window of the last fit
+    assert res.t_max < 100.0
+
+
 def test_too_few_points():
     t = np.arange(0.0, 6.0, 1.0)
     res = fit_vaf(t, np.cos(t))
@@ -152,9 +160,13 @@ def test_too_few_points():
 
 @pytest.mark.parametrize(
     "kw, match",
-    [({"t_max": 500.0}, "t_max = 500"), ({"t_min": -1.0}, "t_min = -1"),
-     ({"t_min": 10.0, "t_max": 5.0}, "t_min = 10"), ({"model": "lorentz"}, "lorentz"),
-     ({"envelope_fraction": 1.5}, "envelope_fraction")],
+    [
+        ({"t_max": 500.0}, "t_max = 500"),
+        ({"t_min": -1.0}, "t_min = -1"),
+        ({"t_min": 10.0, "t_max": 5.0}, "t_min = 10"),
+        ({"model": "lorentz"}, "lorentz"),
+        ({"envelope_fraction": 1.5}, "envelope_fraction"),
+    ],
 )
 def test_bad_fit_input(kw, match):
     with pytest.raises(InputError, match=match):
@@ -164,8 +176,21 @@ def test_bad_fit_input(kw, match):
 def test_result_dict_and_ratio():
     res = fit_vaf(T, vaf_model(T, 1.0, 0.1))
     d = res.as_dict()
-    for key in ("omega", "gamma", "omega_err", "gamma_err", "chi2", "rms", "n_points",
-                "t_min", "t_max", "model", "ok", "reason", "ir_ratio"):
+    for key in (
+        "omega",
+        "gamma",
+        "omega_err",
+        "gamma_err",
+        "chi2",
+        "rms",
+        "n_points",
+        "t_min",
+        "t_max",
+        "model",
+        "ok",
+        "reason",
+        "ir_ratio",
+    ):
         assert key in d
     assert d["ir_ratio"] == pytest.approx(math.pi * 0.1, rel=1e-8)
 

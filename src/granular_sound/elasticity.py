@@ -85,6 +85,14 @@ def nonaffine_forces(i: np.ndarray, j: np.ndarray, normal: np.ndarray, distance:
     return xi.reshape(2 * n, 4)
 
 
+def _uncancelled_norm(normal: np.ndarray, distance: np.ndarray, overlap: np.ndarray) -> float:
+    """sqrt(2 sum_contacts |K r|^2 summed over the four H_cd): the norm of Xi were no
+    contributions to cancel, a scale for its round-off."""
+    a = overlap / distance
+    # |K r_d|^2 summed over d equals r^2 (|K|_F^2) with |K|_F^2 = 1 + a^2 (eigenvalues 1, -a)
+    return float(np.sqrt(2.0 * np.sum(distance**2 * (1.0 + a * a))))
+
+
 def _project_translations(x: np.ndarray) -> np.ndarray:
     """Remove the mean x- and y-components (the two translations) from columns of x [2n, k]."""
     y = x.reshape(-1, 2, x.shape[1])
@@ -173,9 +181,11 @@ def displacement_gradient_tensor(
     else:
         u, info = solve_amg(D, rhs, rtol=rtol)
     solve_time = time.perf_counter() - t0
-    norms = np.linalg.norm(rhs, axis=0)
-    resid = np.linalg.norm(D @ u - rhs, axis=0)
-    residual = float(np.max(np.where(norms > 0, resid / np.where(norms > 0, norms, 1), 0.0)))
+    # relative to |Xi|, floored by the size its contacts would give without cancelling
+    # (by symmetry Xi vanishes in a crystal, leaving round-off only)
+    floor = 1e-8 * _uncancelled_norm(nrm, r, xi_ov)
+    norms = np.maximum(np.linalg.norm(rhs, axis=0), floor)
+    residual = float(np.max(np.linalg.norm(D @ u - rhs, axis=0) / norms))
     if not np.isfinite(residual) or residual > 1e-6:
         raise InputError(f"the non-affine solve ({chosen}) reached a relative residual of "
                          f"{residual:.3e} only: the Hessian may have zero modes besides the "
@@ -200,7 +210,9 @@ def moduli(packing: Packing, state: PackingState | None = None, method: str = "a
     """Elastic moduli and continuum sound speeds of a packing (plain floats, JSON-ready).
 
     Keys: ``bulk_modulus`` K = (A_xxxx + A_yyyy + 2 A_xxyy)/4 + p/2 (so that
-    K = -V dp/dV under an isotropic compression u = eps r); ``shear_modulus`` G: the
+    K = -V dp/dV under an isotropic compression u = eps r); ``bulk`` = sum_ac A_aacc / 4
+    = K - p/2 (the curvature (1/4V) d^2E/d eps^2 of u = eps r: the "bulk" of
+    shared/data/ref1024/reference.json); ``shear_modulus`` G: the
     rotational average (C_xxxx + C_yyyy - 2 C_xxyy)/8 + C_xyxy/2 of the stress-strain
     stiffness C_abcd = A_abcd - d_ac sigma_bd; ``density`` rho = N_active m / V,
     ``density_all`` = N m / V; ``pressure`` p = -(sigma_xx + sigma_yy)/2 and ``sigma_xx,
@@ -227,6 +239,7 @@ def moduli(packing: Packing, state: PackingState | None = None, method: str = "a
         "n_active": res["n_active"],
         "n_rattlers": res["n_rattlers"],
         "bulk_modulus": float(bulk),
+        "bulk": float(bulk - 0.5 * p),
         "shear_modulus": float(shear),
         "density": float(rho),
         "density_all": float(packing.n / res["volume"]),

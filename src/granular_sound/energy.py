@@ -12,6 +12,38 @@ from numba import njit, prange
 from .box import Box
 
 
+@njit(cache=True)
+def particle_force(i, pos, diam, offsets, neighbors, lx, ly, inv_lx, inv_ly):
+    """Force (fx, fy) on disk ``i`` and half its pair energies, over its neighbour list.
+
+    The one place the contact law is written: the public kernel below and FIRE's fused
+    step (fire.py) both call it, so they cannot drift apart. ``inv_lx = 1/lx`` (a multiply
+    in the minimum image instead of a divide).
+    """
+    xi_ = pos[i, 0]
+    yi_ = pos[i, 1]
+    di = diam[i]
+    fx = 0.0
+    fy = 0.0
+    e = 0.0
+    for p in range(offsets[i], offsets[i + 1]):
+        j = neighbors[p]
+        dx = xi_ - pos[j, 0]
+        dy = yi_ - pos[j, 1]
+        dx -= lx * np.floor(dx * inv_lx + 0.5)
+        dy -= ly * np.floor(dy * inv_ly + 0.5)
+        s = 0.5 * (di + diam[j])
+        r2 = dx * dx + dy * dy
+        if r2 < s * s:
+            r = np.sqrt(r2)
+            xi = s - r
+            c = xi / r
+            fx += c * dx
+            fy += c * dy
+            e += 0.25 * xi * xi
+    return fx, fy, e
+
+
 @njit(parallel=True, cache=True)
 def harmonic_forces_kernel(pos, diam, offsets, neighbors, lx, ly, forces, energy_i):
     """Forces [n, 2] and per-particle energies [n] over a full neighbour list.
@@ -20,24 +52,10 @@ def harmonic_forces_kernel(pos, diam, offsets, neighbors, lx, ly, forces, energy
     (no write conflicts) and gets half of each pair energy.
     """
     n = pos.shape[0]
+    inv_lx = 1.0 / lx
+    inv_ly = 1.0 / ly
     for i in prange(n):
-        fx = 0.0
-        fy = 0.0
-        e = 0.0
-        for p in range(offsets[i], offsets[i + 1]):
-            j = neighbors[p]
-            dx = pos[i, 0] - pos[j, 0]
-            dy = pos[i, 1] - pos[j, 1]
-            dx -= lx * np.floor(dx / lx + 0.5)
-            dy -= ly * np.floor(dy / ly + 0.5)
-            s = 0.5 * (diam[i] + diam[j])
-            r2 = dx * dx + dy * dy
-            if r2 < s * s:
-                r = np.sqrt(r2)
-                xi = s - r
-                fx += xi * dx / r
-                fy += xi * dy / r
-                e += 0.25 * xi * xi
+        fx, fy, e = particle_force(i, pos, diam, offsets, neighbors, lx, ly, inv_lx, inv_ly)
         forces[i, 0] = fx
         forces[i, 1] = fy
         energy_i[i] = e

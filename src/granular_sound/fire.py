@@ -5,6 +5,21 @@ The paper (Sec. II A) stops once the largest acceleration |F_i|/m < 1e-9 d0/t0^2
 are m = 1, so acceleration and force coincide. The state is explicit (``FireState``) and
 the loop is a generator (``fire_iterate``) so observers (progress bars, logs) plug in
 without touching the algorithm; ``fire_minimize`` runs it to convergence.
+
+Performance notes (measured in benchmarks/results_packing.md):
+
+- Many iterations run inside one numba call, for as long as the Verlet list stays valid
+  (no disk moved more than skin/2 since the last build), so the Python side costs
+  nothing per iteration; the call returns only to rebuild the list, to call an observer,
+  or at convergence.
+- One iteration is two passes over the particles: (A) the FIRE velocity mixing and the
+  semi-implicit Euler step, and (B) the forces fused with every reduction FIRE needs
+  (P = F.v, |v|^2, |F|^2, max |F_i|^2, the energy, the largest displacement since the
+  list was built). The norm of the kicked velocity that the mixing needs comes from
+  |v + dt F|^2 = |v|^2 + 2 dt F.v + dt^2 |F|^2, so no third pass is needed.
+- Sums run over a fixed number of contiguous chunks that depends on N only, and are
+  added in chunk order: the result is bit-identical whatever the number of threads,
+  and the serial and parallel drivers (chosen by N) give the same numbers.
 """
 
 from __future__ import annotations
@@ -13,12 +28,17 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from numba import njit, prange
 
 from .box import Box
-from .energy import harmonic_forces_kernel
-from .neighbors import neighbor_list
+from .energy import particle_force
+from .neighbors import build_neighbor_list
+
+# Below this N one thread is faster: a parallel region costs ~5-30 us to launch (more on a
+# loaded machine), more than the work of a pass at N = 4096 (~50-100 us for both passes).
+PARALLEL_MIN_N = 16384
 
 
 @dataclass(frozen=True)
@@ -67,73 +87,286 @@ class FireResult:
     neighbor_builds: int
 
 
-@njit(parallel=True, cache=True)
-def _md_update(pos, vel, force, dt, alpha):
-    """Semi-implicit Euler step with FIRE velocity mixing (Guenole et al., Alg. 2)."""
-    n = pos.shape[0]
-    vv = 0.0
-    ff = 0.0
-    for i in prange(n):
-        vel[i, 0] += dt * force[i, 0]
-        vel[i, 1] += dt * force[i, 1]
-        vv += vel[i, 0] * vel[i, 0] + vel[i, 1] * vel[i, 1]
-        ff += force[i, 0] * force[i, 0] + force[i, 1] * force[i, 1]
-    scale = 0.0
-    if ff > 0.0:
-        scale = alpha * np.sqrt(vv / ff)
-    for i in prange(n):
-        vel[i, 0] = (1.0 - alpha) * vel[i, 0] + scale * force[i, 0]
-        vel[i, 1] = (1.0 - alpha) * vel[i, 1] + scale * force[i, 1]
-        pos[i, 0] += dt * vel[i, 0]
-        pos[i, 1] += dt * vel[i, 1]
+# Why a block of iterations stopped.
+_CONVERGED, _MAX_STEPS, _REBUILD, _STUCK = 0, 1, 2, 3
+# Float state st[...] and integer state ist[...] shared with the kernels.
+_DT, _ALPHA, _POWER, _V2, _F2, _FMAX2, _ENERGY, _D2MAX = range(8)
+_IT, _NPOS, _NNEG = range(3)
 
 
-@njit(parallel=True, cache=True)
-def _reductions(force, vel, pos, ref, e_i):
-    """Power P = F.v, max |F_i|^2, max squared displacement since ``ref``, total energy."""
-    n = pos.shape[0]
-    power = 0.0
-    energy = 0.0
-    f2 = np.empty(n)
-    d2 = np.empty(n)
-    for i in prange(n):
-        power += force[i, 0] * vel[i, 0] + force[i, 1] * vel[i, 1]
-        energy += e_i[i]
-        f2[i] = force[i, 0] * force[i, 0] + force[i, 1] * force[i, 1]
+def _n_chunks(n: int) -> int:
+    """Number of reduction chunks: a function of N alone (this fixes the summation order)."""
+    return int(min(256, max(1, n // 1024)))
+
+
+@njit(cache=True)
+def _update_chunk(pos, vel, force, lo, hi, dt, keep, scale, back):
+    """FIRE mixing v <- (1 - alpha)(v + dt F) + alpha |v + dt F| F/|F| and x <- x + dt v
+    (Guenole et al., Alg. 2, semi-implicit Euler), after the half step back when P <= 0."""
+    half = 0.5 * dt
+    for i in range(lo, hi):
+        vx = vel[i, 0]
+        vy = vel[i, 1]
+        if back:
+            pos[i, 0] -= half * vx
+            pos[i, 1] -= half * vy
+            vx = 0.0
+            vy = 0.0
+        fx = force[i, 0]
+        fy = force[i, 1]
+        vx = keep * (vx + dt * fx) + scale * fx
+        vy = keep * (vy + dt * fy) + scale * fy
+        vel[i, 0] = vx
+        vel[i, 1] = vy
+        pos[i, 0] += dt * vx
+        pos[i, 1] += dt * vy
+
+
+@njit(cache=True)
+def _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly, lo, hi, part, c):
+    """Forces of disks lo..hi-1 and their partial sums: F.v, |v|^2, |F|^2, energy,
+    max |F_i|^2, max squared displacement since ``ref``."""
+    inv_lx = 1.0 / lx
+    inv_ly = 1.0 / ly
+    pw = 0.0
+    v2 = 0.0
+    f2 = 0.0
+    en = 0.0
+    fm = 0.0
+    dm = 0.0
+    for i in range(lo, hi):
+        fx, fy, e = particle_force(i, pos, diam, offsets, nbr, lx, ly, inv_lx, inv_ly)
+        force[i, 0] = fx
+        force[i, 1] = fy
+        vx = vel[i, 0]
+        vy = vel[i, 1]
+        pw += fx * vx + fy * vy
+        v2 += vx * vx + vy * vy
+        ff = fx * fx + fy * fy
+        f2 += ff
+        en += e
+        if ff > fm:
+            fm = ff
         dx = pos[i, 0] - ref[i, 0]
         dy = pos[i, 1] - ref[i, 1]
-        d2[i] = dx * dx + dy * dy
-    return power, np.max(f2), np.max(d2), energy
+        d2 = dx * dx + dy * dy
+        if d2 > dm:
+            dm = d2
+    part[c, 0] = pw
+    part[c, 1] = v2
+    part[c, 2] = f2
+    part[c, 3] = en
+    part[c, 4] = fm
+    part[c, 5] = dm
 
 
-class _Forces:
-    """Force evaluation with a Verlet list that is rebuilt when a disk moved skin/2."""
+@njit(cache=True)
+def _combine(part, st):
+    """Add the chunk sums in chunk order (deterministic) into the state."""
+    pw = 0.0
+    v2 = 0.0
+    f2 = 0.0
+    en = 0.0
+    fm = 0.0
+    dm = 0.0
+    for c in range(part.shape[0]):
+        pw += part[c, 0]
+        v2 += part[c, 1]
+        f2 += part[c, 2]
+        en += part[c, 3]
+        fm = max(fm, part[c, 4])
+        dm = max(dm, part[c, 5])
+    st[_POWER] = pw
+    st[_V2] = v2
+    st[_F2] = f2
+    st[_ENERGY] = en
+    st[_FMAX2] = fm
+    st[_D2MAX] = dm
 
-    def __init__(self, diameters: np.ndarray, box: Box, skin: float):
+
+@njit(cache=True)
+def _decide(st, ist, prm):
+    """The FIRE 2.0 time-step and alpha control for one iteration (from P of the last).
+
+    Returns (stuck, back, keep, scale): back = half step back and zero velocities first;
+    keep = 1 - alpha and scale = alpha |v + dt F| / |F| are the mixing coefficients.
+    """
+    dt_max, dt_min, n_delay, f_inc, f_dec, alpha_start, f_alpha, n_neg_max = (
+        prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7])
+    ist[_IT] += 1
+    back = False
+    if st[_POWER] > 0.0:
+        ist[_NPOS] += 1
+        ist[_NNEG] = 0
+        if ist[_NPOS] > n_delay:
+            st[_DT] = min(st[_DT] * f_inc, dt_max)
+            st[_ALPHA] *= f_alpha
+    else:
+        ist[_NPOS] = 0
+        ist[_NNEG] += 1
+        if ist[_NNEG] > n_neg_max:
+            return True, False, 0.0, 0.0
+        if ist[_IT] >= n_delay:
+            if st[_DT] * f_dec >= dt_min:
+                st[_DT] *= f_dec
+            st[_ALPHA] = alpha_start
+        back = True
+    dt = st[_DT]
+    alpha = st[_ALPHA]
+    f2 = st[_F2]
+    if back:
+        vv = dt * dt * f2
+    else:
+        vv = st[_V2] + 2.0 * dt * st[_POWER] + dt * dt * f2
+        if vv < 0.0:
+            vv = 0.0
+    scale = 0.0
+    if f2 > 0.0:
+        scale = alpha * np.sqrt(vv / f2)
+    return False, back, 1.0 - alpha, scale
+
+
+@njit(parallel=True, cache=True)
+def _forces_par(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st):
+    n = pos.shape[0]
+    nc = part.shape[0]
+    for c in prange(nc):
+        _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly,
+                     c * n // nc, (c + 1) * n // nc, part, c)
+    _combine(part, st)
+
+
+@njit(cache=True)
+def _forces_ser(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st):
+    n = pos.shape[0]
+    nc = part.shape[0]
+    for c in range(nc):
+        _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly,
+                     c * n // nc, (c + 1) * n // nc, part, c)
+    _combine(part, st)
+
+
+@njit(parallel=True, cache=True)
+def _steps_par(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st, ist, prm,
+               max_steps, tol, d2_limit):
+    """Up to ``max_steps`` FIRE iterations; stops early at convergence (checked before each
+    step), when the Verlet list became invalid (after the step), or when stuck."""
+    n = pos.shape[0]
+    nc = part.shape[0]
+    for _ in range(max_steps):
+        if np.sqrt(st[_FMAX2]) < tol:
+            return _CONVERGED
+        stuck, back, keep, scale = _decide(st, ist, prm)
+        if stuck:
+            return _STUCK
+        dt = st[_DT]
+        for c in prange(nc):
+            _update_chunk(pos, vel, force, c * n // nc, (c + 1) * n // nc, dt, keep, scale,
+                          back)
+        for c in prange(nc):
+            _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly,
+                         c * n // nc, (c + 1) * n // nc, part, c)
+        _combine(part, st)
+        if st[_D2MAX] > d2_limit:
+            return _REBUILD
+    return _MAX_STEPS
+
+
+@njit(cache=True)
+def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st, ist, prm,
+               max_steps, tol, d2_limit):
+    """Serial twin of ``_steps_par`` (same chunks, same arithmetic, same results)."""
+    n = pos.shape[0]
+    nc = part.shape[0]
+    for _ in range(max_steps):
+        if np.sqrt(st[_FMAX2]) < tol:
+            return _CONVERGED
+        stuck, back, keep, scale = _decide(st, ist, prm)
+        if stuck:
+            return _STUCK
+        dt = st[_DT]
+        for c in range(nc):
+            _update_chunk(pos, vel, force, c * n // nc, (c + 1) * n // nc, dt, keep, scale,
+                          back)
+        for c in range(nc):
+            _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly,
+                         c * n // nc, (c + 1) * n // nc, part, c)
+        _combine(part, st)
+        if st[_D2MAX] > d2_limit:
+            return _REBUILD
+    return _MAX_STEPS
+
+
+class _Engine:
+    """The arrays of one minimisation and the Verlet list (rebuilt when a disk moved skin/2)."""
+
+    def __init__(self, positions, diameters, box: Box, p: FireParams):
+        self.pos = np.ascontiguousarray(positions, dtype=np.float64).copy()
+        n = self.pos.shape[0]
+        self.vel = np.zeros_like(self.pos)
+        self.force = np.zeros_like(self.pos)
         self.diam = np.ascontiguousarray(diameters, dtype=np.float64)
         self.box = box
-        self.skin = skin
-        self.ref = None
+        self.skin = float(p.skin)
+        self.d2_limit = (0.5 * self.skin) ** 2
+        self.part = np.zeros((_n_chunks(n), 6))
+        self.st = np.zeros(8)
+        self.st[_DT] = p.dt_start
+        self.st[_ALPHA] = p.alpha_start
+        self.ist = np.zeros(3, dtype=np.int64)
+        self.prm = np.array([p.dt_max, p.dt_min, p.n_delay, p.f_inc, p.f_dec, p.alpha_start,
+                             p.f_alpha, p.n_negative_max], dtype=np.float64)
+        parallel = n >= PARALLEL_MIN_N and numba.get_num_threads() > 1
+        self._forces = _forces_par if parallel else _forces_ser
+        self._steps = _steps_par if parallel else _steps_ser
         self.builds = 0
-        self.e_i = np.empty(len(self.diam))
+        self.rebuild()
+        self.evaluate()
 
-    def rebuild(self, pos: np.ndarray) -> None:
-        pos[:] = self.box.wrap(pos)
-        self.offsets, self.nbr = neighbor_list(pos, self.diam, self.box, self.skin)
-        self.ref = pos.copy()
+    def rebuild(self) -> None:
+        self.pos[:] = self.box.wrap(self.pos)
+        self.offsets, self.nbr = build_neighbor_list(
+            self.pos, self.diam, self.box, self.skin, np.int32
+        )
+        self.ref = self.pos.copy()
         self.builds += 1
 
-    def __call__(self, pos, vel, force):
+    def _args(self):
         b = self.box
-        harmonic_forces_kernel(pos, self.diam, self.offsets, self.nbr, b.lx, b.ly, force, self.e_i)
-        power, f2max, d2max, energy = _reductions(force, vel, pos, self.ref, self.e_i)
-        if d2max > (0.5 * self.skin) ** 2:
-            self.rebuild(pos)
-            harmonic_forces_kernel(
-                pos, self.diam, self.offsets, self.nbr, b.lx, b.ly, force, self.e_i
-            )
-            power, f2max, d2max, energy = _reductions(force, vel, pos, self.ref, self.e_i)
-        return power, float(np.sqrt(f2max)), float(energy)
+        return (self.pos, self.vel, self.force, self.ref, self.diam, self.offsets, self.nbr,
+                b.lx, b.ly, self.part, self.st)
+
+    def evaluate(self) -> None:
+        self._forces(*self._args())
+
+    def advance(self, max_steps: int, tol: float) -> int:
+        """Run up to ``max_steps`` iterations (rebuilding the list as needed)."""
+        done = 0
+        while done < max_steps:
+            it0 = int(self.ist[_IT])
+            status = self._steps(*self._args(), self.ist, self.prm, max_steps - done,
+                                 tol, self.d2_limit)
+            done += int(self.ist[_IT]) - it0
+            if status != _REBUILD:
+                return status
+            self.rebuild()
+            self.evaluate()
+        return _MAX_STEPS
+
+    def sync(self, state: FireState) -> None:
+        state.dt = float(self.st[_DT])
+        state.alpha = float(self.st[_ALPHA])
+        state.iteration = int(self.ist[_IT])
+        state.n_positive = int(self.ist[_NPOS])
+        state.n_negative = int(self.ist[_NNEG])
+        state.energy = float(self.st[_ENERGY])
+        state.max_force = float(np.sqrt(self.st[_FMAX2]))
+        state.neighbor_builds = self.builds
+
+    def new_state(self) -> FireState:
+        s = FireState(self.pos, self.vel, self.force, 0.0, 0.0)
+        self.sync(s)
+        return s
 
 
 def fire_iterate(
@@ -144,40 +377,18 @@ def fire_iterate(
 ) -> Iterator[FireState]:
     """Yield the FIRE 2.0 state after every iteration (the caller decides when to stop).
 
-    ``positions`` [n, 2] (d0) is copied; the yielded state is updated in place.
+    ``positions`` [n, 2] (d0) is copied; the yielded state is updated in place. The
+    trajectory is the same as ``fire_minimize``'s (same kernels), one call per iteration.
     """
-    p = params or FireParams()
-    pos = np.ascontiguousarray(positions, dtype=np.float64).copy()
-    vel = np.zeros_like(pos)
-    force = np.zeros_like(pos)
-    ev = _Forces(diameters, box, p.skin)
-    ev.rebuild(pos)
-    power, fmax, energy = ev(pos, vel, force)
-    state = FireState(pos, vel, force, p.dt_start, p.alpha_start, energy=energy, max_force=fmax)
+    eng = _Engine(positions, diameters, box, params or FireParams())
+    state = eng.new_state()
     yield state
     while True:
-        state.iteration += 1
-        if power > 0.0:
-            state.n_positive += 1
-            state.n_negative = 0
-            if state.n_positive > p.n_delay:
-                state.dt = min(state.dt * p.f_inc, p.dt_max)
-                state.alpha *= p.f_alpha
-        else:
-            state.n_positive = 0
-            state.n_negative += 1
-            if state.n_negative > p.n_negative_max:
-                state.extra["stuck"] = True
-                return
-            if state.iteration >= p.n_delay:
-                if state.dt * p.f_dec >= p.dt_min:
-                    state.dt *= p.f_dec
-                state.alpha = p.alpha_start
-            pos -= 0.5 * state.dt * vel
-            vel[:] = 0.0
-        _md_update(pos, vel, force, state.dt, state.alpha)
-        power, state.max_force, state.energy = ev(pos, vel, force)
-        state.neighbor_builds = ev.builds
+        status = eng.advance(1, -1.0)
+        eng.sync(state)
+        if status == _STUCK:
+            state.extra["stuck"] = True
+            return
         yield state
 
 
@@ -195,15 +406,25 @@ def fire_minimize(
 
     Returns the relaxed positions wrapped into the box. ``converged`` is False when the
     iteration budget ran out first (the caller decides whether that is an error).
+    ``observer`` is called every ``observe_every`` iterations (iteration 0 included).
     """
     t0 = time.perf_counter()
-    state = None
-    for state in fire_iterate(positions, diameters, box, params):
-        if observer is not None and state.iteration % observe_every == 0:
+    eng = _Engine(positions, diameters, box, params or FireParams())
+    state = eng.new_state()
+    every = max(1, int(observe_every))
+    while True:
+        if observer is not None and state.iteration % every == 0:
             observer(state)
         if state.max_force < tolerance or state.iteration >= max_iterations:
             break
-    assert state is not None
+        steps = max_iterations - state.iteration
+        if observer is not None:
+            steps = min(steps, every - state.iteration % every)
+        status = eng.advance(steps, tolerance)
+        eng.sync(state)
+        if status == _STUCK:
+            state.extra["stuck"] = True
+            break
     return FireResult(
         positions=box.wrap(state.positions),
         iterations=state.iteration,

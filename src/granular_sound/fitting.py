@@ -207,8 +207,16 @@ def _fit_once(t, c, model, start, nyquist):
     x0 = np.clip(np.asarray(start, dtype=np.float64), lo, [0.999 * nyquist, np.inf])
     x0[1] = max(x0[1], 1e-9 * x0[0])
     return least_squares(
-        resid, x0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
-        ftol=1e-14, xtol=1e-14, gtol=1e-14, max_nfev=2000,
+        resid,
+        x0,
+        jac=jac,
+        bounds=(lo, hi),
+        method="trf",
+        x_scale="jac",
+        ftol=1e-14,
+        xtol=1e-14,
+        gtol=1e-14,
+        max_nfev=2000,
     )
 
 
@@ -224,8 +232,22 @@ def _best_start(t, c, model, cands):
 
 def _nan_result(model, t_lo, t_hi, n, reason, n_fits=0) -> FitResult:
     nan = math.nan
-    return FitResult(nan, nan, nan, nan, nan, nan, nan, int(n), float(t_lo), float(t_hi),
-                     model, False, reason, n_fits)
+    return FitResult(
+        nan,
+        nan,
+        nan,
+        nan,
+        nan,
+        nan,
+        nan,
+        int(n),
+        float(t_lo),
+        float(t_hi),
+        model,
+        False,
+        reason,
+        n_fits,
+    )
 
 
 def check_window(
@@ -340,7 +362,10 @@ def fit_vaf(
         tw, cw = select(t_hi)
         if tw.size < int(min_points):
             return _nan_result(
-                model, lo, t_hi, tw.size,
+                model,
+                lo,
+                t_hi,
+                tw.size,
                 f"too few points: {tw.size} samples in the window [{lo:g}, {t_hi:g}], "
                 f"need >= {int(min_points)}",
                 n_fits,
@@ -350,6 +375,7 @@ def fit_vaf(
             cands.insert(0, start)
         start = _best_start(tw, cw, model, cands)
         res = _fit_once(tw, cw, model, start, nyquist)
+        fit_hi = t_hi
         n_fits += 1
         start = (float(res.x[0]), float(res.x[1]))
         if t_max is not None:
@@ -362,6 +388,7 @@ def fit_vaf(
             break
         t_hi = new_hi
 
+    t_hi = fit_hi  # the window of the last fit (not the next proposal)
     tw, cw = select(t_hi)
     n = tw.size
     om, ga = float(res.x[0]), float(res.x[1])
@@ -388,17 +415,26 @@ def fit_vaf(
     if res.active_mask[1] != 0 or ga <= 0.0:
         reasons.append(f"hit bound: Gamma = {ga:.6g} (allowed Gamma >= 0)")
     if np.isfinite(om) and om > 0 and ga > max_gamma_over_omega * om:
-        reasons.append(
-            f"overdamped: Gamma/Omega = {ga / om:.3g} > {max_gamma_over_omega:g}"
-        )
+        reasons.append(f"overdamped: Gamma/Omega = {ga / om:.3g} > {max_gamma_over_omega:g}")
     if not (np.isfinite(om_err) and np.isfinite(ga_err)):
         reasons.append("singular Jacobian: errors undefined")
     if not converged:
         reasons.append(f"fit window did not converge in {max_window_iter} fits")
     return FitResult(
-        omega=om, gamma=ga, omega_err=float(om_err), gamma_err=float(ga_err), corr=float(corr),
-        chi2=rss, rms=math.sqrt(rss / n), n_points=int(n), t_min=float(lo), t_max=float(t_hi),
-        model=model, ok=not reasons, reason="; ".join(reasons), n_fits=n_fits,
+        omega=om,
+        gamma=ga,
+        omega_err=float(om_err),
+        gamma_err=float(ga_err),
+        corr=float(corr),
+        chi2=rss,
+        rms=math.sqrt(rss / n),
+        n_points=int(n),
+        t_min=float(lo),
+        t_max=float(t_hi),
+        model=model,
+        ok=not reasons,
+        reason="; ".join(reasons),
+        n_fits=n_fits,
     )
 
 
@@ -486,8 +522,9 @@ def ioffe_regel(k, omega, gamma, ok=None, *, threshold: float = 1.0) -> IoffeReg
     nan = math.nan
     n = int(kk.size)
     if n == 0:
-        return IoffeRegel(nan, nan, False, nan, nan, nan, nan, 0, threshold,
-                          "no valid (ok, finite) points")
+        return IoffeRegel(
+            nan, nan, False, nan, nan, nan, nan, 0, threshold, "no valid (ok, finite) points"
+        )
     below = r < threshold
     up = np.flatnonzero(below[:-1] & ~below[1:])
     if up.size:
@@ -495,25 +532,61 @@ def ioffe_regel(k, omega, gamma, ok=None, *, threshold: float = 1.0) -> IoffeReg
         frac = (threshold - r[i]) / (r[i + 1] - r[i])
         k_ir = kk[i] + frac * (kk[i + 1] - kk[i])
         om_ir = om[i] + frac * (om[i + 1] - om[i])
-        reason = "" if np.all(np.diff(r) >= 0) else (
-            "pi*Gamma/Omega is not monotonic in k; the first upward crossing is used"
+        reason = (
+            ""
+            if np.all(np.diff(r) >= 0)
+            else ("pi*Gamma/Omega is not monotonic in k; the first upward crossing is used")
         )
-        return IoffeRegel(float(k_ir), float(om_ir), True, float(kk[i]), float(kk[i + 1]),
-                          float(r[i]), float(r[i + 1]), n, threshold, reason)
+        return IoffeRegel(
+            float(k_ir),
+            float(om_ir),
+            True,
+            float(kk[i]),
+            float(kk[i + 1]),
+            float(r[i]),
+            float(r[i + 1]),
+            n,
+            threshold,
+            reason,
+        )
     if np.all(below):
         return IoffeRegel(
-            nan, nan, False, float(kk[-1]), nan, float(r[-1]), nan, n, threshold,
+            nan,
+            nan,
+            False,
+            float(kk[-1]),
+            nan,
+            float(r[-1]),
+            nan,
+            n,
+            threshold,
             f"pi*Gamma/Omega < {threshold:g} over the measured range (max {r.max():.3g}, "
             f"at k = {kk[np.argmax(r)]:.6g}): k_IR lies above the largest k = {kk[-1]:.6g}",
         )
     if not np.any(below):
         return IoffeRegel(
-            nan, nan, False, nan, float(kk[0]), nan, float(r[0]), n, threshold,
+            nan,
+            nan,
+            False,
+            nan,
+            float(kk[0]),
+            nan,
+            float(r[0]),
+            n,
+            threshold,
             f"pi*Gamma/Omega >= {threshold:g} over the measured range (min {r.min():.3g}): "
             f"k_IR lies below the smallest k = {kk[0]:.6g}",
         )
     return IoffeRegel(
-        nan, nan, False, nan, nan, nan, nan, n, threshold,
+        nan,
+        nan,
+        False,
+        nan,
+        nan,
+        nan,
+        nan,
+        n,
+        threshold,
         "pi*Gamma/Omega only decreases through the threshold; no upward crossing",
     )
 
@@ -566,8 +639,16 @@ def power_law_exponent(
     m &= (om >= lo) & (om <= hi)
     n = int(np.count_nonzero(m))
     if n < 2:
-        return PowerLaw(math.nan, math.nan, math.nan, n, lo, hi, False,
-                        f"too few points: {n} valid points in [{lo:g}, {hi:g}], need >= 2")
+        return PowerLaw(
+            math.nan,
+            math.nan,
+            math.nan,
+            n,
+            lo,
+            hi,
+            False,
+            f"too few points: {n} valid points in [{lo:g}, {hi:g}], need >= 2",
+        )
     x, y = np.log(om[m]), np.log(ga[m])
     a = np.column_stack([x, np.ones_like(x)])
     coef, *_ = np.linalg.lstsq(a, y, rcond=None)
@@ -576,5 +657,13 @@ def power_law_exponent(
         rss = float(np.sum((a @ coef - y) ** 2))
         cov = np.linalg.inv(a.T @ a) * rss / (n - 2)
         err = math.sqrt(cov[0, 0])
-    return PowerLaw(float(coef[0]), err, float(np.exp(coef[1])), n,
-                    float(om[m].min()), float(om[m].max()), True, "")
+    return PowerLaw(
+        float(coef[0]),
+        err,
+        float(np.exp(coef[1])),
+        n,
+        float(om[m].min()),
+        float(om[m].max()),
+        True,
+        "",
+    )

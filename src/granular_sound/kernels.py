@@ -1,31 +1,68 @@
-"""Matrix-free numba kernels of the linear operators D and B (the CPU backend).
+"""Matrix-free numba kernels of the linear dynamics (the CPU backend; see ``backends.py``).
 
-This is the kernel seam: the dynamics calls only the functions of this module (through a
-backend object), so an accelerator backend replaces these and nothing around them.
+This is the kernel seam: the dynamics calls only the operations of a backend object, and
+the ``numba`` backend is a thin wrapper around the functions of this module, so an
+accelerator backend replaces these and nothing around them.
 
-State vectors come in blocks: arrays of shape [n, 2, nb] (C order), so for particle i the
-x components of all nb vectors are contiguous; one pass over the contacts serves the whole
-block, which is what makes a block of 8 far cheaper than 8 runs.
+Conventions (units d0 = m = k_n = 1, so the mass drops out and force = acceleration):
+
+- State vectors come in *blocks*: C-contiguous float64 arrays of shape [n, 2, nb], the
+  block index innermost, so for particle i the x components of all nb vectors are
+  contiguous; one pass over the contact data serves the whole block.
+- Contact data (``operators.ContactOperator``): CSR ``offsets`` [n+1] int64, ``neighbors``
+  [2m] int32, unit normals ``nx``, ``ny`` [2m] and scaled overlaps ``a = xi/r`` [2m]. The
+  2x2 block of a contact is K = n n^T - a t t^T (paper eqs. A3-A6), the damping block
+  eta n n^T (eqs. A8-A11); (D q)_i = sum_j K_ij (q_i - q_j), (B v)_i = eta sum_j
+  n_ij [n_ij . (v_i - v_j)] (eqs. A15-A16).
+- Particles are processed in fixed chunks of ``CHUNK`` rows, and every sum over particles is
+  a sum of per-chunk partial sums taken in chunk order, so all results are bitwise
+  independent of the number of threads and of how steps are grouped into calls.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit, prange
 
+CHUNK = 128
+"""Rows per chunk: the unit of parallel work and of the deterministic reductions."""
+PARALLEL_MIN_CHUNKS = 64
+"""Below this many chunks (N < 8192) the kernels run on one thread: a parallel region costs
+~10-100 us to open (far more on a loaded machine), more than a whole step of a small system.
+Serial and parallel runs give bitwise the same results."""
 
-@njit(parallel=True, cache=True, fastmath=False)
-def force_block(offsets, neighbors, nx, ny, a, eta, q, v, out):
-    """out = -(D q) - (B v) for a block of state vectors.
+# Fields of one record (kernel output ``records[r, field, b]``).
+REC_UL_RE, REC_UL_IM, REC_UT_RE, REC_UT_IM, REC_KE, REC_PE, REC_F2, REC_W = range(8)
+N_REC_FIELDS = 8
+REC_FIELDS = ("u_l_real", "u_l_imag", "u_t_real", "u_t_imag", "kinetic_energy",
+              "potential_energy", "force_squared", "dissipated_energy")
+# Per-chunk partial sums (``part[c, field, b]``).
+_P_UXR, _P_UXI, _P_UYR, _P_UYI, _P_KE, _P_PE, _P_F2, _P_POW = range(8)
+N_PART_FIELDS = 8
+N_SCRATCH_FIELDS = 4
 
-    q, v, out: [n, 2, nb]. ``eta`` is eta_n (B = eta_n * sum n n^T blocks); pass
-    eta = 0 to get -D q alone. Implements eqs. (1), A3-A6 and A15-A16 of the paper.
-    """
+
+def n_chunks(n: int) -> int:
+    """Number of row chunks for ``n`` particles."""
+    return max(1, (n + CHUNK - 1) // CHUNK)
+
+
+def use_parallel(n: int) -> bool:
+    """Whether the kernels should open a parallel region for ``n`` particles."""
+    return n_chunks(n) >= PARALLEL_MIN_CHUNKS
+
+
+# ----------------------------------------------------------------------------- forces
+@njit(inline="always", fastmath=False)
+def _force_chunk(c, offsets, neighbors, nx, ny, a, eta, q, v, out, fx, fy):
     n = q.shape[0]
     nb = q.shape[2]
-    for i in prange(n):
-        fx = np.zeros(nb)
-        fy = np.zeros(nb)
+    for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        for b in range(nb):
+            fx[b] = 0.0
+            fy[b] = 0.0
         for p in range(offsets[i], offsets[i + 1]):
             j = neighbors[p]
             ex = nx[p]
@@ -43,6 +80,64 @@ def force_block(offsets, neighbors, nx, ny, a, eta, q, v, out):
         for b in range(nb):
             out[i, 0, b] = fx[b]
             out[i, 1, b] = fy[b]
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def force_block(offsets, neighbors, nx, ny, a, eta, q, v, out):
+    """out = -(D q) - (B v) for a block of state vectors (the right side of Eq. (1)).
+
+    q, v, out: [n, 2, nb] float64 (d0, d0/t0, d0/t0^2). ``eta`` is eta_n (= eps in our
+    units); pass eta = 0 to get -D q alone. Implements eqs. A3-A6 and A15-A16 of the paper.
+    """
+    n = q.shape[0]
+    nb = q.shape[2]
+    nchunk = (n + CHUNK - 1) // CHUNK
+    if nchunk >= PARALLEL_MIN_CHUNKS:
+        for c in prange(nchunk):
+            fx = np.empty(nb)
+            fy = np.empty(nb)
+            _force_chunk(c, offsets, neighbors, nx, ny, a, eta, q, v, out, fx, fy)
+    else:
+        fx = np.empty(nb)
+        fy = np.empty(nb)
+        for c in range(nchunk):
+            _force_chunk(c, offsets, neighbors, nx, ny, a, eta, q, v, out, fx, fy)
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def force_block_k(offsets, neighbors, kxx, kxy, kyy, nx, ny, eta, q, v, out):
+    """As :func:`force_block` but with the K components stored per contact.
+
+    Fewer flops (no K assembly in the loop) for 16 more bytes per directed contact; kept
+    for the benchmark, which measures that the stored-K layout does not pay (the pass is
+    bound by memory traffic, see benchmarks/bench_dynamics.py).
+    """
+    n = q.shape[0]
+    nb = q.shape[2]
+    nchunk = (n + CHUNK - 1) // CHUNK
+    for c in prange(nchunk):
+        fx = np.empty(nb)
+        fy = np.empty(nb)
+        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            for b in range(nb):
+                fx[b] = 0.0
+                fy[b] = 0.0
+            for p in range(offsets[i], offsets[i + 1]):
+                j = neighbors[p]
+                ex = nx[p]
+                ey = ny[p]
+                cxx = kxx[p]
+                cxy = kxy[p]
+                cyy = kyy[p]
+                for b in range(nb):
+                    dqx = q[i, 0, b] - q[j, 0, b]
+                    dqy = q[i, 1, b] - q[j, 1, b]
+                    dvn = (v[i, 0, b] - v[j, 0, b]) * ex + (v[i, 1, b] - v[j, 1, b]) * ey
+                    fx[b] -= cxx * dqx + cxy * dqy + eta * dvn * ex
+                    fy[b] -= cxy * dqx + cyy * dqy + eta * dvn * ey
+            for b in range(nb):
+                out[i, 0, b] = fx[b]
+                out[i, 1, b] = fy[b]
 
 
 def apply_d(op, q: np.ndarray) -> np.ndarray:
@@ -63,3 +158,267 @@ def apply_b(op, v: np.ndarray, eta: float) -> np.ndarray:
     force_block(op.offsets, op.neighbors, op.nx, op.ny, op.a, eta, np.zeros_like(vb), vb, out)
     out = -out
     return out[..., 0] if v.ndim == 2 else out
+
+
+# ------------------------------------------------------------------- Fourier projection
+@njit(inline="always", fastmath=False)
+def _fourier_chunk(c, r0, q, v, kx, ky, fixed, part):
+    n = q.shape[0]
+    nb = q.shape[2]
+    for f in range(4):
+        for b in range(nb):
+            part[c, f, b] = 0.0
+    for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        for b in range(nb):
+            rx = r0[i, 0]
+            ry = r0[i, 1]
+            if not fixed:
+                rx += q[i, 0, b]
+                ry += q[i, 1, b]
+            ph = kx[b] * rx + ky[b] * ry
+            cs = math.cos(ph)
+            sn = math.sin(ph)
+            part[c, 0, b] += v[i, 0, b] * cs
+            part[c, 1, b] -= v[i, 0, b] * sn
+            part[c, 2, b] += v[i, 1, b] * cs
+            part[c, 3, b] -= v[i, 1, b] * sn
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def fourier_block(r0, q, v, kx, ky, fixed, part, out):
+    """u_dot(k_b, t) = sum_i v_i exp(-I k_b . r_i) for every column b (paper Eq. (5)).
+
+    r0 [n, 2] reference positions r_i(0) (d0); q, v [n, 2, nb] displacements and velocities;
+    kx, ky [nb] the wave vector of each column (1/d0); r_i = r0_i + q_i unless ``fixed``.
+    ``part`` [n_chunks, 4, nb] is scratch. out [4, nb] = (Re u_x, Im u_x, Re u_y, Im u_y)
+    (d0/t0). One pass over the particles for the whole block.
+    """
+    n = q.shape[0]
+    nb = q.shape[2]
+    nchunk = (n + CHUNK - 1) // CHUNK
+    if nchunk >= PARALLEL_MIN_CHUNKS:
+        for c in prange(nchunk):
+            _fourier_chunk(c, r0, q, v, kx, ky, fixed, part)
+    else:
+        for c in range(nchunk):
+            _fourier_chunk(c, r0, q, v, kx, ky, fixed, part)
+    for f in range(4):
+        for b in range(nb):
+            s = 0.0
+            for c in range(nchunk):
+                s += part[c, f, b]
+            out[f, b] = s
+
+
+# ------------------------------------------------------------- fused integrator steps
+@njit(inline="always", fastmath=False)
+def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, r0, kx, ky, fixed, q, qn, vp, vpn, w,
+              part, scratch, rec, snap, snap_q, snap_v):
+    n = q.shape[0]
+    nb = q.shape[2]
+    damped = eta != 0.0
+    hh = 0.5 * h
+    for f in range(N_PART_FIELDS):
+        for b in range(nb):
+            part[c, f, b] = 0.0
+    for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        for f in range(N_SCRATCH_FIELDS):
+            for b in range(nb):
+                scratch[c, f, b] = 0.0
+        for e in range(offsets[i], offsets[i + 1]):
+            j = neighbors[e]
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            kxx = ex * ex - ae * ey * ey
+            kyy = ey * ey - ae * ex * ex
+            kxy = (1.0 + ae) * ex * ey
+            for b in range(nb):
+                dqx = q[i, 0, b] - q[j, 0, b]
+                dqy = q[i, 1, b] - q[j, 1, b]
+                scratch[c, 0, b] -= kxx * dqx + kxy * dqy
+                scratch[c, 1, b] -= kxy * dqx + kyy * dqy
+            if damped:
+                for b in range(nb):
+                    dvn = ((vp[i, 0, b] - vp[j, 0, b]) * ex
+                           + (vp[i, 1, b] - vp[j, 1, b]) * ey) * eta
+                    scratch[c, 2, b] -= dvn * ex
+                    scratch[c, 3, b] -= dvn * ey
+        for b in range(nb):
+            fex = scratch[c, 0, b]
+            fey = scratch[c, 1, b]
+            ax = fex + scratch[c, 2, b]
+            ay = fey + scratch[c, 3, b]
+            wx = w[i, 0, b]
+            wy = w[i, 1, b]
+            vx = wx + hh * ax
+            vy = wy + hh * ay
+            wx += h * ax
+            wy += h * ay
+            w[i, 0, b] = wx
+            w[i, 1, b] = wy
+            qx = q[i, 0, b]
+            qy = q[i, 1, b]
+            qn[i, 0, b] = qx + h * wx
+            qn[i, 1, b] = qy + h * wy
+            if damped:
+                vpn[i, 0, b] = wx + hh * ax
+                vpn[i, 1, b] = wy + hh * ay
+                part[c, _P_POW, b] -= (vp[i, 0, b] * scratch[c, 2, b]
+                                       + vp[i, 1, b] * scratch[c, 3, b])
+            if rec:
+                part[c, _P_KE, b] += 0.5 * (vx * vx + vy * vy)
+                part[c, _P_PE, b] -= 0.5 * (qx * fex + qy * fey)
+                part[c, _P_F2, b] += fex * fex + fey * fey
+                rx = r0[i, 0]
+                ry = r0[i, 1]
+                if not fixed:
+                    rx += qx
+                    ry += qy
+                ph = kx[b] * rx + ky[b] * ry
+                cs = math.cos(ph)
+                sn = math.sin(ph)
+                part[c, _P_UXR, b] += vx * cs
+                part[c, _P_UXI, b] -= vx * sn
+                part[c, _P_UYR, b] += vy * cs
+                part[c, _P_UYI, b] -= vy * sn
+            if snap:
+                snap_q[i, 0, b] = qx
+                snap_q[i, 1, b] = qy
+                snap_v[i, 0, b] = vx
+                snap_v[i, 1, b] = vy
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every, rec_offset,
+             r0, kx, ky, fixed, qa, qb, pa, pb, w, diss, pow_prev, records, part, scratch,
+             snap_step, snap_q, snap_v):
+    """Advance Eq. (1), m q'' = -D q - B q', by ``n_steps`` steps of size ``h`` (t0).
+
+    The scheme is velocity Verlet with the damping force evaluated at the predicted
+    velocity vp_{p} = v_{p-1} + h a_{p-1} (see ``dynamics.py``), stored in the equivalent
+    half-step form that needs one pass over the contacts per step and keeps no
+    acceleration array:
+
+        a_p       = -D q_p - B vp_p                (one contact pass, whole block)
+        v_p       = w_{p-1/2} + h/2 a_p            (synchronised velocity, for the records)
+        w_{p+1/2} = w_{p-1/2} + h a_p
+        q_{p+1}   = q_p + h w_{p+1/2}
+        vp_{p+1}  = w_{p+1/2} + h/2 a_p  (= v_p + h a_p)
+
+    On entry step ``step0`` is done and (qa, pa, w) hold (q_p, vp_p, w_{p-1/2}) for
+    p = step0 + 1; (qb, pb) are the spare buffers. The buffers swap every step, so on exit
+    the state is in (qa, pa) if ``n_steps`` is even, else in (qb, pb). All arrays [n, 2, nb].
+    At eta = 0 the vp arrays are neither read nor written.
+
+    Every step p with p % sample_every == 0 writes ``records[p // sample_every -
+    rec_offset, :, b]`` (fields ``REC_FIELDS``): L and T parts of u_dot(k_b, t_p) (Eq. (5),
+    positions r0 + q_p unless ``fixed``), kinetic energy |v_p|^2/2, potential energy
+    q_p.D q_p/2, |D q_p|^2, and the dissipated energy W_p = int_0^t vp.B vp dt (trapezoid;
+    ``diss``, ``pow_prev`` [nb] carry it between calls). At step ``snap_step`` (q_p, v_p)
+    are copied to (snap_q, snap_v). ``part`` [n_chunks, 8, nb] and ``scratch``
+    [n_chunks, 4, nb] are work space.
+    """
+    n = qa.shape[0]
+    nb = qa.shape[2]
+    nchunk = (n + CHUNK - 1) // CHUNK
+    parallel = nchunk >= PARALLEL_MIN_CHUNKS
+    damped = eta != 0.0
+    hh = 0.5 * h
+    for s in range(n_steps):
+        p = step0 + s + 1
+        if s % 2 == 0:
+            q, qn, vp, vpn = qa, qb, pa, pb
+        else:
+            q, qn, vp, vpn = qb, qa, pb, pa
+        rec = p % sample_every == 0
+        snap = p == snap_step
+        if parallel:
+            for c in prange(nchunk):
+                _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, r0, kx, ky, fixed, q, qn,
+                          vp, vpn, w, part, scratch, rec, snap, snap_q, snap_v)
+        else:
+            for c in range(nchunk):
+                _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, r0, kx, ky, fixed, q, qn,
+                          vp, vpn, w, part, scratch, rec, snap, snap_q, snap_v)
+        if damped:
+            for b in range(nb):
+                pw = 0.0
+                for c in range(nchunk):
+                    pw += part[c, _P_POW, b]
+                diss[b] += hh * (pow_prev[b] + pw)
+                pow_prev[b] = pw
+        if rec:
+            r = p // sample_every - rec_offset
+            for b in range(nb):
+                uxr = 0.0
+                uxi = 0.0
+                uyr = 0.0
+                uyi = 0.0
+                ke = 0.0
+                pe = 0.0
+                f2 = 0.0
+                for c in range(nchunk):
+                    uxr += part[c, _P_UXR, b]
+                    uxi += part[c, _P_UXI, b]
+                    uyr += part[c, _P_UYR, b]
+                    uyi += part[c, _P_UYI, b]
+                    ke += part[c, _P_KE, b]
+                    pe += part[c, _P_PE, b]
+                    f2 += part[c, _P_F2, b]
+                kn = math.sqrt(kx[b] * kx[b] + ky[b] * ky[b])
+                khx = kx[b] / kn
+                khy = ky[b] / kn
+                records[r, REC_UL_RE, b] = uxr * khx + uyr * khy
+                records[r, REC_UL_IM, b] = uxi * khx + uyi * khy
+                records[r, REC_UT_RE, b] = -uxr * khy + uyr * khx
+                records[r, REC_UT_IM, b] = -uxi * khy + uyi * khx
+                records[r, REC_KE, b] = ke
+                records[r, REC_PE, b] = pe
+                records[r, REC_F2, b] = f2
+                records[r, REC_W, b] = diss[b]
+
+
+@njit(inline="always", fastmath=False)
+def _dot_chunk(c, x, y, part):
+    n = x.shape[0]
+    nb = x.shape[2]
+    for b in range(nb):
+        part[c, 0, b] = 0.0
+    for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        for b in range(nb):
+            part[c, 0, b] += x[i, 0, b] * y[i, 0, b] + x[i, 1, b] * y[i, 1, b]
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def block_dot(x, y, part, out):
+    """out[b] = sum_i x_i . y_i per column b for x, y [n, 2, nb] (deterministic order)."""
+    n = x.shape[0]
+    nb = x.shape[2]
+    nchunk = (n + CHUNK - 1) // CHUNK
+    if nchunk >= PARALLEL_MIN_CHUNKS:
+        for c in prange(nchunk):
+            _dot_chunk(c, x, y, part)
+    else:
+        for c in range(nchunk):
+            _dot_chunk(c, x, y, part)
+    for b in range(nb):
+        s = 0.0
+        for c in range(nchunk):
+            s += part[c, 0, b]
+        out[b] = s
+
+
+# ------------------------------------------------------------- memory-bandwidth floor
+@njit(parallel=True, cache=True, fastmath=False)
+def stream_triad(a, b, c, s):
+    """a = b + s c (the STREAM triad: 24 bytes per element, write-allocate not counted)."""
+    for i in prange(a.shape[0]):
+        a[i] = b[i] + s * c[i]
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def stream_copy(a, b):
+    """a = b (the STREAM copy: 16 bytes per element)."""
+    for i in prange(a.shape[0]):
+        a[i] = b[i]

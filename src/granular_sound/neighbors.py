@@ -128,25 +128,39 @@ def neighbor_list(
     ``neighbors[offsets[i]:offsets[i + 1]]`` (int64, CSR form, both directions stored).
     Cost O(N) through a cell list of cell size >= the largest cutoff.
     """
+    return build_neighbor_list(positions, diameters, box, skin, np.int64)
+
+
+def build_neighbor_list(
+    positions: np.ndarray, diameters: np.ndarray, box: Box, skin: float = 0.0,
+    index_dtype=np.int64,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``neighbor_list`` with a choice of index type for ``neighbors`` (offsets stay int64).
+
+    FIRE asks for int32 indices (when N < 2^31): the list is the largest array its force
+    pass streams every iteration, so halving it saves memory traffic and memory.
+    """
     pos = np.ascontiguousarray(positions, dtype=np.float64)
     diam = np.ascontiguousarray(diameters, dtype=np.float64)
     n = pos.shape[0]
+    if np.dtype(index_dtype) == np.int32 and n >= 2**31 - 1:
+        index_dtype = np.int64
     check_box_for_cutoff(box, diam, skin)
     rc_max = float(np.max(diam)) + skin
     ncx = int(box.lx // rc_max)
     ncy = int(box.ly // rc_max)
     offsets = np.zeros(n + 1, dtype=np.int64)
-    dummy = np.empty(0, dtype=np.int64)
+    dummy = np.empty(0, dtype=index_dtype)
     if ncx >= 3 and ncy >= 3:
         start, members, cell_of = _cell_sort(pos, box.lx, box.ly, ncx, ncy)
         args = (pos, diam, skin, box.lx, box.ly, ncx, ncy, start, members, cell_of)
         _scan_cells(*args, offsets, dummy, False)
         np.cumsum(offsets, out=offsets)
-        out = np.empty(offsets[-1], dtype=np.int64)
+        out = np.empty(offsets[-1], dtype=index_dtype)
         _scan_cells(*args, offsets, out, True)
     else:
         _scan_all(pos, diam, skin, box.lx, box.ly, offsets, dummy, False)
         np.cumsum(offsets, out=offsets)
-        out = np.empty(offsets[-1], dtype=np.int64)
+        out = np.empty(offsets[-1], dtype=index_dtype)
         _scan_all(pos, diam, skin, box.lx, box.ly, offsets, out, True)
     return offsets, out

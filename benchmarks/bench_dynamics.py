@@ -1,0 +1,220 @@
+"""Time per step of the fused integrator (kernels.vv_steps) against a memory-bandwidth floor.
+
+    python benchmarks/bench_dynamics.py                  # N = 2^14, 2^16, 2^18
+    python benchmarks/bench_dynamics.py --sizes 14 16    # choose log2 N
+    python benchmarks/bench_dynamics.py --full           # adds N = 2^21 (the paper's size)
+
+Packings: one jammed packing of ``--base-n`` disks (FIRE, phi = 0.9) tiled periodically
+t_x by t_y times and put in Morton order. A tiled packing is in exact mechanical
+equilibrium with the same local contact network as the base, which is all that matters for
+the memory traffic; FIRE itself scales too badly to make 2^18 disks here. Packings are
+cached under ``--cache`` (default benchmarks/.cache).
+
+For each N and block size nb the table gives the wall time per step, the bytes that one
+step must move (contact data read once + state arrays read and written once; write-allocate
+and the gathers of neighbour rows are not counted, record steps excluded), the effective
+bandwidth, and its ratio to a STREAM triad measured in the same run, both on arrays far
+larger than the caches ("DRAM") and on arrays of the same total size as the step's traffic
+("same size", which may live in cache). Undamped steps (eps = 0) do not touch the predicted
+velocity; damped steps (eps > 0) read and write it as well.
+
+It ends with the projected wall time of the paper-size study (see ``--help`` of
+``--t-max``): N = 2^21, t_max = 2e4 t0 (about 5 periods of the T mode and 11 of the L mode
+at the smallest k = 2 pi / L = 4.6e-3 / d0), at the default dt of that packing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from granular_sound import kernels
+from granular_sound.backends import NumbaBackend
+from granular_sound.box import Box
+from granular_sound.dynamics import Integrator, estimate_bounds
+from granular_sound.io import load_configuration, save_packing
+from granular_sound.operators import build_operator
+from granular_sound.ordering import morton_order
+from granular_sound.packing import Packing, analyse, make_packing
+from granular_sound.waves import as_modes, initial_velocities, mode_block
+
+TILES = {14: (4, 4), 16: (8, 8), 18: (16, 16), 20: (32, 32), 21: (32, 64)}
+
+
+def tiled(base: Packing, tx: int, ty: int) -> Packing:
+    """The base packing repeated tx x ty times (exact equilibrium), in Morton order."""
+    lx, ly = base.box.lx, base.box.ly
+    shifts = np.array([[i * lx, j * ly] for j in range(ty) for i in range(tx)])
+    pos = (base.positions[None, :, :] + shifts[:, None, :]).reshape(-1, 2)
+    diam = np.tile(base.diameters, tx * ty)
+    box = Box(tx * lx, ty * ly)
+    order = morton_order(pos, box)
+    meta = dict(base.metadata, tiles=f"{tx}x{ty}", seed=int(base.metadata.get("seed", -1)))
+    return Packing(box.wrap(pos[order]), diam[order], box, meta)
+
+
+def get_packing(log2n: int, base_n: int, cache: Path) -> Packing:
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"tiled_{base_n}_2e{log2n}.h5"
+    if path.exists():
+        return load_configuration(path)
+    base_path = cache / f"base_{base_n}.h5"
+    if base_path.exists():
+        base = load_configuration(base_path)
+    else:
+        print(f"# making the base packing N = {base_n} (FIRE) ...", file=sys.stderr)
+        base = make_packing(base_n, seed=1)
+        save_packing(base_path, base)
+    ntile = (1 << log2n) // base_n
+    if ntile * base_n != 1 << log2n:
+        raise SystemExit(f"2^{log2n} is not a multiple of the base size {base_n}")
+    tx = 1 << (int(math.log2(ntile)) // 2)
+    ty = ntile // tx
+    packing = tiled(base, tx, ty)
+    save_packing(path, packing)
+    return packing
+
+
+def triad_bandwidth(n_elem: int, repeats: int = 5) -> tuple[float, float]:
+    """(triad, copy) bandwidth in GB/s on float64 arrays of n_elem (best of repeats)."""
+    a = np.zeros(n_elem)
+    b = np.ones(n_elem)
+    c = np.full(n_elem, 2.0)
+    kernels.stream_triad(a, b, c, 3.0)
+    kernels.stream_copy(a, b)
+    best_t = best_c = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        kernels.stream_triad(a, b, c, 3.0)
+        best_t = min(best_t, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        kernels.stream_copy(a, b)
+        best_c = min(best_c, time.perf_counter() - t0)
+    return 24 * n_elem / best_t / 1e9, 16 * n_elem / best_c / 1e9
+
+
+def step_bytes(op, nb: int, damped: bool) -> int:
+    """Bytes one fused step must move: contact data + state reads and writes."""
+    state_arrays = 6 if damped else 4  # (q, w[, vp]) read; (q_next, w[, vp_next]) written
+    return op.nbytes + state_arrays * op.n * 2 * nb * 8
+
+
+def time_steps(op, packing, nb: int, eps: float, min_time: float) -> float:
+    """Wall seconds per step of the fused kernel (no record steps)."""
+    modes = as_modes([(1 + (i % 4), "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
+    k, e = mode_block(packing.box, modes)
+    r0 = packing.positions[op.active]
+    integ = Integrator(op, r0, eps, 0.05, k, False, NumbaBackend())
+    state, _ = integ.start(initial_velocities(r0, k, e))
+    huge = 1 << 40  # sample_every beyond the run: no record step
+    integ.advance(state, 2, huge)
+    n = 4
+    while True:
+        t0 = time.perf_counter()
+        integ.advance(state, n, huge)
+        wall = time.perf_counter() - t0
+        if wall >= min_time:
+            return wall / n
+        n = int(n * max(2.0, 1.2 * min_time / max(wall, 1e-6)))
+
+
+def time_force_layouts(op, nb: int, repeats: int = 20) -> tuple[float, float]:
+    """Seconds per force_block call with (n, a) per contact vs stored K components."""
+    n = op.n
+    rng = np.random.default_rng(0)
+    q = rng.standard_normal((n, 2, nb))
+    v = rng.standard_normal((n, 2, nb))
+    out = np.empty_like(q)
+    ex, ey, a = op.nx, op.ny, op.a
+    kxx = ex * ex - a * ey * ey
+    kyy = ey * ey - a * ex * ex
+    kxy = (1 + a) * ex * ey
+    args_n = (op.offsets, op.neighbors, op.nx, op.ny, op.a, 0.1, q, v, out)
+    args_k = (op.offsets, op.neighbors, kxx, kxy, kyy, op.nx, op.ny, 0.1, q, v, out)
+    kernels.force_block(*args_n)
+    kernels.force_block_k(*args_k)
+    tn = tk = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        kernels.force_block(*args_n)
+        tn = min(tn, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        kernels.force_block_k(*args_k)
+        tk = min(tk, time.perf_counter() - t0)
+    return tn, tk
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[14, 16, 18], help="log2 N")
+    ap.add_argument("--full", action="store_true", help="add N = 2^21")
+    ap.add_argument("--blocks", type=int, nargs="+", default=[1, 2, 4, 8])
+    ap.add_argument("--eps", type=float, nargs="+", default=[0.0, 0.2],
+                    help="eps values (0: undamped path)")
+    ap.add_argument("--base-n", type=int, default=1024)
+    ap.add_argument("--cache", type=Path, default=Path(__file__).resolve().parent / ".cache")
+    ap.add_argument("--min-time", type=float, default=1.0, help="seconds per measurement")
+    ap.add_argument("--stream-elements", type=int, default=1 << 26,
+                    help="triad array length for the DRAM floor (>> caches)")
+    ap.add_argument("--t-max", type=float, default=2e4, help="paper-size study t_max (t0)")
+    ap.add_argument("--paper-modes", type=int, default=8 * 2 * 2 * 11,
+                    help="mode count of the study: k x pol x dir x eps (default 8x2x2x11)")
+    args = ap.parse_args(argv)
+    sizes = sorted(set(args.sizes + ([21] if args.full else [])))
+    threads = int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count() or 1))
+    print(f"# numba threads: {threads}; load average {os.getloadavg()[0]:.2f}")
+    tri, cop = triad_bandwidth(args.stream_elements)
+    print(f"# DRAM floor ({args.stream_elements * 8 / 2**20:.0f} MiB arrays): triad "
+          f"{tri:.1f} GB/s, copy {cop:.1f} GB/s")
+    print("| N | nb | eps | us/step | ns/(particle*mode) | MB/step | GB/s | /triad DRAM "
+          "| /triad same size |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    per_step_21 = {}
+    for log2n in sizes:
+        packing = get_packing(log2n, args.base_n, args.cache)
+        state = analyse(packing)
+        op = build_operator(packing, state)
+        for eps in args.eps:
+            for nb in args.blocks:
+                t = time_steps(op, packing, nb, eps, args.min_time)
+                nbytes = step_bytes(op, nb, eps > 0)
+                same, _ = triad_bandwidth(max(nbytes // 24, 1 << 12))
+                bw = nbytes / t / 1e9
+                print(f"| 2^{log2n} | {nb} | {eps:g} | {t * 1e6:.1f} | "
+                      f"{t / (op.n * nb) * 1e9:.2f} | {nbytes / 1e6:.2f} | {bw:.1f} | "
+                      f"{bw / tri:.2f} | {bw / same:.2f} |", flush=True)
+                if log2n == max(sizes):
+                    per_step_21[(eps, nb)] = (t, op.n)
+        tn, tk = time_force_layouts(op, 1)
+        tn8, tk8 = time_force_layouts(op, 8)
+        print(f"# 2^{log2n} force_block layouts, us per call: (n, a) per contact "
+              f"nb=1 {tn * 1e6:.1f}, nb=8 {tn8 * 1e6:.1f}; stored K nb=1 {tk * 1e6:.1f}, "
+              f"nb=8 {tk8 * 1e6:.1f}")
+    # projection to the paper-size study
+    big = max(sizes)
+    packing = get_packing(big, args.base_n, args.cache)
+    op = build_operator(packing, analyse(packing))
+    bounds = estimate_bounds(op, 0.0)
+    dt = bounds.dt_default
+    steps = math.ceil(args.t_max / dt)
+    print(f"# projection: N = 2^21, t_max = {args.t_max:g} t0, dt = {dt:.4g} "
+          f"(default at eps = 0 for this packing) -> {steps} steps per run; "
+          f"{args.paper_modes} modes in total")
+    for (eps, nb), (t, n) in sorted(per_step_21.items()):
+        t21 = t * (2**21 / n) if big != 21 else t
+        runs = math.ceil(args.paper_modes / nb)
+        total = t21 * steps * runs
+        print(f"#   eps {eps:g}, nb = {nb}: {t21 * 1e3:.1f} ms/step at 2^21"
+              f"{' (scaled from 2^%d)' % big if big != 21 else ''}, {runs} runs -> "
+              f"{total / 3600:.1f} h wall on {threads} threads")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

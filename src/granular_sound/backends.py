@@ -1,0 +1,160 @@
+"""The kernel seam: the few array operations the integrator of Eq. (1) needs.
+
+A backend owns the contact data and the state arrays in its own memory and offers
+
+- ``prepare(op, positions)``: move the contact operator and the reference positions
+  r_i(0) [n, 2] of its active particles to the backend;
+- ``force(data, eta, q, v)``: -(D q) - eta (B/eta_n) v for a block [n, 2, nb];
+- ``fourier(r0, q, v, k, fixed)``: u_dot(k_b, t) = sum_i v_i e^{-I k_b . r_i} per column
+  (Eq. (5)), returned as a host complex array [2, nb] (x and y components);
+- ``dot(x, y)``: sum_i x_i . y_i per column, host array [nb];
+- ``advance(data, state, n_steps, ...)``: many fused integrator steps per call, with the
+  records of the sampled steps written to a host array (see ``kernels.vv_steps``);
+- ``asarray`` / ``to_host``: moving blocks in and out.
+
+Only ``"numba"`` (CPU, :mod:`granular_sound.kernels`) exists now; an accelerator backend
+(JAX, torch) implements the same methods and is checked against the CPU one on the same
+input. Select one by name with :func:`get_backend`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kernels
+from .errors import InputError
+
+
+@dataclass
+class OperatorData:
+    """Contact data and reference positions [n, 2] on the backend."""
+
+    offsets: object
+    neighbors: object
+    nx: object
+    ny: object
+    a: object
+    r0: object
+    n: int
+
+
+@dataclass
+class StepState:
+    """The integrator state after ``step`` completed steps (see ``kernels.vv_steps``).
+
+    q = q_{p}, vp = vp_{p}, w = w_{p-1/2} for p = step + 1, each [n, 2, nb] (d0, d0/t0);
+    ``diss`` [nb] the dissipated energy W so far and ``pow_prev`` [nb] the last dissipation
+    power vp.B vp (k_n d0^2 / t0), for the trapezoid rule. ``q_spare``, ``vp_spare`` are the
+    double buffers of the numba backend.
+    """
+
+    step: int
+    q: object
+    vp: object
+    w: object
+    diss: object
+    pow_prev: object
+    q_spare: object = None
+    vp_spare: object = None
+
+
+class NumbaBackend:
+    """CPU backend: parallel numba kernels over particles, the block index innermost."""
+
+    name = "numba"
+
+    def prepare(self, op, positions: np.ndarray) -> OperatorData:
+        return OperatorData(
+            offsets=np.ascontiguousarray(op.offsets, dtype=np.int64),
+            neighbors=np.ascontiguousarray(op.neighbors, dtype=np.int32),
+            nx=np.ascontiguousarray(op.nx, dtype=np.float64),
+            ny=np.ascontiguousarray(op.ny, dtype=np.float64),
+            a=np.ascontiguousarray(op.a, dtype=np.float64),
+            r0=np.ascontiguousarray(positions, dtype=np.float64),
+            n=int(len(op.offsets) - 1),
+        )
+
+    def asarray(self, x: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(x, dtype=np.float64)
+
+    def to_host(self, x) -> np.ndarray:
+        return np.asarray(x)
+
+    def force(self, data: OperatorData, eta: float, q, v):
+        out = np.empty_like(q)
+        kernels.force_block(data.offsets, data.neighbors, data.nx, data.ny, data.a,
+                            float(eta), q, v, out)
+        return out
+
+    def fourier(self, r0, q, v, k: np.ndarray, fixed: bool) -> np.ndarray:
+        nb = q.shape[2]
+        part = np.empty((kernels.n_chunks(q.shape[0]), 4, nb))
+        out = np.empty((4, nb))
+        kx = np.ascontiguousarray(k[:, 0], dtype=np.float64)
+        ky = np.ascontiguousarray(k[:, 1], dtype=np.float64)
+        kernels.fourier_block(r0, q, v, kx, ky, bool(fixed), part, out)
+        return np.stack([out[0] + 1j * out[1], out[2] + 1j * out[3]])
+
+    def dot(self, x, y) -> np.ndarray:
+        nb = x.shape[2]
+        part = np.empty((kernels.n_chunks(x.shape[0]), 1, nb))
+        out = np.empty(nb)
+        kernels.block_dot(x, y, part, out)
+        return out
+
+    def new_state(self, step: int, q, vp, w, diss, pow_prev) -> StepState:
+        return StepState(int(step), self.asarray(q), self.asarray(vp), self.asarray(w),
+                         np.array(diss, dtype=np.float64), np.array(pow_prev, dtype=np.float64),
+                         np.empty_like(q), np.empty_like(vp))
+
+    def advance(self, data: OperatorData, state: StepState, eta: float, dt: float,
+                n_steps: int, sample_every: int, k: np.ndarray, fixed: bool,
+                snap_step: int = -1):
+        """Advance ``state`` in place by ``n_steps``.
+
+        Returns (records [n_rec, 8, nb] of the sampled steps in (step, step + n_steps],
+        first record index, (q, v) at ``snap_step`` or None).
+        """
+        nb = state.q.shape[2]
+        s = int(sample_every)
+        first = state.step // s + 1
+        last = (state.step + n_steps) // s
+        records = np.zeros((max(0, last - first + 1), kernels.N_REC_FIELDS, nb))
+        nchunk = kernels.n_chunks(data.n)
+        part = np.empty((nchunk, kernels.N_PART_FIELDS, nb))
+        scratch = np.empty((nchunk, kernels.N_SCRATCH_FIELDS, nb))
+        want_snap = state.step < snap_step <= state.step + n_steps
+        snap_q = np.zeros_like(state.q) if want_snap else np.zeros((1, 2, nb))
+        snap_v = np.zeros_like(state.q) if want_snap else np.zeros((1, 2, nb))
+        kx = np.ascontiguousarray(k[:, 0], dtype=np.float64)
+        ky = np.ascontiguousarray(k[:, 1], dtype=np.float64)
+        kernels.vv_steps(data.offsets, data.neighbors, data.nx, data.ny, data.a, float(eta),
+                         float(dt), int(state.step), int(n_steps), s, int(first), data.r0, kx,
+                         ky, bool(fixed), state.q, state.q_spare, state.vp, state.vp_spare,
+                         state.w, state.diss, state.pow_prev, records, part, scratch,
+                         int(snap_step) if want_snap else -1, snap_q, snap_v)
+        if n_steps % 2:
+            state.q, state.q_spare = state.q_spare, state.q
+            state.vp, state.vp_spare = state.vp_spare, state.vp
+        state.step += int(n_steps)
+        return records, first, ((snap_q, snap_v) if want_snap else None)
+
+
+_BACKENDS = {"numba": NumbaBackend}
+
+
+def available_backends() -> tuple[str, ...]:
+    return tuple(_BACKENDS)
+
+
+def get_backend(name: str | object = "numba"):
+    """The backend called ``name`` (or ``name`` itself if it is already a backend)."""
+    if not isinstance(name, str):
+        return name
+    try:
+        return _BACKENDS[name]()
+    except KeyError:
+        raise InputError(f"backend {name!r}: available backends are "
+                         f"{', '.join(available_backends())}") from None
