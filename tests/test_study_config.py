@@ -1,0 +1,68 @@
+import pytest
+
+from granular_sound.cli import main
+from granular_sound.errors import InputError
+from granular_sound.study_config import PRESETS, StudyConfig, preset
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_preset_toml_round_trip(name, tmp_path):
+    cfg = preset(name)
+    path = tmp_path / "c.toml"
+    path.write_text(cfg.to_toml())
+    back = StudyConfig.from_toml(path)
+    assert back == cfg
+
+
+def test_presets_match_the_issue():
+    assert preset("paper").n == 2**21 and preset("medium").n == 2**18
+    assert preset("paper").k_indices[0] == 1  # k_min = 2 pi / L
+    assert min(preset("paper").eps) == 0.0 and max(preset("paper").eps) == 1.0
+    # every preset includes the wave index nearest the paper's k ~ 2.93 (Fig. 2)
+    from granular_sound.packing import bidisperse_diameters, box_for
+
+    for cfg in PRESETS.values():
+        lx = box_for(bidisperse_diameters(cfg.n, 1.4, 0.5), 0.9).lx
+        assert round(2.93 * lx / (2 * 3.141592653589793)) in cfg.k_indices
+
+
+def test_dump_config_then_edit_and_pass_back(tmp_path, capsys):
+    assert main(["reproduce", "--preset", "tiny", "--dump-config"]) == 0
+    text = capsys.readouterr().out
+    edited = text.replace("samples = 2", "samples = 3")
+    (tmp_path / "s.toml").write_text(edited)
+    cfg = StudyConfig.from_toml(tmp_path / "s.toml")
+    assert cfg.samples == 3 and cfg.n == 1024
+
+
+@pytest.mark.parametrize(
+    "line, match",
+    [
+        ('n = "many"', "n = 'many'"),
+        ("n = 4", "n = 4"),
+        ("eps = [0.0, -0.1]", "eps"),
+        ("k_indices = [0, 1]", "k_indices"),
+        ("k_indices = [1, 100000]", "Nyquist"),
+        ('pols = ["L", "X"]', "pols"),
+        ('dirs = ["z"]', "dirs"),
+        ("samples = 0", "samples"),
+        ("phi = 1.5", "phi"),
+        ('model = "lorentz"', "model"),
+        ("bogus = 1", "unknown study parameter"),
+        ("n = [1", "not valid TOML"),
+    ],
+)
+def test_bad_config_rejected(line, match, tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text(line + "\n")
+    with pytest.raises(InputError, match=match):
+        StudyConfig.from_toml(path)
+    code = main(["reproduce", "--config", str(path), "--out", str(tmp_path / "st")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1
+    assert not (tmp_path / "st").exists()  # rejected before any work
+
+
+def test_unknown_preset(capsys):
+    assert main(["reproduce", "--preset", "huge"]) == 2
+    assert "tiny, small, medium, paper" in capsys.readouterr().err
