@@ -8,8 +8,9 @@ A backend owns the contact data and the state arrays in its own memory and offer
 - ``fourier(r0, q, v, k, fixed)``: u_dot(k_b, t) = sum_i v_i e^{-I k_b . r_i} per column
   (Eq. (5)), returned as a host complex array [2, nb] (x and y components);
 - ``dot(x, y)``: sum_i x_i . y_i per column, host array [nb];
-- ``advance(data, state, n_steps, ...)``: many fused integrator steps per call, with the
-  records of the sampled steps written to a host array (see ``kernels.vv_steps``);
+- ``phases(data, k)``: the table cos, sin(k_b . r_i(0)) the records use;
+- ``advance(data, state, ...)``: many fused integrator steps per call, with the records of
+  the sampled steps returned as a host array (see ``kernels.vv_steps``);
 - ``asarray`` / ``to_host``: moving blocks in and out.
 
 Only ``"numba"`` (CPU, :mod:`granular_sound.kernels`) exists now; an accelerator backend
@@ -65,6 +66,13 @@ class NumbaBackend:
 
     name = "numba"
 
+    def __init__(self, parallel: bool | None = None):
+        self._parallel = parallel
+
+    def parallel(self, n: int) -> bool:
+        """Parallel loops for n particles: forced by the constructor, else N >= 8192."""
+        return kernels.use_parallel(n) if self._parallel is None else bool(self._parallel)
+
     def prepare(self, op, positions: np.ndarray) -> OperatorData:
         return OperatorData(
             offsets=np.ascontiguousarray(op.offsets, dtype=np.int64),
@@ -109,32 +117,40 @@ class NumbaBackend:
                          np.array(diss, dtype=np.float64), np.array(pow_prev, dtype=np.float64),
                          np.empty_like(q), np.empty_like(vp))
 
+    def phases(self, data: OperatorData, k: np.ndarray):
+        """cos, sin(k_b . r_i(0)) [n, nb] for the records of ``advance``."""
+        kx = np.ascontiguousarray(k[:, 0], dtype=np.float64)
+        ky = np.ascontiguousarray(k[:, 1], dtype=np.float64)
+        ph_c = np.empty((data.n, len(kx)))
+        ph_s = np.empty((data.n, len(kx)))
+        kernels.phase_table(data.r0, kx, ky, ph_c, ph_s)
+        return ph_c, ph_s
+
     def advance(self, data: OperatorData, state: StepState, eta: float, dt: float,
-                n_steps: int, sample_every: int, k: np.ndarray, fixed: bool,
+                n_steps: int, sample_every: int, k: np.ndarray, phases, fixed: bool,
                 snap_step: int = -1):
-        """Advance ``state`` in place by ``n_steps``.
+        """Advance ``state`` in place by ``n_steps`` (``phases`` from :meth:`phases`).
 
         Returns (records [n_rec, 8, nb] of the sampled steps in (step, step + n_steps],
-        first record index, (q, v) at ``snap_step`` or None).
+        index of the first of them, (q, v) at ``snap_step`` or None).
         """
         nb = state.q.shape[2]
         s = int(sample_every)
         first = state.step // s + 1
         last = (state.step + n_steps) // s
         records = np.zeros((max(0, last - first + 1), kernels.N_REC_FIELDS, nb))
-        nchunk = kernels.n_chunks(data.n)
-        part = np.empty((nchunk, kernels.N_PART_FIELDS, nb))
-        scratch = np.empty((nchunk, kernels.N_SCRATCH_FIELDS, nb))
+        part = np.empty((kernels.n_chunks(data.n), kernels.N_PART_FIELDS, nb))
         want_snap = state.step < snap_step <= state.step + n_steps
         snap_q = np.zeros_like(state.q) if want_snap else np.zeros((1, 2, nb))
         snap_v = np.zeros_like(state.q) if want_snap else np.zeros((1, 2, nb))
         kx = np.ascontiguousarray(k[:, 0], dtype=np.float64)
         ky = np.ascontiguousarray(k[:, 1], dtype=np.float64)
         kernels.vv_steps(data.offsets, data.neighbors, data.nx, data.ny, data.a, float(eta),
-                         float(dt), int(state.step), int(n_steps), s, int(first), data.r0, kx,
-                         ky, bool(fixed), state.q, state.q_spare, state.vp, state.vp_spare,
-                         state.w, state.diss, state.pow_prev, records, part, scratch,
-                         int(snap_step) if want_snap else -1, snap_q, snap_v)
+                         float(dt), int(state.step), int(n_steps), s, int(first), phases[0],
+                         phases[1], kx, ky, bool(fixed), state.q, state.q_spare, state.vp,
+                         state.vp_spare, state.w, state.diss, state.pow_prev, records, part,
+                         int(snap_step) if want_snap else -1, snap_q, snap_v,
+                         self.parallel(data.n))
         if n_steps % 2:
             state.q, state.q_spare = state.q_spare, state.q
             state.vp, state.vp_spare = state.vp_spare, state.vp

@@ -260,6 +260,7 @@ class Integrator:
         self.k = np.ascontiguousarray(np.atleast_2d(k), dtype=np.float64)
         self.fixed = bool(fixed_positions)
         self.data = self.backend.prepare(op, np.asarray(positions, dtype=np.float64))
+        self.phases = self.backend.phases(self.data, self.k)
 
     def record0(self, v0) -> np.ndarray:
         """The record [8, nb] of t = 0 (q = 0, v = v0)."""
@@ -289,7 +290,7 @@ class Integrator:
 
     def advance(self, state: StepState, n_steps: int, sample_every: int, snap_step: int = -1):
         return self.backend.advance(self.data, state, self.eps, self.dt, n_steps, sample_every,
-                                    self.k, self.fixed, snap_step)
+                                    self.k, self.phases, self.fixed, snap_step)
 
 
 # ------------------------------------------------------------------ validation
@@ -557,7 +558,10 @@ def simulate(
     ckpt_path = (Path(checkpoint) if checkpoint is not None else
                  (out_path.with_name(out_path.name + ".ckpt") if out_path is not None else None))
     if out_path is not None:
-        check_writable(out_path, overwrite or resume)
+        if out_path.exists() and not (overwrite or resume):
+            raise InputError(f"output {str(out_path)!r} exists: pass --overwrite to replace it "
+                             "or --resume to continue its run")
+        check_writable(out_path, True)
     if ckpt_path is not None:
         check_writable(ckpt_path, True)
         if ckpt_path.exists() and not (overwrite or resume):

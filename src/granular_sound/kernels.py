@@ -41,7 +41,6 @@ REC_FIELDS = ("u_l_real", "u_l_imag", "u_t_real", "u_t_imag", "kinetic_energy",
 # Per-chunk partial sums (``part[c, field, b]``).
 _P_UXR, _P_UXI, _P_UYR, _P_UYI, _P_KE, _P_PE, _P_F2, _P_POW = range(8)
 N_PART_FIELDS = 8
-N_SCRATCH_FIELDS = 4
 
 
 def n_chunks(n: int) -> int:
@@ -68,15 +67,15 @@ def _force_chunk(c, offsets, neighbors, nx, ny, a, eta, q, v, out, fx, fy):
             ex = nx[p]
             ey = ny[p]
             ap = a[p]
-            kxx = ex * ex - ap * ey * ey
-            kyy = ey * ey - ap * ex * ex
-            kxy = (1.0 + ap) * ex * ey
             for b in range(nb):
+                # K dq = n (n.dq) - a t (t.dq) with t = (-ey, ex); B dv = eta n (n.dv)
                 dqx = q[i, 0, b] - q[j, 0, b]
                 dqy = q[i, 1, b] - q[j, 1, b]
                 dvn = (v[i, 0, b] - v[j, 0, b]) * ex + (v[i, 1, b] - v[j, 1, b]) * ey
-                fx[b] -= kxx * dqx + kxy * dqy + eta * dvn * ex
-                fy[b] -= kxy * dqx + kyy * dqy + eta * dvn * ey
+                sn = ex * dqx + ey * dqy + eta * dvn
+                at = ap * (ex * dqy - ey * dqx)
+                fx[b] -= sn * ex + at * ey
+                fy[b] -= sn * ey - at * ex
         for b in range(nb):
             out[i, 0, b] = fx[b]
             out[i, 1, b] = fy[b]
@@ -212,8 +211,94 @@ def fourier_block(r0, q, v, kx, ky, fixed, part, out):
 
 # ------------------------------------------------------------- fused integrator steps
 @njit(inline="always", fastmath=False)
-def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, r0, kx, ky, fixed, q, qn, vp, vpn, w,
-              part, scratch, rec, snap, snap_q, snap_v):
+def _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, fx, fy):
+    """fx, fy [nb] -= (K dq) summed over the contacts of row i; K dq = n (n.dq) - a t (t.dq)
+    with t = (-ey, ex)."""
+    nb = q.shape[2]
+    for e in range(offsets[i], offsets[i + 1]):
+        j = neighbors[e]
+        ex = nx[e]
+        ey = ny[e]
+        ae = a[e]
+        for b in range(nb):
+            dqx = q[i, 0, b] - q[j, 0, b]
+            dqy = q[i, 1, b] - q[j, 1, b]
+            sn = ex * dqx + ey * dqy
+            at = ae * (ex * dqy - ey * dqx)
+            fx[b] -= sn * ex + at * ey
+            fy[b] -= sn * ey - at * ex
+
+
+@njit(inline="always", fastmath=False)
+def _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, fx, fy, pw):
+    """As ``_contacts_undamped`` plus the damping eta n (n.dv); pw [nb] += eta (n.dv)^2."""
+    nb = q.shape[2]
+    for e in range(offsets[i], offsets[i + 1]):
+        j = neighbors[e]
+        ex = nx[e]
+        ey = ny[e]
+        ae = a[e]
+        for b in range(nb):
+            dqx = q[i, 0, b] - q[j, 0, b]
+            dqy = q[i, 1, b] - q[j, 1, b]
+            dvn = (vp[i, 0, b] - vp[j, 0, b]) * ex + (vp[i, 1, b] - vp[j, 1, b]) * ey
+            edv = eta * dvn
+            pw[b] += edv * dvn
+            sn = ex * dqx + ey * dqy + edv
+            at = ae * (ex * dqy - ey * dqx)
+            fx[b] -= sn * ex + at * ey
+            fy[b] -= sn * ey - at * ex
+
+
+@njit(inline="always", fastmath=False)
+def _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe):
+    """pe [nb] += dq.K dq = (n.dq)^2 - a (t.dq)^2 over the contacts of row i (record steps)."""
+    nb = q.shape[2]
+    for e in range(offsets[i], offsets[i + 1]):
+        j = neighbors[e]
+        ex = nx[e]
+        ey = ny[e]
+        ae = a[e]
+        for b in range(nb):
+            dqx = q[i, 0, b] - q[j, 0, b]
+            dqy = q[i, 1, b] - q[j, 1, b]
+            ndq = ex * dqx + ey * dqy
+            tdq = ex * dqy - ey * dqx
+            pe[b] += ndq * ndq - ae * tdq * tdq
+
+
+@njit(inline="always", fastmath=False)
+def _rotate(c0, s0, d):
+    """(cos, sin) of (phi0 + d) from c0 = cos phi0, s0 = sin phi0.
+
+    For |d| < 0.05 (the displacements are ~1e-3 d0, so k.u is small) by Taylor series to
+    the 8th order, error < 2e-17; otherwise by libm.
+    """
+    if abs(d) < 0.05:
+        d2 = d * d
+        cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0 - d2 * (1.0 / 720.0 - d2 / 40320.0)))
+        sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0 - d2 / 5040.0)))
+    else:
+        cd = math.cos(d)
+        sd = math.sin(d)
+    return c0 * cd - s0 * sd, s0 * cd + c0 * sd
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def phase_table(r0, kx, ky, ph_c, ph_s):
+    """ph_c, ph_s [n, nb] = cos, sin(k_b . r0_i) for the records of :func:`vv_steps`."""
+    n = r0.shape[0]
+    nb = kx.shape[0]
+    for i in prange(n):
+        for b in range(nb):
+            ph = kx[b] * r0[i, 0] + ky[b] * r0[i, 1]
+            ph_c[i, b] = math.cos(ph)
+            ph_s[i, b] = math.sin(ph)
+
+
+@njit(inline="always", fastmath=False)
+def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed, q, qn, vp,
+              vpn, w, part, rec, snap, snap_q, snap_v):
     n = q.shape[0]
     nb = q.shape[2]
     damped = eta != 0.0
@@ -221,34 +306,25 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, r0, kx, ky, fixed, q, qn
     for f in range(N_PART_FIELDS):
         for b in range(nb):
             part[c, f, b] = 0.0
+    fx = np.empty(nb)
+    fy = np.empty(nb)
+    pw = np.empty(nb)
+    pe = np.empty(nb)
     for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-        for f in range(N_SCRATCH_FIELDS):
-            for b in range(nb):
-                scratch[c, f, b] = 0.0
-        for e in range(offsets[i], offsets[i + 1]):
-            j = neighbors[e]
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            kxx = ex * ex - ae * ey * ey
-            kyy = ey * ey - ae * ex * ex
-            kxy = (1.0 + ae) * ex * ey
-            for b in range(nb):
-                dqx = q[i, 0, b] - q[j, 0, b]
-                dqy = q[i, 1, b] - q[j, 1, b]
-                scratch[c, 0, b] -= kxx * dqx + kxy * dqy
-                scratch[c, 1, b] -= kxy * dqx + kyy * dqy
-            if damped:
-                for b in range(nb):
-                    dvn = ((vp[i, 0, b] - vp[j, 0, b]) * ex
-                           + (vp[i, 1, b] - vp[j, 1, b]) * ey) * eta
-                    scratch[c, 2, b] -= dvn * ex
-                    scratch[c, 3, b] -= dvn * ey
         for b in range(nb):
-            fex = scratch[c, 0, b]
-            fey = scratch[c, 1, b]
-            ax = fex + scratch[c, 2, b]
-            ay = fey + scratch[c, 3, b]
+            fx[b] = 0.0
+            fy[b] = 0.0
+            pw[b] = 0.0
+            pe[b] = 0.0
+        if damped:
+            _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, fx, fy, pw)
+        else:
+            _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, fx, fy)
+        if rec:
+            _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe)
+        for b in range(nb):
+            ax = fx[b]
+            ay = fy[b]
             wx = w[i, 0, b]
             wy = w[i, 1, b]
             vx = wx + hh * ax
@@ -264,20 +340,15 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, r0, kx, ky, fixed, q, qn
             if damped:
                 vpn[i, 0, b] = wx + hh * ax
                 vpn[i, 1, b] = wy + hh * ay
-                part[c, _P_POW, b] -= (vp[i, 0, b] * scratch[c, 2, b]
-                                       + vp[i, 1, b] * scratch[c, 3, b])
+                part[c, _P_POW, b] += 0.5 * pw[b]  # each contact is seen from both sides
             if rec:
                 part[c, _P_KE, b] += 0.5 * (vx * vx + vy * vy)
-                part[c, _P_PE, b] -= 0.5 * (qx * fex + qy * fey)
-                part[c, _P_F2, b] += fex * fex + fey * fey
-                rx = r0[i, 0]
-                ry = r0[i, 1]
+                part[c, _P_PE, b] += 0.25 * pe[b]
+                part[c, _P_F2, b] += ax * ax + ay * ay
+                cs = ph_c[i, b]
+                sn = ph_s[i, b]
                 if not fixed:
-                    rx += qx
-                    ry += qy
-                ph = kx[b] * rx + ky[b] * ry
-                cs = math.cos(ph)
-                sn = math.sin(ph)
+                    cs, sn = _rotate(cs, sn, kx[b] * qx + ky[b] * qy)
                 part[c, _P_UXR, b] += vx * cs
                 part[c, _P_UXI, b] -= vx * sn
                 part[c, _P_UYR, b] += vy * cs
@@ -291,8 +362,8 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, r0, kx, ky, fixed, q, qn
 
 @njit(parallel=True, cache=True, fastmath=False)
 def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every, rec_offset,
-             r0, kx, ky, fixed, qa, qb, pa, pb, w, diss, pow_prev, records, part, scratch,
-             snap_step, snap_q, snap_v):
+             ph_c, ph_s, kx, ky, fixed, qa, qb, pa, pb, w, diss, pow_prev, records, part,
+             snap_step, snap_q, snap_v, parallel):
     """Advance Eq. (1), m q'' = -D q - B q', by ``n_steps`` steps of size ``h`` (t0).
 
     The scheme is velocity Verlet with the damping force evaluated at the predicted
@@ -313,16 +384,17 @@ def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every
 
     Every step p with p % sample_every == 0 writes ``records[p // sample_every -
     rec_offset, :, b]`` (fields ``REC_FIELDS``): L and T parts of u_dot(k_b, t_p) (Eq. (5),
-    positions r0 + q_p unless ``fixed``), kinetic energy |v_p|^2/2, potential energy
+    positions r0 + q_p unless ``fixed``; ph_c, ph_s [n, nb] = cos, sin(k_b . r0_i) from
+    :func:`phase_table`), kinetic energy |v_p|^2/2, potential energy
     q_p.D q_p/2, |D q_p|^2, and the dissipated energy W_p = int_0^t vp.B vp dt (trapezoid;
     ``diss``, ``pow_prev`` [nb] carry it between calls). At step ``snap_step`` (q_p, v_p)
-    are copied to (snap_q, snap_v). ``part`` [n_chunks, 8, nb] and ``scratch``
-    [n_chunks, 4, nb] are work space.
+    are copied to (snap_q, snap_v). ``part`` [n_chunks, 8, nb] is work space. ``parallel``
+    chooses a parallel loop over the chunks (see :func:`use_parallel`); the results are
+    bitwise the same either way.
     """
     n = qa.shape[0]
     nb = qa.shape[2]
     nchunk = (n + CHUNK - 1) // CHUNK
-    parallel = nchunk >= PARALLEL_MIN_CHUNKS
     damped = eta != 0.0
     hh = 0.5 * h
     for s in range(n_steps):
@@ -335,12 +407,12 @@ def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every
         snap = p == snap_step
         if parallel:
             for c in prange(nchunk):
-                _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, r0, kx, ky, fixed, q, qn,
-                          vp, vpn, w, part, scratch, rec, snap, snap_q, snap_v)
+                _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed,
+                          q, qn, vp, vpn, w, part, rec, snap, snap_q, snap_v)
         else:
             for c in range(nchunk):
-                _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, r0, kx, ky, fixed, q, qn,
-                          vp, vpn, w, part, scratch, rec, snap, snap_q, snap_v)
+                _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed,
+                          q, qn, vp, vpn, w, part, rec, snap, snap_q, snap_v)
         if damped:
             for b in range(nb):
                 pw = 0.0

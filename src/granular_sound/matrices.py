@@ -12,8 +12,8 @@ degrees of freedom ordered particle-major ``(u_1x, u_1y, u_2x, u_2y, ...)``: the
 ``u[n, 2]`` is ``u.reshape(-1)`` (the order of ``operators.ContactOperator``). Units:
 D in k_n (k_n = 1), B in eta_n (so ``B = eta_n * B_unit``); both exactly symmetric, with
 zero row sums. Assembly is vectorised over the CSR contact data of the operator, which is
-already sorted by (row, column): the 2x2 blocks are written straight into a block-sparse
-(BSR) array with the diagonal block slotted in, and converted to CSR once.
+already sorted by (row, column): each 2x2 block is scattered straight to its place in the
+final CSR arrays (the diagonal block slotted in among the neighbours), with no sort.
 """
 
 from __future__ import annotations
@@ -51,35 +51,79 @@ class Matrices:
         return int(len(self.active))
 
 
-def _block_matrix(op: ContactOperator, bxx: np.ndarray, bxy: np.ndarray, byy: np.ndarray):
-    """CSR matrix with off-diagonal blocks -b_p and diagonal blocks sum_p b_p per row.
+@dataclass(frozen=True)
+class BlockPattern:
+    """Sparsity pattern shared by D and B, with where each 2x2 block goes.
 
-    ``bxx, bxy, byy`` [2m]: the symmetric 2x2 block of each directed contact p of ``op``.
+    Block row i holds c_i = deg_i + 1 blocks (neighbours sorted by column, the diagonal
+    slotted in), starting at block O_i = offsets[i] + i. Its two CSR rows 2i, 2i + 1 have
+    2 c_i entries each, so entry (r, c) of block b of row i sits at 2 O_i + 2 b + r 2 c_i + c.
+    ``off_base``, ``off_width`` [2m]: position of entry (0, 0) and row width 2 c_i of the
+    block of each directed contact; ``diag_base``, ``diag_width`` [n]: same for the
+    diagonal blocks; ``rows`` [2m]: block row of each directed contact.
     """
-    n = op.n
-    deg = np.diff(op.offsets)
-    rows = np.repeat(np.arange(n, dtype=np.int64), deg)
-    cols = op.neighbors.astype(np.int64)
-    # blocks of row i: its neighbours (sorted by column) with the diagonal slotted in
-    n_below = np.bincount(rows[cols < rows], minlength=n)
-    pos_off = np.arange(len(cols), dtype=np.int64) + rows + (cols > rows)
-    pos_diag = op.offsets[:-1] + np.arange(n, dtype=np.int64) + n_below
-    nnzb = len(cols) + n
-    index_dtype = np.int32 if 4 * nnzb < np.iinfo(np.int32).max else np.int64
-    indices = np.empty(nnzb, dtype=index_dtype)
-    indices[pos_off] = cols
-    indices[pos_diag] = np.arange(n)
-    del cols
-    indptr = (op.offsets + np.arange(n + 1)).astype(index_dtype)
-    data = np.empty((nnzb, 2, 2))
-    for (r, c), b in (((0, 0), bxx), ((0, 1), bxy), ((1, 0), bxy), ((1, 1), byy)):
-        data[pos_off, r, c] = -b
-        data[pos_diag, r, c] = np.bincount(rows, weights=b, minlength=n)
-    del rows, pos_off, pos_diag
-    bsr = sp.bsr_matrix((data, indices, indptr), shape=(2 * n, 2 * n), blocksize=(2, 2))
-    out = bsr.tocsr()
-    out.has_sorted_indices = True
-    return out
+
+    n: int
+    indptr: np.ndarray
+    indices: np.ndarray
+    rows: np.ndarray
+    off_base: np.ndarray
+    off_width: np.ndarray
+    diag_base: np.ndarray
+    diag_width: np.ndarray
+
+    @classmethod
+    def of(cls, op: ContactOperator) -> BlockPattern:
+        n = op.n
+        deg = np.diff(op.offsets)
+        nnz = 4 * (len(op.neighbors) + n)
+        idx = np.int32 if nnz < np.iinfo(np.int32).max else np.int64
+        first = op.offsets[:-1] + np.arange(n, dtype=np.int64)  # O_i
+        width = (2 * (deg + 1)).astype(idx)  # 2 c_i
+        indptr = np.empty(2 * n + 1, dtype=idx)
+        indptr[0:-1:2] = 4 * first
+        indptr[1::2] = 4 * first + width
+        indptr[-1] = nnz
+        rows = np.repeat(np.arange(n, dtype=idx), deg)
+        cols = op.neighbors
+        # block of directed contact p: p + (diagonal blocks before row i) + (1 if right of i)
+        off_base = first[rows] + rows
+        off_base += np.arange(len(cols), dtype=np.int64)
+        off_base += cols > rows
+        off_base *= 2
+        diag_base = 2 * (2 * first + np.bincount(rows[cols < rows], minlength=n))
+        pattern = cls(n, indptr, np.empty(nnz, dtype=idx), rows, off_base, width[rows],
+                      diag_base, width)
+        for diagonal, col in ((False, cols), (True, np.arange(n, dtype=idx))):
+            even, odd = 2 * col, 2 * col + 1
+            pattern.scatter(pattern.indices, diagonal, even, odd, even, odd)
+        return pattern
+
+    def scatter(self, out: np.ndarray, diagonal: bool, v00, v01, v10, v11) -> None:
+        """Write entries (0,0), (0,1), (1,0), (1,1) of the off-diagonal blocks (arrays
+        [2m], one per directed contact) or of the diagonal blocks ([n]) into ``out``."""
+        base = (self.diag_base if diagonal else self.off_base).copy()
+        width = self.diag_width if diagonal else self.off_width
+        out[base] = v00
+        base += 1
+        out[base] = v01
+        base += width
+        out[base] = v11
+        base -= 1
+        out[base] = v10
+
+    def matrix(self, bxx: np.ndarray, bxy: np.ndarray, byy: np.ndarray) -> sp.csr_matrix:
+        """CSR matrix with off-diagonal blocks -b_p and diagonal blocks sum_p b_p per row
+        (``bxx, bxy, byy`` [2m]: the symmetric block of each directed contact)."""
+        n = self.n
+        data = np.empty(len(self.indices))
+        self.scatter(data, False, -bxx, -bxy, -bxy, -byy)
+        dxx, dxy, dyy = (np.bincount(self.rows, weights=b, minlength=n) for b in (bxx, bxy, byy))
+        self.scatter(data, True, dxx, dxy, dxy, dyy)
+        out = sp.csr_matrix((data, self.indices, self.indptr), shape=(2 * n, 2 * n),
+                            copy=False)
+        out.has_sorted_indices = True
+        return out
 
 
 def stiffness_blocks(op: ContactOperator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -88,19 +132,21 @@ def stiffness_blocks(op: ContactOperator) -> tuple[np.ndarray, np.ndarray, np.nd
     return nx * nx - a * ny * ny, (1.0 + a) * nx * ny, ny * ny - a * nx * nx
 
 
-def hessian_matrix(op: ContactOperator) -> sp.csr_matrix:
+def hessian_matrix(op: ContactOperator, pattern: BlockPattern | None = None) -> sp.csr_matrix:
     """The Hessian D (eqs. A1-A6), CSR [2n, 2n] in k_n, over the operator's particles."""
-    return _block_matrix(op, *stiffness_blocks(op))
+    return (pattern or BlockPattern.of(op)).matrix(*stiffness_blocks(op))
 
 
-def damping_matrix(op: ContactOperator, eta: float = 1.0) -> sp.csr_matrix:
+def damping_matrix(op: ContactOperator, eta: float = 1.0,
+                   pattern: BlockPattern | None = None) -> sp.csr_matrix:
     """The damping matrix B (eqs. A7-A12), CSR [2n, 2n], viscosity ``eta`` = eta_n.
 
-    Same sparsity pattern as D (even for eta = 0, when all its values are zero).
+    Same sparsity pattern as D (even for eta = 0, when all its values are zero). Given
+    the ``pattern`` D was made with, B shares D's index arrays.
     """
     _check_eta(eta)
     nx, ny = op.nx, op.ny
-    return _block_matrix(op, eta * nx * nx, eta * nx * ny, eta * ny * ny)
+    return (pattern or BlockPattern.of(op)).matrix(eta * nx * nx, eta * nx * ny, eta * ny * ny)
 
 
 def _check_eta(eta: float) -> None:
@@ -126,8 +172,9 @@ def build_matrices(
         "packing_id": packing.identity,
         "box": [packing.box.lx, packing.box.ly],
     }
-    return Matrices(hessian_matrix(op), damping_matrix(op, eta), float(eta), op.active,
-                    op.n_total, meta)
+    pattern = BlockPattern.of(op)  # D and B share their index arrays
+    return Matrices(hessian_matrix(op, pattern), damping_matrix(op, eta, pattern), float(eta),
+                    op.active, op.n_total, meta)
 
 
 def sparse_nbytes(m: sp.csr_matrix) -> int:

@@ -1,0 +1,194 @@
+"""The numba kernels against naive dense references built in the test from the contacts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from granular_sound import kernels
+from granular_sound.backends import NumbaBackend, get_backend
+from granular_sound.errors import InputError
+from granular_sound.operators import build_operator
+
+
+def dense_d_b(packing, state, active):
+    """Dense D and B/eta_n [2n, 2n] over ``active`` from the packing's contact list."""
+    c = state.contacts
+    index = -np.ones(packing.n, dtype=np.int64)
+    index[active] = np.arange(len(active))
+    n = len(active)
+    d = np.zeros((2 * n, 2 * n))
+    b = np.zeros((2 * n, 2 * n))
+    for i, j, nrm, dist, xi in zip(c.i, c.j, c.normal, c.distance, c.overlap, strict=True):
+        ii, jj = index[i], index[j]
+        if ii < 0 or jj < 0:
+            continue
+        a = xi / dist
+        nn = np.outer(nrm, nrm)
+        k = (1 + a) * nn - a * np.eye(2)
+        for blk, m in ((d, k), (b, nn)):
+            blk[2 * ii:2 * ii + 2, 2 * ii:2 * ii + 2] += m
+            blk[2 * jj:2 * jj + 2, 2 * jj:2 * jj + 2] += m
+            blk[2 * ii:2 * ii + 2, 2 * jj:2 * jj + 2] -= m
+            blk[2 * jj:2 * jj + 2, 2 * ii:2 * ii + 2] -= m
+    return d, b
+
+
+@pytest.fixture(scope="module")
+def system(ref1024_dir):
+    from granular_sound.inputs import load_packing
+
+    packing, state = load_packing(ref1024_dir / "packing.xyz")
+    assert state.n_rattlers >= 1  # the reference packing has a rattler to exclude
+    return packing, state
+
+
+@pytest.mark.parametrize("exclude", [True, False])
+def test_force_block_matches_dense(system, exclude):
+    packing, state = system
+    op = build_operator(packing, state, exclude_rattlers=exclude)
+    d, b = dense_d_b(packing, state, op.active)
+    rng = np.random.default_rng(1)
+    nb, eta = 3, 0.37
+    q = rng.standard_normal((op.n, 2, nb))
+    v = rng.standard_normal((op.n, 2, nb))
+    out = np.empty_like(q)
+    kernels.force_block(op.offsets, op.neighbors, op.nx, op.ny, op.a, eta, q, v, out)
+    expect = -(d @ q.reshape(2 * op.n, nb)) - eta * (b @ v.reshape(2 * op.n, nb))
+    scale = np.abs(expect).max()
+    np.testing.assert_allclose(out.reshape(2 * op.n, nb), expect, atol=1e-13 * scale, rtol=0)
+    # the stored-K layout of the benchmark gives the same forces
+    kxx = op.nx**2 - op.a * op.ny**2
+    kyy = op.ny**2 - op.a * op.nx**2
+    kxy = (1 + op.a) * op.nx * op.ny
+    out_k = np.empty_like(q)
+    kernels.force_block_k(op.offsets, op.neighbors, kxx, kxy, kyy, op.nx, op.ny, eta, q, v,
+                          out_k)
+    np.testing.assert_allclose(out_k, out, atol=1e-13 * scale, rtol=0)
+    # the dense reference itself: symmetric, rows sum to zero (translations cost nothing)
+    assert np.abs(d - d.T).max() < 1e-14
+    assert np.abs(d.reshape(op.n, 2, op.n, 2).sum(axis=2)).max() < 1e-12
+
+
+def test_apply_d_and_b_shapes(system):
+    packing, state = system
+    op = build_operator(packing, state)
+    d, b = dense_d_b(packing, state, op.active)
+    rng = np.random.default_rng(2)
+    q = rng.standard_normal((op.n, 2))
+    np.testing.assert_allclose(kernels.apply_d(op, q).ravel(), d @ q.ravel(), atol=1e-12)
+    np.testing.assert_allclose(kernels.apply_b(op, q, 0.5).ravel(), 0.5 * b @ q.ravel(),
+                               atol=1e-12)
+
+
+def naive_steps(d, b, eta, h, v0, n_steps):
+    """The textbook scheme: velocity Verlet with the damping at v_n + h a_n (dense)."""
+    q = np.zeros_like(v0)
+    v = v0.copy()
+    a = -eta * (b @ v)
+    out = []
+    for _ in range(n_steps):
+        q = q + h * v + 0.5 * h * h * a
+        vp = v + h * a
+        a_new = -(d @ q) - eta * (b @ vp)
+        v = v + 0.5 * h * (a + a_new)
+        a = a_new
+        out.append((q.copy(), v.copy(), vp.copy()))
+    return out
+
+
+@pytest.mark.parametrize("eta", [0.0, 0.3])
+def test_fused_steps_match_textbook_scheme(system, eta):
+    """vv_steps (half-step storage) = velocity Verlet with predicted-velocity damping."""
+    packing, state = system
+    op = build_operator(packing, state)
+    d, b = dense_d_b(packing, state, op.active)
+    from granular_sound.dynamics import Integrator
+    from granular_sound.waves import initial_velocities, mode_block, mode_product
+
+    modes = mode_product([1, 3], ["L", "T"], ["x"])
+    k, e = mode_block(packing.box, modes)
+    r0 = packing.positions[op.active]
+    v0 = initial_velocities(r0, k, e)
+    h, n = 0.07, 12
+    integ = Integrator(op, r0, eta, h, k, fixed_positions=False)
+    st, rec0 = integ.start(v0)
+    recs, first, snap = integ.advance(st, n, 3, snap_step=n)
+    assert first == 1 and len(recs) == n // 3
+    ref = naive_steps(d, b, eta, h, v0.reshape(2 * op.n, -1), n)
+    q_ref, v_ref, _ = ref[-1]
+    scale = np.abs(v_ref).max()
+    np.testing.assert_allclose(snap[1].reshape(2 * op.n, -1), v_ref, atol=1e-13 * scale, rtol=0)
+    np.testing.assert_allclose(snap[0].reshape(2 * op.n, -1), q_ref, atol=1e-13 * h * scale,
+                               rtol=0)
+    # records of step 12: energies and the Fourier transform at r0 + u
+    ke = 0.5 * (v_ref**2).sum(0)
+    pe = 0.5 * np.einsum("ib,ij,jb->b", q_ref, d, q_ref)
+    np.testing.assert_allclose(recs[-1, kernels.REC_KE], ke, rtol=1e-12)
+    np.testing.assert_allclose(recs[-1, kernels.REC_PE], pe, rtol=1e-10)
+    pos = r0[:, :, None] + q_ref.reshape(op.n, 2, -1)
+    phase = np.exp(-1j * np.einsum("ixb,bx->ib", pos, k))
+    u = np.einsum("ixb,ib->xb", v_ref.reshape(op.n, 2, -1), phase)
+    khat = k / np.linalg.norm(k, axis=1)[:, None]
+    u_l = u[0] * khat[:, 0] + u[1] * khat[:, 1]
+    u_t = -u[0] * khat[:, 1] + u[1] * khat[:, 0]
+    tol = 1e-12 * np.abs(u).max()
+    np.testing.assert_allclose(recs[-1, kernels.REC_UL_RE], u_l.real, atol=tol, rtol=0)
+    np.testing.assert_allclose(recs[-1, kernels.REC_UL_IM], u_l.imag, atol=tol, rtol=0)
+    np.testing.assert_allclose(recs[-1, kernels.REC_UT_RE], u_t.real, atol=tol, rtol=0)
+    np.testing.assert_allclose(recs[-1, kernels.REC_UT_IM], u_t.imag, atol=tol, rtol=0)
+    # dissipated energy: trapezoid of vp.B vp over the steps (vp_0 = v_0)
+    powers = [eta * np.einsum("ib,ij,jb->b", v0.reshape(2 * op.n, -1), b,
+                              v0.reshape(2 * op.n, -1))]
+    powers += [eta * np.einsum("ib,ij,jb->b", vp, b, vp) for _, _, vp in ref]
+    w = 0.5 * h * (np.array(powers[:-1]) + np.array(powers[1:])).sum(0)
+    np.testing.assert_allclose(recs[-1, kernels.REC_W], w, rtol=1e-12, atol=1e-30)
+
+
+def test_serial_and_parallel_bitwise_equal(system):
+    packing, state = system
+    op = build_operator(packing, state)
+    from granular_sound.dynamics import Integrator
+    from granular_sound.waves import initial_velocities, mode_block, mode_product
+
+    modes = mode_product([2], ["L", "T"], ["x", "y"])
+    k, e = mode_block(packing.box, modes)
+    r0 = packing.positions[op.active]
+    out = []
+    for parallel in (False, True):
+        integ = Integrator(op, r0, 0.2, 0.05, k, backend=NumbaBackend(parallel=parallel))
+        st, _ = integ.start(initial_velocities(r0, k, e))
+        recs, _, _ = integ.advance(st, 40, 4)
+        out.append((recs, st.q.copy(), st.w.copy()))
+    for x, y in zip(out[0], out[1], strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_fourier_block_and_dot_match_numpy():
+    rng = np.random.default_rng(3)
+    n, nb = 1000, 3
+    r0 = rng.random((n, 2)) * 20
+    q = 1e-3 * rng.standard_normal((n, 2, nb))
+    v = rng.standard_normal((n, 2, nb))
+    k = rng.standard_normal((nb, 2))
+    be = get_backend("numba")
+    for fixed in (True, False):
+        u = be.fourier(r0, q, v, k, fixed)
+        pos = r0[:, :, None] + (0 if fixed else q)
+        phase = np.exp(-1j * np.einsum("ixb,bx->ib", pos, k))
+        expect = np.einsum("ixb,ib->xb", v, phase)
+        np.testing.assert_allclose(u, expect, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(be.dot(q, v), np.einsum("ixb,ixb->b", q, v), rtol=1e-12)
+
+
+def test_stream_kernels():
+    a = np.zeros(10)
+    kernels.stream_triad(a, np.ones(10), np.full(10, 2.0), 3.0)
+    assert np.all(a == 7.0)
+    kernels.stream_copy(a, np.ones(10))
+    assert np.all(a == 1.0)
+
+
+def test_unknown_backend_is_an_input_error():
+    with pytest.raises(InputError, match="available backends are numba"):
+        get_backend("cuda-magic")
