@@ -10,7 +10,8 @@ equilibrium with the same local contact network as the base, which is all that m
 the memory traffic; FIRE itself scales too badly to make 2^18 disks here. Packings are
 cached under ``--cache`` (default benchmarks/.cache).
 
-For each N and block size nb the table gives the wall time per step, the bytes that one
+For each N and block size nb, on one thread and on all numba threads, the table gives the
+wall time per step, the bytes that one
 step must move (contact data read once + state arrays read and written once; write-allocate
 and the gathers of neighbour rows are not counted, record steps excluded), the effective
 bandwidth, and its ratio to a STREAM triad measured in the same run, both on arrays far
@@ -32,6 +33,7 @@ import sys
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from granular_sound import kernels
@@ -105,12 +107,12 @@ def step_bytes(op, nb: int, damped: bool) -> int:
     return op.nbytes + state_arrays * op.n * 2 * nb * 8
 
 
-def time_steps(op, packing, nb: int, eps: float, min_time: float) -> float:
+def time_steps(op, packing, nb: int, eps: float, min_time: float, parallel: bool) -> float:
     """Wall seconds per step of the fused kernel (no record steps)."""
     modes = as_modes([(1 + (i % 4), "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
     k, e = mode_block(packing.box, modes)
     r0 = packing.positions[op.active]
-    integ = Integrator(op, r0, eps, 0.05, k, False, NumbaBackend())
+    integ = Integrator(op, r0, eps, 0.05, k, False, NumbaBackend(parallel=parallel))
     state, _ = integ.start(initial_velocities(r0, k, e))
     huge = 1 << 40  # sample_every beyond the run: no record step
     integ.advance(state, 2, huge)
@@ -167,14 +169,14 @@ def main(argv=None) -> int:
                     help="mode count of the study: k x pol x dir x eps (default 8x2x2x11)")
     args = ap.parse_args(argv)
     sizes = sorted(set(args.sizes + ([21] if args.full else [])))
-    threads = int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count() or 1))
+    threads = numba.get_num_threads()
     print(f"# numba threads: {threads}; load average {os.getloadavg()[0]:.2f}")
     tri, cop = triad_bandwidth(args.stream_elements)
     print(f"# DRAM floor ({args.stream_elements * 8 / 2**20:.0f} MiB arrays): triad "
           f"{tri:.1f} GB/s, copy {cop:.1f} GB/s")
-    print("| N | nb | eps | us/step | ns/(particle*mode) | MB/step | GB/s | /triad DRAM "
-          "| /triad same size |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| N | nb | eps | threads | us/step | ns/(particle*mode) | MB/step | GB/s "
+          "| /triad DRAM | /triad same size |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     per_step_21 = {}
     for log2n in sizes:
         packing = get_packing(log2n, args.base_n, args.cache)
@@ -182,15 +184,18 @@ def main(argv=None) -> int:
         op = build_operator(packing, state)
         for eps in args.eps:
             for nb in args.blocks:
-                t = time_steps(op, packing, nb, eps, args.min_time)
                 nbytes = step_bytes(op, nb, eps > 0)
                 same, _ = triad_bandwidth(max(nbytes // 24, 1 << 12))
-                bw = nbytes / t / 1e9
-                print(f"| 2^{log2n} | {nb} | {eps:g} | {t * 1e6:.1f} | "
-                      f"{t / (op.n * nb) * 1e9:.2f} | {nbytes / 1e6:.2f} | {bw:.1f} | "
-                      f"{bw / tri:.2f} | {bw / same:.2f} |", flush=True)
+                best = math.inf
+                for parallel in ([False, True] if threads > 1 else [False]):
+                    t = time_steps(op, packing, nb, eps, args.min_time, parallel)
+                    best = min(best, t)
+                    bw = nbytes / t / 1e9
+                    print(f"| 2^{log2n} | {nb} | {eps:g} | {threads if parallel else 1} | "
+                          f"{t * 1e6:.1f} | {t / (op.n * nb) * 1e9:.2f} | {nbytes / 1e6:.2f} | "
+                          f"{bw:.1f} | {bw / tri:.2f} | {bw / same:.2f} |", flush=True)
                 if log2n == max(sizes):
-                    per_step_21[(eps, nb)] = (t, op.n)
+                    per_step_21[(eps, nb)] = (best, op.n)
         tn, tk = time_force_layouts(op, 1)
         tn8, tk8 = time_force_layouts(op, 8)
         print(f"# 2^{log2n} force_block layouts, us per call: (n, a) per contact "
@@ -210,9 +215,9 @@ def main(argv=None) -> int:
         t21 = t * (2**21 / n) if big != 21 else t
         runs = math.ceil(args.paper_modes / nb)
         total = t21 * steps * runs
-        print(f"#   eps {eps:g}, nb = {nb}: {t21 * 1e3:.1f} ms/step at 2^21"
-              f"{' (scaled from 2^%d)' % big if big != 21 else ''}, {runs} runs -> "
-              f"{total / 3600:.1f} h wall on {threads} threads")
+        scaled = f" (scaled from 2^{big})" if big != 21 else ""
+        print(f"#   eps {eps:g}, nb = {nb}: {t21 * 1e3:.1f} ms/step at 2^21{scaled}, "
+              f"{runs} runs -> {total / 3600:.1f} h wall (best of 1 and {threads} threads)")
     return 0
 
 

@@ -11,7 +11,7 @@ still in exact force balance, same moduli, but ordered at large scale; fine for 
 Bytes "moved" are the least a pass must stream from memory: the contact/CSR arrays once,
 each vector read or written once (gathers assumed cached). The bandwidth floor is a
 STREAM-like copy (numpy copyto, one thread) and triad (numba, all threads) measured in the
-same run; ratio = time / (bytes / triad bandwidth).
+same run; ratio = time / (bytes / the faster of the two bandwidths).
 """
 
 from __future__ import annotations
@@ -134,7 +134,7 @@ def run_one(n: int, args, bw: dict) -> dict:
     vec = 16 * op.n  # one [n, 2] float64 vector
     row["bytes_matrix_free"] = op.nbytes + 3 * vec
     row["bytes_sparse"] = sparse_nbytes(D) + sparse_nbytes(B) + 2 * vec + 2 * vec + 3 * vec
-    floor = bw["triad_gbs"] * 1e9
+    floor = max(bw["triad_gbs"], bw["copy_gbs"]) * 1e9
     row["ratio_matrix_free"] = row["t_matrix_free"] / (row["bytes_matrix_free"] / floor)
     row["ratio_sparse"] = row["t_sparse"] / (row["bytes_sparse"] / floor)
     D = B = None  # free them before the solves
@@ -170,7 +170,7 @@ def table(rows: list[dict], bw: dict) -> str:
     lines.append("")
     lines.append(f"bandwidth floor: copy {bw['copy_gbs']:.2f} GB/s (numpy, 1 thread), triad "
                  f"{bw['triad_gbs']:.2f} GB/s (numba, {numba.get_num_threads()} threads); "
-                 "ratio = time / (bytes / triad bandwidth)")
+                 "ratio = time / (bytes / the faster of the two)")
     return "\n".join(lines)
 
 
@@ -191,11 +191,12 @@ def main(argv=None) -> int:
     args.cache.mkdir(parents=True, exist_ok=True)
     bw = bandwidth(args.stream_gib)
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, numba "
-          f"{numba.__version__} ({numba.get_num_threads()} threads), numpy {np.__version__}",
-          flush=True)
+          f"{numba.__version__} ({numba.get_num_threads()} threads), numpy {np.__version__}, "
+          f"load average {os.getloadavg()[0]:.2f} at start", flush=True)
     rows = []
     for n in args.n:
         rows.append(run_one(n, args, bw))
+        rows[-1]["load_average"] = os.getloadavg()[0]
         print(json.dumps(rows[-1]), flush=True)
     print(table(rows, bw))
     if args.json:

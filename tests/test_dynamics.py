@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from granular_sound.box import Box
 from granular_sound.cli import main as cli_main
 from granular_sound.crystal import crystal_matrices, crystal_mode, triangular_crystal
 from granular_sound.dynamics import (
@@ -32,7 +33,7 @@ from granular_sound.dynamics import (
 from granular_sound.errors import InputError
 from granular_sound.io import write_xyz
 from granular_sound.operators import build_operator
-from granular_sound.packing import analyse
+from granular_sound.packing import Packing, analyse
 from granular_sound.waves import as_modes, initial_velocities, mode_block
 
 SPACING = 0.95
@@ -48,6 +49,8 @@ def crystal():
 @pytest.fixture(scope="module")
 def small_crystal():
     p = triangular_crystal(8, 8, spacing=SPACING)
+    # NOTE: plain-float box lengths, so that io.write_xyz writes a readable Lattice=
+    p = Packing(p.positions, p.diameters, Box(float(p.box.lx), float(p.box.ly)), p.metadata)
     return p, analyse(p)
 
 
@@ -202,8 +205,8 @@ def test_block_run_equals_single_mode_runs(packing256):
                        progress=False)
         for name in ("u_l_real", "u_l_imag", "u_t_real", "u_t_imag", "kinetic_energy",
                      "potential_energy", "dissipated_energy"):
-            np.testing.assert_allclose(block[name].values[m], one[name].values[0],
-                                       rtol=1e-14, atol=1e-14 * abs(one[name].values).max())
+            # the columns never mix, so a block is even bitwise the same as single runs
+            np.testing.assert_array_equal(block[name].values[m], one[name].values[0])
 
 
 def test_linearity_no_leakage_between_columns(packing256):
@@ -304,6 +307,26 @@ def test_resume_after_interruption_is_bitwise(crystal, tmp_path):
     # resuming a complete run returns it
     again = simulate(p, st, out=out, resume=True, **kw)
     np.testing.assert_array_equal(again.u_l_real.values, full.u_l_real.values)
+
+
+def test_sigint_writes_a_consistent_checkpoint(small_crystal, tmp_path):
+    p, st = small_crystal
+    kw = dict(eps=0.1, modes=[(1, "T", "y")], t_max=50.0, dt=0.05, sample_every=7,
+              progress=False)
+    out = tmp_path / "run.nc"
+
+    def interrupt(info):
+        if info["step"] == 60:
+            os.kill(os.getpid(), signal.SIGINT)  # arrives during the next chunk's bookkeeping
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate(p, st, out=out, chunk_steps=60, checkpoint_interval=1e9, observer=interrupt,
+                 **kw)
+    partial = open_run(out)
+    assert partial.attrs["complete"] == 0 and partial.attrs["steps_done"] == 120
+    assert partial.sizes["time"] == 120 // 7 + 1
+    resumed = simulate(p, st, out=out, resume=True, **kw)
+    np.testing.assert_array_equal(resumed.u_t_imag.values, simulate(p, st, **kw).u_t_imag.values)
 
 
 def test_sigkill_and_resume(small_crystal, tmp_path):

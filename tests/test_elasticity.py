@@ -108,8 +108,8 @@ def test_iterative_and_direct_solvers_agree(ref1024):
     p, _ = ref1024
     st = analyse(p)
     direct = displacement_gradient_tensor(p, st, method="direct")
-    amg = displacement_gradient_tensor(p, st, method="iterative", rtol=1e-10)
-    assert amg["method"] == "iterative" and amg["residual"] < 1e-9
+    amg = displacement_gradient_tensor(p, st, method="iterative", rtol=1e-8)
+    assert amg["method"] == "iterative" and amg["residual"] < 1e-8
     assert max(amg["iterations"]) > 0
     scale = np.abs(direct["A"]).max()
     assert np.abs(direct["A"] - amg["A"]).max() < 1e-9 * scale
@@ -157,9 +157,10 @@ def test_cli_moduli_json(tmp_path, disordered, capsys):
     assert main(["moduli", str(src), "--json", "--method", "iterative"]) == 0
     out = json.loads(capsys.readouterr().out)
     for key in ("bulk_modulus", "shear_modulus", "density", "pressure", "v_l", "v_t", "v_l_x",
-                "v_l_y", "v_t_x", "v_t_y", "residual", "A_xxxx", "A_yxyx"):
-        assert out[key] == pytest.approx(m[key], rel=1e-7), key
+                "v_l_y", "v_t_x", "v_t_y", "A_xxxx", "A_yxyx", "A_xyxy", "A_xxyy"):
+        assert out[key] == pytest.approx(m[key], rel=1e-9), key  # iterative vs direct
     assert out["method"] == "iterative" and out["relaxed"] is False
+    assert 0 < out["residual"] < 1e-8 and m["residual"] < 1e-12
 
 
 @pytest.mark.parametrize("args", [["--method", "cholesky"], ["--tolerance", "-1"]])

@@ -97,8 +97,18 @@ def check_parameters(method: str, moments: int, vectors: int, points: int) -> No
 
 def gershgorin_bound(op: ContactOperator) -> float:
     """Upper bound on the eigenvalues of D: max over rows of sum_j |D_ij| (k_n)."""
-    D = hessian_matrix(op)
-    return float(np.max(np.asarray(abs(D).sum(axis=1)).ravel()))
+    from .matrices import stiffness_blocks
+
+    kxx, kxy, kyy = stiffness_blocks(op)
+    rows = np.repeat(np.arange(op.n), np.diff(op.offsets))
+
+    def rowsum(w):
+        return np.bincount(rows, weights=w, minlength=op.n)
+
+    dxx, dxy, dyy = rowsum(kxx), rowsum(kxy), rowsum(kyy)
+    ax = np.abs(dxx) + np.abs(dxy) + rowsum(np.abs(kxx) + np.abs(kxy))
+    ay = np.abs(dyy) + np.abs(dxy) + rowsum(np.abs(kyy) + np.abs(kxy))
+    return float(max(ax.max(), ay.max()))
 
 
 def _apply(op: ContactOperator, x: np.ndarray, zeros: np.ndarray, out: np.ndarray) -> np.ndarray:
@@ -108,22 +118,37 @@ def _apply(op: ContactOperator, x: np.ndarray, zeros: np.ndarray, out: np.ndarra
     return out
 
 
-def lanczos_bound(op: ContactOperator, margin: float = 0.01) -> float:
-    """Largest eigenvalue of D by ARPACK Lanczos (tol 1e-6), times (1 + margin)."""
-    from scipy.sparse.linalg import LinearOperator, eigsh
+def lanczos_bound(op: ContactOperator, steps: int = 60, margin: float = 0.01,
+                  seed: int = 12345) -> float:
+    """Upper bound on the eigenvalues of D from ``steps`` Lanczos steps (k_n).
 
+    The largest Ritz value theta plus its residual |beta_m s_m| (an eigenvalue lies within
+    it), times (1 + margin), capped by the Gershgorin bound. Without reorthogonalisation:
+    only the extreme Ritz value is used, and ghosts do not move it.
+    """
     n = op.n
+    m = min(steps, 2 * n)
     zeros = np.zeros((n, 2, 1))
     out = np.empty((n, 2, 1))
-
-    def mv(x):
-        return _apply(op, np.ascontiguousarray(x.reshape(n, 2, 1)), zeros, out).ravel().copy()
-
-    lin = LinearOperator((2 * n, 2 * n), matvec=mv, dtype=np.float64)
-    v0 = np.random.default_rng(12345).standard_normal(2 * n)
-    lam = eigsh(lin, k=1, which="LA", tol=1e-6, ncv=min(2 * n, 24), v0=v0,
-                return_eigenvectors=False)
-    return float(lam[0]) * (1.0 + margin)
+    v = np.random.default_rng(seed).standard_normal((n, 2, 1))
+    v /= np.linalg.norm(v)
+    v_old = np.zeros_like(v)
+    alpha, beta = np.zeros(m), np.zeros(m)
+    b = 0.0
+    for k in range(m):
+        w = _apply(op, v, zeros, out).copy()
+        alpha[k] = float(np.vdot(w, v))
+        w -= alpha[k] * v + b * v_old
+        b = float(np.linalg.norm(w))
+        beta[k] = b
+        if b < 1e-12 * max(abs(alpha[k]), 1.0):
+            m = k + 1
+            break
+        v_old, v = v, w / b
+    theta, s = np.linalg.eigh(np.diag(alpha[:m]) + np.diag(beta[: m - 1], 1)
+                              + np.diag(beta[: m - 1], -1))
+    bound = (theta[-1] + abs(beta[m - 1] * s[-1, -1])) * (1.0 + margin)
+    return float(min(bound, gershgorin_bound(op)))
 
 
 def jackson_kernel(m: int) -> np.ndarray:
@@ -139,7 +164,8 @@ def kpm_moments(op: ContactOperator, moments: int, vectors: int, lo: float, hi: 
     non-translational modes, with their standard errors (mu_0 = 1 exactly).
 
     Uses T_{2k} = 2 T_k^2 - T_0 and T_{2k+1} = 2 T_{k+1} T_k - T_1, so moments/2 block
-    products suffice.
+    products suffice; three [n, 2, vectors] buffers are rotated, nothing is allocated per
+    step.
     """
     n = op.n
     c, h = 0.5 * (hi + lo), 0.5 * (hi - lo)
@@ -147,31 +173,36 @@ def kpm_moments(op: ContactOperator, moments: int, vectors: int, lo: float, hi: 
     r = rng.integers(0, 2, size=(n, 2, vectors)).astype(np.float64) * 2.0 - 1.0
     r -= r.mean(axis=0, keepdims=True)  # project out the two translations
     zeros = np.zeros_like(r)
-    tmp = np.empty_like(r)
-
-    def scaled(x):
-        _apply(op, x, zeros, tmp)
-        return (tmp - c * x) / h
-
-    dof = 2 * n - 2
-    mu = np.zeros((moments, vectors))
+    buf = np.empty_like(r)
 
     def dot(x, y):
         return np.einsum("iab,iab->b", x, y)
 
-    t_prev, t_cur = r, scaled(r)
-    mu0 = dot(r, r)
-    mu1 = dot(r, t_cur)
+    def step(t_cur, t_prev, out):
+        """out = 2 D~ t_cur - t_prev (t_prev = None: out = D~ t_cur)."""
+        force_block(op.offsets, op.neighbors, op.nx, op.ny, op.a, 0.0, t_cur, zeros, out)
+        np.multiply(t_cur, c, out=buf)
+        out += buf  # -(D - c) t_cur
+        if t_prev is None:
+            out *= -1.0 / h
+        else:
+            out *= -2.0 / h
+            out -= t_prev
+        return out
+
+    mu = np.zeros((moments, vectors))
+    t_prev, t_cur, t_free = r, step(r, None, np.empty_like(r)), np.empty_like(r)
+    mu0, mu1 = dot(r, r), dot(r, t_cur)
     mu[0], mu[1 % moments] = mu0, mu1
     k = 1
     while 2 * k < moments:
         mu[2 * k] = 2.0 * dot(t_cur, t_cur) - mu0
-        t_next = 2.0 * scaled(t_cur) - t_prev
         if 2 * k + 1 < moments:
+            t_next = step(t_cur, t_prev, t_free)
             mu[2 * k + 1] = 2.0 * dot(t_next, t_cur) - mu1
-        t_prev, t_cur = t_cur, t_next
+            t_free, t_prev, t_cur = t_prev, t_cur, t_next
         k += 1
-    mu /= dof
+    mu /= 2 * n - 2
     mean = mu.mean(axis=1)
     err = mu.std(axis=1, ddof=1) / np.sqrt(vectors) if vectors > 1 else np.full(moments, np.nan)
     mean[0], err[0] = 1.0, 0.0
@@ -221,7 +252,8 @@ def dos(
 
     ``method``: "exact" (dense eigvalsh, histogram with ``bins`` bins, default
     ~sqrt(2n)), "kpm" (``moments`` Chebyshev moments from ``vectors`` Rademacher vectors
-    drawn from ``seed``, evaluated at ``points`` frequencies in [0, sqrt(lambda_hi)]), or
+    drawn from ``seed``, evaluated at ``points`` frequencies from 0 to just above the top
+    of the spectrum), or
     "auto" (exact up to EXACT_MAX_PARTICLES active disks). ``bounds`` for kpm: "lanczos",
     "gershgorin" or an explicit (lambda_lo, lambda_hi) enclosing the spectrum.
     """
@@ -251,8 +283,8 @@ def dos(
                                eigenfrequencies=freq, metadata={"n_zero_modes": n_zero})
     if isinstance(bounds, str):
         if bounds == "lanczos":
-            top = lanczos_bound(op, margin=0.0)
-            hi = 1.01 * top
+            hi = lanczos_bound(op)
+            top = hi / 1.01
         elif bounds == "gershgorin":
             top = hi = gershgorin_bound(op)
         else:

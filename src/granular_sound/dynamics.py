@@ -38,15 +38,20 @@ for a purely damped mode. A dt above dt_lim is refused. The default is
     dt = min(0.1 * 2/omega_max, 0.25 * dt_lim), rounded down to 3 significant digits,
 
 i.e. omega_max dt = 0.2 at small eps: the phase error of a mode of frequency Omega after
-time t is ~ Omega t (Omega dt)^2 / 24 (2e-4 at Omega = 1 after one period), the energy of
-the excited low-k mode oscillates by ~(Omega dt)^2/8 < 1e-4 relative and does not drift
-(measured < 1e-9 relative over 1e5 steps, tests/test_dynamics.py). The default
+time t is ~ Omega t (Omega dt)^2 / 24 (2e-4 at Omega = 1 after one period; the VAFs of
+ref1024 at dt = 0.083 are within 3e-4 of the exact ones up to t = 150). At eps = 0 the
+energy E = E~ + dt^2/8 |D q|^2 oscillates by at most (omega_max dt)^2/4 = 1e-2 relative
+(measured 2e-4 - 5e-4: the excited low-k energy leaks only slowly to high frequencies) and
+does not drift: E~ is conserved to 3e-14 relative over 1e5 steps (tests/test_dynamics.py).
+A relative energy error of 1e-8 in E itself would need omega_max dt ~ 2e-4, i.e. 1000
+times more steps, and buys nothing for the VAFs. The default
 ``sample_every`` puts the Nyquist frequency of the records at twice omega_max:
 sample_every = max(1, floor(pi / (2 omega_max dt))).
 
 Checkpoints and resume
 ----------------------
-Every ``checkpoint_interval`` seconds (and on Ctrl-C) the full state (q, vp, w, the
+Every ``checkpoint_interval`` seconds (and on SIGINT/SIGTERM, at the end of the current
+chunk of steps) the full state (q, vp, w, the
 dissipation accumulators, the step), the records so far and a fingerprint of the run
 parameters and the packing identity are written atomically to the checkpoint file
 (default ``OUT.ckpt``), together with a partial run file (``complete = 0``). A resumed run
@@ -62,6 +67,8 @@ import json
 import math
 import numbers
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -609,7 +616,8 @@ def simulate(
         raise InputError(f"t_max = {t_max!r} is shorter than one record interval "
                          f"(sample_every * dt = {sample_every * dt:.4g} t0)")
     n_steps = (n_records - 1) * sample_every
-    snap_steps = sorted({int(round(t / dt)) for t in snapshot_times})
+    # a time between the last record and t_max is taken at the last step
+    snap_steps = sorted({min(int(round(t / dt)), n_steps) for t in snapshot_times})
     k, pol_vec = mode_block(packing.box, modes)
     params = {
         "packing_id": packing.identity,
@@ -679,6 +687,13 @@ def simulate(
     bar.update(sstate.step)
     last_ckpt = time.perf_counter()
     per_step = None
+    # NOTE: SIGINT/SIGTERM are deferred to the end of a chunk, so that the checkpoint written
+    # on the way out never holds a state ahead of its records.
+    stop: list[int] = []
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            handlers[sig] = signal.signal(sig, lambda signum, _frame: stop.append(signum))
     try:
         while sstate.step < n_steps:
             todo = n_steps - sstate.step
@@ -699,29 +714,31 @@ def simulate(
             if len(recs):
                 records[first:first + len(recs)] = recs
                 n_done = first + len(recs)
-                if not np.isfinite(recs[-1, kernels.REC_KE]).all():
-                    raise RuntimeError(
-                        f"the integration diverged at step {sstate.step} (dt = {dt:.4g}, "
-                        f"estimated limit {lim:.4g}): use a smaller dt")
             if snap is not None:
                 snapshots.append((sstate.step, be.to_host(snap[0]).copy(),
                                   be.to_host(snap[1]).copy()))
+            if len(recs) and not np.isfinite(recs[-1, kernels.REC_KE]).all():
+                raise RuntimeError(
+                    f"the integration diverged at step {sstate.step} (dt = {dt:.4g}, "
+                    f"estimated limit {lim:.4g}): use a smaller dt")
             bar.update(sstate.step)
+            if stop:
+                bar.close()
+                save_checkpoint()
+                if ckpt_path is not None:
+                    say(f"interrupted at step {sstate.step}: checkpoint {ckpt_path} written; "
+                        "rerun with --resume to continue")
+                raise KeyboardInterrupt
             if time.perf_counter() - last_ckpt >= checkpoint_interval and sstate.step < n_steps:
                 save_checkpoint()
                 last_ckpt = time.perf_counter()
             if observer is not None:
                 observer({"step": sstate.step, "n_steps": n_steps, "time": sstate.step * dt,
                           "wall": wall})
-    except KeyboardInterrupt:
-        bar.close()
-        save_checkpoint()
-        if ckpt_path is not None:
-            say(f"interrupted at step {sstate.step}: checkpoint {ckpt_path} written; "
-                "rerun with --resume to continue")
-        raise
     finally:
         bar.close()
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
     ds = dataset(True)
     if out_path is not None:
         _write_run(ds, out_path)

@@ -34,7 +34,7 @@ from .operators import build_operator, local_contacts
 from .packing import Packing, PackingState, analyse
 
 AXES = "xy"
-DIRECT_MAX_PARTICLES = 40_000  # "auto" switches to AMG-preconditioned CG above this
+DIRECT_MAX_PARTICLES = 100_000  # "auto" switches to AMG-preconditioned CG above this
 
 
 def _contact_geometry(packing: Packing, state: PackingState, active: np.ndarray):
@@ -116,12 +116,16 @@ def solve_direct(D: sp.spmatrix, rhs: np.ndarray) -> tuple[np.ndarray, dict]:
     return _project_translations(x), {"iterations": 0}
 
 
-def solve_amg(D: sp.spmatrix, rhs: np.ndarray, rtol: float = 1e-10,
-              maxiter: int = 2000) -> tuple[np.ndarray, dict]:
-    """D^+ rhs by CG preconditioned with smoothed-aggregation AMG (pyamg).
+def solve_amg(D: sp.spmatrix, rhs: np.ndarray, rtol: float = 1e-8,
+              maxiter: int = 5000) -> tuple[np.ndarray, dict]:
+    """D^+ rhs by CG preconditioned with smoothed-aggregation AMG (pyamg), to a relative
+    residual ``rtol`` per column.
 
-    The aggregation works on 2x2 particle blocks with the two translations as the near
-    null space; rhs must be orthogonal to them (CG then stays in the range of D).
+    The two translations are the near null space; rhs must be orthogonal to them (CG then
+    stays in the range of D). Energy-minimising prolongation smoothing and symmetric
+    Gauss-Seidel were the fastest of the pyamg settings tried on jammed packings
+    (N = 2^14-2^16: ~60-100 iterations to 1e-8). A column equal to an earlier one within
+    rtol/10 (Xi_yx = Xi_xy in force balance) reuses its solution.
     """
     import pyamg
 
@@ -129,15 +133,23 @@ def solve_amg(D: sp.spmatrix, rhs: np.ndarray, rtol: float = 1e-10,
     nullspace = np.zeros((n2, 2))
     nullspace[0::2, 0] = 1.0
     nullspace[1::2, 1] = 1.0
+    gs = ("gauss_seidel", {"sweep": "symmetric"})
     ml = pyamg.smoothed_aggregation_solver(
-        sp.bsr_matrix(D, blocksize=(2, 2)), B=nullspace, symmetry="hermitian",
-        strength=("symmetric", {"theta": 0.0}), max_coarse=500,
+        sp.csr_matrix(D), B=nullspace, symmetry="hermitian", smooth="energy",
+        presmoother=gs, postsmoother=gs, max_coarse=500,
     )
     x = np.zeros_like(rhs)
     iterations = []
     for col in range(rhs.shape[1]):
         b = rhs[:, col]
         if not np.any(b):
+            iterations.append(0)
+            continue
+        # Xi_xy = Xi_yx up to the residual forces: reuse a solution within rtol
+        same = [k for k in range(col)
+                if np.linalg.norm(b - rhs[:, k]) <= 0.1 * rtol * np.linalg.norm(b)]
+        if same:
+            x[:, col] = x[:, same[0]]
             iterations.append(0)
             continue
         res: list[float] = []
@@ -150,12 +162,13 @@ def displacement_gradient_tensor(
     packing: Packing,
     state: PackingState | None = None,
     method: str = "auto",
-    rtol: float = 1e-10,
+    rtol: float = 1e-8,
 ) -> dict:
     """A_abcd [2, 2, 2, 2] with its affine part, the stress and the solve's report.
 
-    ``method``: "direct" (sparse LU), "iterative" (AMG-CG) or "auto" (direct up to
-    DIRECT_MAX_PARTICLES active particles). Rattlers and their contacts are excluded.
+    ``method``: "direct" (sparse LU), "iterative" (AMG-CG to relative residual ``rtol``)
+    or "auto" (direct up to DIRECT_MAX_PARTICLES active particles; the LU's fill grows
+    faster than N). Rattlers and their contacts are excluded.
     Returns a dict with ``A``, ``A_affine``, ``sigma`` (arrays), ``residual`` (max over
     the four columns of |D x - Xi| / |Xi|), ``method``, ``iterations``, ``solve_time`` (s),
     ``n_active``, ``n_rattlers``, ``volume``.
@@ -181,16 +194,19 @@ def displacement_gradient_tensor(
     else:
         u, info = solve_amg(D, rhs, rtol=rtol)
     solve_time = time.perf_counter() - t0
+    du = D @ u
     # relative to |Xi|, floored by the size its contacts would give without cancelling
     # (by symmetry Xi vanishes in a crystal, leaving round-off only)
     floor = 1e-8 * _uncancelled_norm(nrm, r, xi_ov)
     norms = np.maximum(np.linalg.norm(rhs, axis=0), floor)
-    residual = float(np.max(np.linalg.norm(D @ u - rhs, axis=0) / norms))
-    if not np.isfinite(residual) or residual > 1e-6:
+    residual = float(np.max(np.linalg.norm(du - rhs, axis=0) / norms))
+    if not np.isfinite(residual) or residual > max(1e-6, 100.0 * rtol):
         raise InputError(f"the non-affine solve ({chosen}) reached a relative residual of "
                          f"{residual:.3e} only: the Hessian may have zero modes besides the "
                          "two translations (packing not jammed?)")
-    a_na = (rhs.T @ u).reshape(2, 2, 2, 2) / volume
+    # variational form 2 Xi^T u - u^T D u: its error is quadratic in that of u
+    a_na = 2.0 * (rhs.T @ u) - u.T @ du
+    a_na = (0.5 * (a_na + a_na.T)).reshape(2, 2, 2, 2) / volume
     return {
         "A": a_aff - a_na,
         "A_affine": a_aff,
@@ -206,7 +222,7 @@ def displacement_gradient_tensor(
 
 
 def moduli(packing: Packing, state: PackingState | None = None, method: str = "auto",
-           rtol: float = 1e-10) -> dict:
+           rtol: float = 1e-8) -> dict:
     """Elastic moduli and continuum sound speeds of a packing (plain floats, JSON-ready).
 
     Keys: ``bulk_modulus`` K = (A_xxxx + A_yyyy + 2 A_xxyy)/4 + p/2 (so that

@@ -18,7 +18,8 @@ def particle_force(i, pos, diam, offsets, neighbors, lx, ly, inv_lx, inv_ly):
 
     The one place the contact law is written: the public kernel below and FIRE's fused
     step (fire.py) both call it, so they cannot drift apart. ``inv_lx = 1/lx`` (a multiply
-    in the minimum image instead of a divide).
+    in the minimum image instead of a divide). Coincident disks (r = 0) give NaN, as a
+    division by r must.
     """
     xi_ = pos[i, 0]
     yi_ = pos[i, 1]
@@ -33,14 +34,14 @@ def particle_force(i, pos, diam, offsets, neighbors, lx, ly, inv_lx, inv_ly):
         dx -= lx * np.floor(dx * inv_lx + 0.5)
         dy -= ly * np.floor(dy * inv_ly + 0.5)
         s = 0.5 * (di + diam[j])
-        r2 = dx * dx + dy * dy
-        if r2 < s * s:
-            r = np.sqrt(r2)
-            xi = s - r
-            c = xi / r
-            fx += c * dx
-            fy += c * dy
-            e += 0.25 * xi * xi
+        r = np.sqrt(dx * dx + dy * dy)
+        # Branch-free: pairs in the list but out of contact add exactly +-0.0. A branch
+        # on r < s is mispredicted for ~half the pairs of a random start (2x slower).
+        xi = max(s - r, 0.0)
+        c = xi / r
+        fx += c * dx
+        fy += c * dy
+        e += 0.25 * xi * xi
     return fx, fy, e
 
 

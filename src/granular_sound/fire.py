@@ -34,11 +34,10 @@ from numba import njit, prange
 
 from .box import Box
 from .energy import particle_force
-from .neighbors import build_neighbor_list
+from .neighbors import PARALLEL_MIN_N, build_neighbor_list
 
-# Below this N one thread is faster: a parallel region costs ~5-30 us to launch (more on a
-# loaded machine), more than the work of a pass at N = 4096 (~50-100 us for both passes).
-PARALLEL_MIN_N = 16384
+# Below PARALLEL_MIN_N one thread is faster: a parallel region costs ~5-30 us to launch
+# (up to ms on a loaded machine), more than a pass of both kernels at N = 4096.
 
 
 @dataclass(frozen=True)

@@ -86,6 +86,11 @@ class BlockPattern:
         indptr[-1] = nnz
         rows = np.repeat(np.arange(n, dtype=idx), deg)
         cols = op.neighbors
+        same_row = rows[1:] == rows[:-1]
+        if np.any(cols[1:][same_row] <= cols[:-1][same_row]):
+            raise ValueError("the operator's neighbours must be sorted by column within each "
+                             "row, without repeats (as build_operator makes them)")
+        del same_row
         # block of directed contact p: p + (diagonal blocks before row i) + (1 if right of i)
         off_base = first[rows] + rows
         off_base += np.arange(len(cols), dtype=np.int64)
@@ -120,8 +125,10 @@ class BlockPattern:
         self.scatter(data, False, -bxx, -bxy, -bxy, -byy)
         dxx, dxy, dyy = (np.bincount(self.rows, weights=b, minlength=n) for b in (bxx, bxy, byy))
         self.scatter(data, True, dxx, dxy, dxy, dyy)
-        out = sp.csr_matrix((data, self.indices, self.indptr), shape=(2 * n, 2 * n),
-                            copy=False)
+        # NOTE: own copies of the index arrays, so that in-place scipy operations on one
+        # matrix (eliminate_zeros on B at eta = 0) cannot corrupt the other
+        out = sp.csr_matrix((data, self.indices.copy(), self.indptr.copy()),
+                            shape=(2 * n, 2 * n), copy=False)
         out.has_sorted_indices = True
         return out
 
@@ -141,8 +148,8 @@ def damping_matrix(op: ContactOperator, eta: float = 1.0,
                    pattern: BlockPattern | None = None) -> sp.csr_matrix:
     """The damping matrix B (eqs. A7-A12), CSR [2n, 2n], viscosity ``eta`` = eta_n.
 
-    Same sparsity pattern as D (even for eta = 0, when all its values are zero). Given
-    the ``pattern`` D was made with, B shares D's index arrays.
+    Same sparsity pattern as D (even for eta = 0, when all its values are zero); pass
+    the ``pattern`` D was made with to skip recomputing it.
     """
     _check_eta(eta)
     nx, ny = op.nx, op.ny
@@ -172,7 +179,7 @@ def build_matrices(
         "packing_id": packing.identity,
         "box": [packing.box.lx, packing.box.ly],
     }
-    pattern = BlockPattern.of(op)  # D and B share their index arrays
+    pattern = BlockPattern.of(op)  # computed once for both
     return Matrices(hessian_matrix(op, pattern), damping_matrix(op, eta, pattern), float(eta),
                     op.active, op.n_total, meta)
 

@@ -14,6 +14,11 @@ from numba import njit, prange
 from .box import Box
 from .errors import InputError
 
+# Below this N the scans run on one thread (fire.py uses the same threshold): launching a
+# parallel region costs 10 us to 10 ms on a loaded 2-core machine, more than a whole scan
+# of a few thousand particles. Serial and parallel scans give the same lists.
+PARALLEL_MIN_N = 16384
+
 
 @njit(cache=True)
 def _wrap1(x, length):
@@ -45,47 +50,72 @@ def _cell_sort(pos, lx, ly, ncx, ncy):
     return counts, members, cell_of
 
 
+@njit(cache=True)
+def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets, out,
+              fill):
+    """Count (fill=False) or write (fill=True) the neighbours of particle ``i``."""
+    c = cell_of[i]
+    cx = c % ncx
+    cy = c // ncx
+    k = 0
+    if fill:
+        k = offsets[i]
+    cnt = 0
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    for ddy in range(-1, 2):
+        yy = (cy + ddy) % ncy
+        for ddx in range(-1, 2):
+            xx = (cx + ddx) % ncx
+            cc = yy * ncx + xx
+            for p in range(start[cc], start[cc + 1]):
+                j = members[p]
+                if j == i:
+                    continue
+                dx = xi - pos[j, 0]
+                dy = yi - pos[j, 1]
+                dx -= lx * np.floor(dx / lx + 0.5)
+                dy -= ly * np.floor(dy / ly + 0.5)
+                rc = 0.5 * (diam[i] + diam[j]) + skin
+                if dx * dx + dy * dy < rc * rc:
+                    if fill:
+                        out[k] = j
+                        k += 1
+                    else:
+                        cnt += 1
+    return cnt
+
+
 @njit(parallel=True, cache=True)
 def _scan_cells(pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets, out, fill):
-    """Count (fill=False) or write (fill=True) the neighbours of every particle."""
+    """Count (fill=False: into offsets[i + 1]) or write (fill=True) every neighbour list."""
     n = pos.shape[0]
     for i in prange(n):
-        c = cell_of[i]
-        cx = c % ncx
-        cy = c // ncx
-        k = 0
-        if fill:
-            k = offsets[i]
-        cnt = 0
-        for ddy in range(-1, 2):
-            yy = (cy + ddy) % ncy
-            for ddx in range(-1, 2):
-                xx = (cx + ddx) % ncx
-                cc = yy * ncx + xx
-                for p in range(start[cc], start[cc + 1]):
-                    j = members[p]
-                    if j == i:
-                        continue
-                    dx = pos[i, 0] - pos[j, 0]
-                    dy = pos[i, 1] - pos[j, 1]
-                    dx -= lx * np.floor(dx / lx + 0.5)
-                    dy -= ly * np.floor(dy / ly + 0.5)
-                    rc = 0.5 * (diam[i] + diam[j]) + skin
-                    if dx * dx + dy * dy < rc * rc:
-                        if fill:
-                            out[k] = j
-                            k += 1
-                        else:
-                            cnt += 1
+        cnt = _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of,
+                        offsets, out, fill)
         if not fill:
             offsets[i + 1] = cnt
 
 
-@njit(parallel=True, cache=True)
-def _scan_all(pos, diam, skin, lx, ly, offsets, out, fill):
-    """Brute-force O(N^2) version of ``_scan_cells`` for boxes under three cells wide."""
+@njit(cache=True)
+def _scan_cells_serial(pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets,
+                       out, fill):
+    """Serial twin of ``_scan_cells`` (same lists): a parallel region costs more than the
+    whole scan at small N."""
     n = pos.shape[0]
-    for i in prange(n):
+    for i in range(n):
+        cnt = _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of,
+                        offsets, out, fill)
+        if not fill:
+            offsets[i + 1] = cnt
+
+
+@njit(cache=True)
+def _scan_all(pos, diam, skin, lx, ly, offsets, out, fill):
+    """Brute-force O(N^2) version of ``_scan_cells`` for boxes under three cells wide
+    (serial: such boxes hold few particles)."""
+    n = pos.shape[0]
+    for i in range(n):
         k = 0
         if fill:
             k = offsets[i]
@@ -154,10 +184,11 @@ def build_neighbor_list(
     if ncx >= 3 and ncy >= 3:
         start, members, cell_of = _cell_sort(pos, box.lx, box.ly, ncx, ncy)
         args = (pos, diam, skin, box.lx, box.ly, ncx, ncy, start, members, cell_of)
-        _scan_cells(*args, offsets, dummy, False)
+        scan = _scan_cells if n >= PARALLEL_MIN_N else _scan_cells_serial
+        scan(*args, offsets, dummy, False)
         np.cumsum(offsets, out=offsets)
         out = np.empty(offsets[-1], dtype=index_dtype)
-        _scan_cells(*args, offsets, out, True)
+        scan(*args, offsets, out, True)
     else:
         _scan_all(pos, diam, skin, box.lx, box.ly, offsets, dummy, False)
         np.cumsum(offsets, out=offsets)

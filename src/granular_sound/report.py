@@ -43,15 +43,15 @@ def make_figures(cfg: StudyConfig, root: Path, ds, mod: dict, echo=print) -> lis
     if cfg.fig1 and f1.exists():
         import xarray as xr
 
-        from .io import load_configuration
-
         with xr.open_dataset(f1, engine="h5netcdf") as run:
-            pk = load_configuration(f1.parent / "packing.h5")
-            active = np.asarray(run["active"].values) if "active" in run else np.arange(pk.n)
+            from .box import Box
+
             F.fig1_snapshots(
-                pk.positions[active], pk.diameters[active], pk.box,
+                np.asarray(run["snapshot_positions"].values[0, 0]),
+                np.asarray(run["diameter"].values),
+                Box(float(run.attrs["lx"]), float(run.attrs["ly"])),
                 np.asarray(run["snapshot_time"].values),
-                np.asarray(run["snapshot_velocities"].values),
+                np.asarray(run["snapshot_velocities"].values[:, 0]),
                 float(run["k"].values[0]), float(run.attrs["eps"]), fig_dir / "fig1")
         made.append("fig1")
     F.fig2_vaf(ds, fig_dir / "fig2")

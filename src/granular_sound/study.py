@@ -97,63 +97,109 @@ def block_times(cfg: dict, k_index: int, lx: float, v_l: float, v_t: float):
     return t_max, sample_dt
 
 
-def task_simulate(packing_file: str, mod: dict, eps: float, k_index: int, cfg: dict,
+def study_timestep(cfg: dict, eps: float) -> float:
+    """The integrator step of every run at this eps (t0), identical across samples so that
+    their records share one time grid: ``cfg["dt"]`` if set, else the dynamics' default
+    rule applied to the bound lambda_max(D) <= LAMBDA_BOUND (all packings of the paper's
+    mixture at phi = 0.9 measure ~5.7-6) and lambda_max(B) <= eps LAMBDA_BOUND. Each run
+    still checks this dt against its own packing's stability limit."""
+    from .dynamics import default_timestep
+
+    if cfg.get("dt"):
+        return float(cfg["dt"])
+    return default_timestep(LAMBDA_BOUND, eps * LAMBDA_BOUND)
+
+
+LAMBDA_BOUND = 8.0
+
+
+def task_simulate(packing_file: str, mods: list[dict], eps: float, k_index: int, cfg: dict,
                   out: str, threads: int | None = None) -> str:
-    """The block (pols x dirs) of standing waves at one eps and wave index (skipped if done)."""
+    """The block (pols x dirs) of standing waves at one eps and wave index (skipped if done).
+
+    ``mods`` are the moduli of every sample: t_max and the record interval follow from
+    their mean sound speeds, so all samples share one time grid and average together."""
     if Path(out).exists():
         return out
     _limit_threads(threads)
-    from .dynamics import Mode, simulate
+    from .dynamics import simulate
     from .inputs import load_packing
+    from .waves import Mode
 
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     packing, state = load_packing(packing_file, allow_relax=False)
-    t_max, sample_dt = block_times(cfg, k_index, packing.box.lx, mod["v_l"], mod["v_t"])
+    v_l = sum(m["v_l"] for m in mods) / len(mods)
+    v_t = sum(m["v_t"] for m in mods) / len(mods)
+    t_max, sample_dt = block_times(cfg, k_index, packing.box.lx, v_l, v_t)
+    dt = study_timestep(cfg, eps)
+    every = max(1, int(round(sample_dt / dt)))
     modes = [Mode(k_index, pol, d) for pol in cfg["pols"] for d in cfg["dirs"]]
-    simulate(packing, state, eps=eps, modes=modes, t_max=t_max, sample_dt=sample_dt,
+    simulate(packing, state, eps=eps, modes=modes, t_max=t_max, dt=dt, sample_every=every,
              amplitude=cfg["amplitude"], fixed_positions=cfg["fixed_positions"],
-             out=out, progress=False)
+             out=out, progress=False, packing_path=packing_file,
+             checkpoint=str(out) + ".ckpt", resume=Path(str(out) + ".ckpt").exists())
     return out
 
 
 def task_fig1(cfg: dict, out: str, threads: int | None = None) -> str:
-    """The paper's Fig. 1 run: N = fig1_n, T wave at k index fig1_k_index, eps = fig1_eps,
-    with velocity snapshots at four times spanning the decay."""
+    """The paper's Fig. 1 run: N = fig1_n, T wave at k index fig1_k_index along x,
+    eps = fig1_eps, with velocity snapshots at four times spanning the decay."""
     if Path(out).exists():
         return out
     _limit_threads(threads)
-    from .dynamics import Mode, simulate
+    from .dynamics import simulate
+    from .io import save_packing
     from .packing import analyse, make_packing
+    from .waves import Mode
 
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     p = make_packing(cfg["fig1_n"], cfg["seed"] + 1000, cfg["phi"], cfg["size_ratio"],
                      cfg["fraction_large"], 1.0, cfg["tolerance"])
     st = analyse(p)
+    save_packing(Path(out).parent / "packing.h5", p, st)
     k = 2 * math.pi * cfg["fig1_k_index"] / p.box.lx
     period = 2 * math.pi / (0.45 * k)  # rough T period; the figure shows the decay
-    times = [0.0, 0.25 * period, 1.0 * period, 4.0 * period]
+    dt = study_timestep(cfg, cfg["fig1_eps"])
+    every = max(1, int(round(min(period / 40, 1.0) / dt)))
+    times = [0.0, 0.5 * period, 2.0 * period, 6.0 * period]
+    times = [round(t / (dt * every)) * dt * every for t in times]
     simulate(p, st, eps=cfg["fig1_eps"], modes=[Mode(cfg["fig1_k_index"], "T", "x")],
-             t_max=times[-1], sample_dt=min(period / 40, 1.0), amplitude=cfg["amplitude"],
+             t_max=times[-1], dt=dt, sample_every=every, amplitude=cfg["amplitude"],
              out=out, progress=False, snapshot_times=times)
     return out
 
 
 # ---------------------------------------------------------------------- the task graph
 def task_list(cfg: StudyConfig, root: Path) -> list[tuple]:
-    """Every task of the study as (key, function, args, dependency keys)."""
+    """Every task of the study as (key, function, args, dependency keys). An argument that
+    is a dependency key, or a list of them, is replaced by those tasks' results."""
     c = cfg.to_dict()
     tasks = []
+    mkeys = [f"moduli-{s}" for s in range(cfg.samples)]
     for s in range(cfg.samples):
-        pk, mk = f"pack-{s}", f"moduli-{s}"
-        tasks.append((pk, task_pack, (c, s, str(packing_path(root, s))), ()))
-        tasks.append((mk, task_moduli, (pk, str(moduli_path(root, s))), (pk,)))
+        tasks.append((f"pack-{s}", task_pack, (c, s, str(packing_path(root, s))), ()))
+        tasks.append((mkeys[s], task_moduli, (f"pack-{s}", str(moduli_path(root, s))),
+                      (f"pack-{s}",)))
+    for s in range(cfg.samples):
         for eps in cfg.eps:
             for k in cfg.k_indices:
                 tasks.append((f"sim-{s}-{eps:g}-{k}", task_simulate,
-                              (pk, mk, eps, k, c, str(run_path(root, s, eps, k))), (pk, mk)))
+                              (f"pack-{s}", mkeys, eps, k, c, str(run_path(root, s, eps, k))),
+                              (f"pack-{s}", *mkeys)))
     if cfg.fig1:
         tasks.append(("fig1", task_fig1, (c, str(fig1_path(root))), ()))
     return tasks
+
+
+def _resolve(args: tuple, deps: tuple, done: dict) -> tuple:
+    def sub(a):
+        if isinstance(a, str) and a in deps:
+            return done[a]
+        if isinstance(a, list) and a and all(isinstance(x, str) and x in deps for x in a):
+            return [done[x] for x in a]
+        return a
+
+    return tuple(sub(a) for a in args)
 
 
 def _output_of(task: tuple) -> str:
@@ -191,8 +237,14 @@ def run_tasks(cfg: StudyConfig, root: Path, scheduler: str | None = None,
 
 
 def _progress(total: int, enabled: bool):
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn,
-                               TimeElapsedColumn, TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(TextColumn("study"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TextColumn("ETA"), TimeRemainingColumn(), disable=not enabled,
@@ -205,9 +257,7 @@ def _run_synchronous(tasks, todo, progress) -> dict:
     with _progress(len(todo), progress) as bar:
         job = bar.add_task("tasks", total=len(todo))
         for key, fn, args, deps in tasks:
-            real = tuple(results[a] if isinstance(a, str) and a in results and a in deps
-                         else a for a in args)
-            results[key] = fn(*real)
+            results[key] = fn(*_resolve(args, deps, results))
             if key in todo_keys:
                 bar.advance(job)
     return results
@@ -229,9 +279,8 @@ def _run_dask(tasks, todo, scheduler, workers, progress) -> dict:
     try:
         futures: dict = {}
         for key, fn, args, deps in tasks:
-            real = tuple(futures[a] if isinstance(a, str) and a in deps else a for a in args)
-            futures[key] = client.submit(fn, *real, threads=threads, key=key, pure=False,
-                                         retries=2)
+            futures[key] = client.submit(fn, *_resolve(args, deps, futures), threads=threads,
+                                         key=key, pure=False, retries=2)
         todo_keys = {t[0] for t in todo}
         with _progress(len(todo), progress) as bar:
             job = bar.add_task("tasks", total=len(todo))

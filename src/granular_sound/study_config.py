@@ -51,6 +51,7 @@ class StudyConfig:
     t_cap: float = 4000.0
     samples_per_period: int = 40  # of the L mode, sets sample_every
     fixed_positions: bool = False
+    dt: float = 0.0  # integrator step (t0); 0: the study's rule (see study.study_timestep)
     model: str = "paper"
     fig1: bool = True  # the N = 2048 snapshot figure (Fig. 1)
     fig1_n: int = 2048
@@ -94,6 +95,7 @@ class StudyConfig:
              "periods, t_min must be > 0 and t_cap >= t_min")
         need(self.samples_per_period >= 8,
              f"samples_per_period = {self.samples_per_period!r}: must be >= 8")
+        need(self.dt >= 0, f"dt = {self.dt!r}: must be >= 0 (0: automatic)")
         need(self.model in ("paper", "dho"), f"model = {self.model!r}: accepted: paper, dho")
         need(self.fig1_n >= 16, f"fig1_n = {self.fig1_n!r}: must be >= 16")
         need(self.fig1_eps >= 0, f"fig1_eps = {self.fig1_eps!r}: must be >= 0")

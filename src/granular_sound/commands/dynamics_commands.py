@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -38,13 +39,13 @@ def _floats(text: str, name: str) -> list[float]:
 
 
 def simulate(
-    packing: Path = typer.Argument(..., help="packing: package HDF5, GSD or extended XYZ"),
+    packing: Annotated[Path, typer.Argument(help="packing: package HDF5, GSD or extended XYZ")],
+    out: Annotated[Path, typer.Option("--out", help="run file (netCDF, docs/FORMATS.md)")],
     eps: float = typer.Option(..., "--eps", help="inelasticity eps = eta_n/sqrt(m k_n) >= 0"),
     k_index: str = typer.Option(..., "--k-index", help="k indices n >= 1, k = 2 pi n/L (1,2,..)"),
     pol: str = typer.Option("L,T", "--pol", help="polarisations: L, T or L,T"),
     direction: str = typer.Option("x", "--dir", help="axes of k: x, y or x,y"),
     t_max: float = typer.Option(..., "--t-max", help="duration (t0)"),
-    out: Path = typer.Option(..., "--out", help="run file (netCDF, docs/FORMATS.md)"),
     dt: float = typer.Option(None, "--dt", help="time step (t0); default from omega_max"),
     sample_every: int = typer.Option(None, "--sample-every", help="steps between records"),
     amplitude: float = typer.Option(1e-3, "--amplitude", help="|A| (d0/t0)"),
@@ -102,11 +103,11 @@ def simulate(
 
 
 def crystal(
+    out: Annotated[Path, typer.Option("--out", help="output: .xyz/.extxyz or .h5/.hdf5")],
     nx: int = typer.Option(..., "--nx", help="disks per row (>= 3)"),
     ny: int = typer.Option(..., "--ny", help="rows (even, >= 4)"),
     spacing: float = typer.Option(0.95, "--spacing", help="lattice spacing a_l < diameter (d0)"),
     diameter: float = typer.Option(1.0, "--diameter", help="disk diameter (d0)"),
-    out: Path = typer.Option(..., "--out", help="output: .xyz/.extxyz or .h5/.hdf5"),
     overwrite: bool = typer.Option(True, "--overwrite/--no-overwrite"),
 ) -> None:
     """Write the compressed triangular crystal (an exact test of the dynamics)."""

@@ -1,0 +1,145 @@
+"""Benchmark of packing generation: FIRE 2.0 from random positions to max |F|/m < 1e-9.
+
+Each (N, seed) runs in a fresh child process (so its peak memory is its own and the numba
+thread count is set before numba loads), which reports
+
+- ``jit_s``: the first call, make_packing(64) (numba kernels loaded from the on-disk cache,
+  or compiled when the cache is cold: ``--cold-cache`` points NUMBA_CACHE_DIR at an empty
+  folder to measure the compile itself);
+- ``time_s``: make_packing(N, seed) after that (FIRE + neighbour lists + Morton orders);
+- ``fire_s``: the FIRE part of it alone (packing metadata ``wall_time``);
+- iterations, neighbour-list builds, ns per iteration per particle (time_s / (it N));
+- ``rss_mib``: the child's peak resident memory (ru_maxrss: interpreter, numba, LLVM
+  included), ``base_mib``: the same before make_packing(N), ``traced_mib``: the peak of
+  numpy/Python allocations inside make_packing(N) (tracemalloc).
+
+Examples::
+
+    python benchmarks/bench_packing.py                        # N = 2^12 .. 2^18, seed 0
+    python benchmarks/bench_packing.py --n 4096 16384 --seeds 0 1 2 3
+    python benchmarks/bench_packing.py --n 2097152 --json big.jsonl   # ~10 min on 2 cores
+    python benchmarks/bench_packing.py --n 4096 --fire dt_max=1.0     # other FireParams
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+
+
+def _child(n: int, seed: int, fire: list[str], tracemem: bool) -> dict:
+    import resource
+    import tracemalloc
+
+    import numba
+
+    from granular_sound.fire import FireParams
+    from granular_sound.packing import analyse, make_packing
+
+    kw = {}
+    for item in fire:
+        k, v = item.split("=")
+        kw[k] = type(getattr(FireParams(), k))(v)
+    params = FireParams(**kw)
+    t = time.perf_counter()
+    make_packing(64, seed=0, fire_params=params)
+    jit_s = time.perf_counter() - t
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if tracemem:
+        tracemalloc.start()
+    t = time.perf_counter()
+    p = make_packing(n, seed=seed, fire_params=params, max_iterations=10_000_000)
+    time_s = time.perf_counter() - t
+    traced = tracemalloc.get_traced_memory()[1] / 2**20 if tracemem else None
+    if tracemem:
+        tracemalloc.stop()
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    m = p.metadata
+    st = analyse(p) if n <= 300_000 else None
+    return dict(
+        n=n, seed=seed, threads=numba.get_num_threads(), fire=" ".join(fire) or "defaults",
+        jit_s=round(jit_s, 3), time_s=round(time_s, 3), fire_s=round(m["wall_time"], 3),
+        iterations=m["iterations"], neighbor_builds=m["neighbor_builds"],
+        ns_per_it_particle=round(time_s / (m["iterations"] * n) * 1e9, 2),
+        max_force=m["fire_max_force"], rss_mib=round(rss, 1), base_mib=round(base, 1),
+        traced_mib=None if traced is None else round(traced, 1),
+        z=None if st is None else round(st.z, 4),
+        pressure=None if st is None else round(st.pressure, 6),
+        rattlers=None if st is None else st.n_rattlers,
+        identity=p.identity[:16],
+    )
+
+
+def _machine() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[4096, 16384, 65536, 262144])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--threads", type=int, default=2, help="NUMBA_NUM_THREADS of each run")
+    ap.add_argument("--fire", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="FireParams overrides, e.g. dt_max=1.0")
+    ap.add_argument("--json", help="append one JSON line per run to this file")
+    ap.add_argument("--cold-cache", action="store_true",
+                    help="empty numba cache: jit_s is then the compile time")
+    ap.add_argument("--no-tracemalloc", action="store_true")
+    ap.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.child:
+        rec = _child(a.child[0], a.child[1], a.fire, not a.no_tracemalloc)
+        print("RESULT " + json.dumps(rec), flush=True)
+        return 0
+
+    machine = _machine()
+    date = time.strftime("%Y-%m-%d %H:%M")
+    print(f"# {machine}, {os.cpu_count()} cpus, {a.threads} numba threads, {date}")
+    cols = ("n", "seed", "time_s", "fire_s", "jit_s", "iterations", "neighbor_builds",
+            "ns_per_it_particle", "rss_mib", "traced_mib", "z", "rattlers")
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for n in a.n:
+        for seed in a.seeds:
+            env = dict(os.environ, NUMBA_NUM_THREADS=str(a.threads))
+            cache = None
+            if a.cold_cache:
+                cache = tempfile.TemporaryDirectory()
+                env["NUMBA_CACHE_DIR"] = cache.name
+            cmd = [sys.executable, os.path.abspath(__file__), "--child", str(n), str(seed)]
+            if a.fire:
+                cmd += ["--fire", *a.fire]
+            if a.no_tracemalloc:
+                cmd.append("--no-tracemalloc")
+            proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            if cache is not None:
+                cache.cleanup()
+            lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+            if proc.returncode != 0 or not lines:
+                print(f"N={n} seed={seed} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
+                continue
+            rec = json.loads(lines[-1][7:])
+            rec.update(machine=machine, cpus=os.cpu_count(), date=date,
+                       cold_cache=bool(a.cold_cache))
+            print("| " + " | ".join(str(rec[c]) for c in cols) + " |", flush=True)
+            if a.json:
+                with open(a.json, "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
