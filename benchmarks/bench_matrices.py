@@ -154,23 +154,25 @@ def run_one(n: int, args, bw: dict) -> dict:
 
 
 def table(rows: list[dict], bw: dict) -> str:
-    head = ("| N | packing | contacts | nnz(D) | assembly D+B (s) | peak (GiB) | "
+    head = ("| N | packing | contacts | nnz(D) | operator (s) | assembly D+B (s) | peak (GiB) | "
             "D q + B v matrix-free (ms) | ratio | sparse (ms) | ratio | moduli (s) | "
-            "solve | KPM (s) |")
-    lines = [head, "|" + "---|" * 13]
+            "solve | KPM (s) | load |")
+    lines = [head, "|" + "---|" * 15]
     for r in rows:
         mod = (f"{r['t_moduli']:.2f} | {r['moduli_method']} {r['moduli_solve']:.2f} s"
                if "t_moduli" in r else "- | -")
         kpm = f"{r['t_kpm']:.2f}" if "t_kpm" in r else "-"
         lines.append(
             f"| {r['n']} | {r['source']} | {r['n_contacts']} | {r['nnz']} | "
-            f"{r['t_assembly']:.3f} | {r['peak_assembly_gib']:.3f} | "
+            f"{r['t_operator']:.3f} | {r['t_assembly']:.3f} | {r['peak_assembly_gib']:.3f} | "
             f"{1e3 * r['t_matrix_free']:.2f} | {r['ratio_matrix_free']:.2f} | "
-            f"{1e3 * r['t_sparse']:.2f} | {r['ratio_sparse']:.2f} | {mod} | {kpm} |")
+            f"{1e3 * r['t_sparse']:.2f} | {r['ratio_sparse']:.2f} | {mod} | {kpm} | "
+            f"{r.get('load_average', float('nan')):.1f} |")
     lines.append("")
     lines.append(f"bandwidth floor: copy {bw['copy_gbs']:.2f} GB/s (numpy, 1 thread), triad "
                  f"{bw['triad_gbs']:.2f} GB/s (numba, {numba.get_num_threads()} threads); "
-                 "ratio = time / (bytes / the faster of the two)")
+                 "ratio = time / (bytes / the faster of the two); peak = tracemalloc peak "
+                 "of the assembly from the operator; load = 1-min load average after the row")
     return "\n".join(lines)
 
 

@@ -9,15 +9,13 @@ from granular_sound.cli import main
 from granular_sound.crystal import crystal_matrices, triangular_crystal
 from granular_sound.dos import dos, jackson_kernel, kpm_density
 from granular_sound.io import write_xyz
-from granular_sound.packing import analyse, make_packing
 
 SPACING = 0.95
 
 
 @pytest.fixture(scope="module")
-def packing():
-    p = make_packing(256, seed=2)
-    return p, analyse(p)
+def packing(packing256):
+    return packing256
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +16,6 @@ from granular_sound.fire import fire_minimize
 from granular_sound.io import load_configuration, write_xyz
 from granular_sound.packing import Packing, analyse, make_packing
 
-REF = Path(__file__).parents[2] / "shared" / "data" / "ref1024"
 SPACING = 0.95
 
 
@@ -36,11 +34,10 @@ def disordered():
 
 
 @pytest.fixture(scope="module")
-def ref1024():
-    if not (REF / "packing.xyz").is_file():
-        pytest.skip(f"reference packing {REF} not present (shared/data/ref1024 is "
-                    "outside the repository)")
-    return load_configuration(REF / "packing.xyz"), json.loads((REF / "reference.json").read_text())
+def ref1024(ref1024_dir):
+    """The reference packing of ../shared/data/ref1024 (skipped where it is absent)."""
+    ref = json.loads((ref1024_dir / "reference.json").read_text())
+    return load_configuration(ref1024_dir / "packing.xyz"), ref
 
 
 def _tensor(m: dict, name: str = "A") -> np.ndarray:

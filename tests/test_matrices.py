@@ -32,10 +32,9 @@ def small():
 
 
 @pytest.fixture(scope="module")
-def medium():
-    """N = 256 jammed packing."""
-    p = make_packing(256, seed=2)
-    return p, analyse(p)
+def medium(packing256):
+    """N = 256 jammed packing (conftest's, shared by the session)."""
+    return packing256
 
 
 def test_hessian_equals_finite_difference_of_forces(small):
@@ -185,9 +184,11 @@ def test_cli_matrices_writes_the_matrices(tmp_path, small, capsys):
     ref = build_matrices(p, st, eta=0.5)
     assert abs(back.D - ref.D).max() == 0.0 and abs(back.B - ref.B).max() == 0.0
     assert back.n == p.n - st.n_rattlers
+    assert back.metadata["relaxed"] is False
     out2 = tmp_path / "all.npz"
-    assert main(["matrices", str(src), "--out", str(out2), "--keep-rattlers"]) == 0
+    assert main(["matrices", str(src), "--out", str(out2), "--keep-rattlers", "--relax"]) == 0
     assert load_matrices(out2).n == p.n
+    assert load_matrices(out2).metadata["relaxed"] is False  # balanced: nothing to relax
     assert "wrote" in capsys.readouterr().out
 
 

@@ -21,6 +21,9 @@ class Box:
     ly: float
 
     def __post_init__(self) -> None:
+        # plain floats, so that repr() and file headers never show numpy scalar types
+        object.__setattr__(self, "lx", float(self.lx))
+        object.__setattr__(self, "ly", float(self.ly))
         for name, value in (("lx", self.lx), ("ly", self.ly)):
             if not np.isfinite(value) or value <= 0:
                 raise InputError(f"box length {name} = {value!r}: must be a positive number")

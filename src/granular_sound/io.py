@@ -187,7 +187,7 @@ def _load_gsd(path: Path) -> Packing:
 # ------------------------------------------------------------------------ extended XYZ
 def write_xyz(path: str | os.PathLike, packing: Packing) -> None:
     """Extended XYZ (17 significant digits: an exact float64 round trip)."""
-    lx, ly = packing.box.lx, packing.box.ly
+    lx, ly = float(packing.box.lx), float(packing.box.ly)
     lines = [
         str(packing.n),
         f'Lattice="{lx!r} 0 0 0 {ly!r} 0 0 0 1" Properties=species:S:1:pos:R:3:diameter:R:1 '

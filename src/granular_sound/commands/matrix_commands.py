@@ -21,26 +21,36 @@ FIGURE_HELP = "also draw D(omega) and D(omega)/omega to this .png/.pdf/.svg"
 
 
 def load_balanced(path: Path, relax: bool, tolerance: float, echo=None):
-    """The packing and its state, refused (InputError naming the max force) when it is
-    not in mechanical equilibrium, unless ``relax``."""
-    from ..inputs import load_packing
+    """(packing, state, relaxed): the packing of ``path`` in mechanical equilibrium.
+
+    One above the force tolerance is refused with an InputError that names its max force,
+    unless ``relax``: then FIRE relaxes it (as ``inputs.load_packing`` does) and ``echo``
+    is told the forces before and after.
+    """
     from ..io import load_configuration
-    from ..packing import analyse
+    from ..packing import MinimizationFailed, analyse
+    from ..packing import relax as fire_relax
 
     if not (isinstance(tolerance, float | int) and math.isfinite(tolerance) and tolerance > 0):
         raise InputError(f"--tolerance {tolerance!r}: must be a number > 0")
-    if relax:
-        packing, state = load_packing(path, tolerance, allow_relax=True, echo=echo)
-        return packing, state, True
     packing = load_configuration(path)
     state = analyse(packing)
-    if state.max_force >= tolerance:
-        raise InputError(
-            f"{path}: max |F|/m = {state.max_force:.3e} is above the tolerance {tolerance:.1e}: "
-            "not in mechanical equilibrium; pass --relax to relax it with FIRE first, or "
-            "raise --tolerance"
-        )
-    return packing, state, False
+    if state.max_force < tolerance:
+        return packing, state, False
+    msg = (f"{path}: max |F|/m = {state.max_force:.3e} is above the tolerance {tolerance:.1e}: "
+           "not in mechanical equilibrium")
+    if not relax:
+        raise InputError(msg + "; pass --relax to relax it with FIRE first, or raise --tolerance")
+    if echo:
+        echo(msg + "; relaxing it with FIRE")
+    try:
+        packing = fire_relax(packing, tolerance)
+    except MinimizationFailed as exc:
+        raise InputError(f"{path}: {exc}") from exc
+    state = analyse(packing)
+    if echo:
+        echo(f"relaxed: max |F|/m = {state.max_force:.3e}")
+    return packing, state, True
 
 
 def _echo_err(message: str) -> None:
