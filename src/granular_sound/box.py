@@ -22,8 +22,12 @@ class Box:
 
     def __post_init__(self) -> None:
         # plain floats, so that repr() and file headers never show numpy scalar types
-        object.__setattr__(self, "lx", float(self.lx))
-        object.__setattr__(self, "ly", float(self.ly))
+        for name in ("lx", "ly"):
+            try:
+                object.__setattr__(self, name, float(getattr(self, name)))
+            except (TypeError, ValueError):
+                raise InputError(f"box length {name} = {getattr(self, name)!r}: must be a "
+                                 "positive number") from None
         for name, value in (("lx", self.lx), ("ly", self.ly)):
             if not np.isfinite(value) or value <= 0:
                 raise InputError(f"box length {name} = {value!r}: must be a positive number")

@@ -25,7 +25,8 @@ def reproduce(
 ) -> None:
     """Run the paper's study: packings, moduli, dynamics, analysis, figures 1-7, report."""
     from ..study import reproduce as run
-    from ..study_config import StudyConfig, preset as get_preset
+    from ..study_config import StudyConfig
+    from ..study_config import preset as get_preset
 
     cfg = StudyConfig.from_toml(config) if config is not None else get_preset(preset)
     cfg.validate()

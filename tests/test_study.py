@@ -1,0 +1,116 @@
+"""The tiny preset end to end: tasks, resume, figures, summary, report, and the physics
+that holds even at N = 1024."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from granular_sound.study import reproduce, run_path, task_list
+from granular_sound.study_config import preset
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny")
+    cfg = preset("tiny")
+    summary = reproduce(cfg, root, workers=2, progress=False, echo=lambda s: None)
+    return cfg, root, summary
+
+
+def _modes(summary, eps, pol):
+    return sorted((m for m in summary["modes"] if m["eps"] == eps and m["pol"] == pol),
+                  key=lambda m: m["k"])
+
+
+def test_outputs_written(tiny):
+    cfg, root, summary = tiny
+    for i in range(1, 8):
+        assert (root / "figures" / f"fig{i}.png").stat().st_size > 1000
+        assert (root / "figures" / f"fig{i}.pdf").exists()
+    on_disk = json.loads((root / "summary.json").read_text())
+    for key in ("preset", "n", "samples", "eps", "v_l0", "v_t0", "ir", "modes"):
+        assert key in on_disk
+    assert on_disk["preset"] == "tiny" and on_disk["n"] == 1024 and on_disk["samples"] == 2
+    assert len(on_disk["modes"]) == len(cfg.eps) * 2 * len(cfg.k_indices)
+    report = (root / "report.md").read_text()
+    assert "k_L^IR" in report and "Omega_T^IR < Omega_L^IR" in report
+
+
+def test_longitudinal_faster_than_transverse(tiny):
+    _, _, s = tiny
+    for eps in s["eps"]:
+        assert _modes(s, eps, "L")[0]["v"] > 1.5 * _modes(s, eps, "T")[0]["v"]
+
+
+def test_attenuation_grows_with_eps(tiny):
+    _, _, s = tiny
+    for pol in ("L", "T"):
+        for j in range(2):  # the two lowest k, where every fit is below the IR limit
+            g = [_modes(s, e, pol)[j]["gamma"] for e in s["eps"]]
+            assert all(np.diff(g) > 0), (pol, j, g)
+
+
+def test_ir_limit_falls_with_eps(tiny):
+    _, _, s = tiny
+    om = {(r["eps"], r["pol"]): r["omega_ir"] for r in s["ir"] if r["bracketed"]}
+    t = [om[(e, "T")] for e in s["eps"] if (e, "T") in om]
+    assert len(t) >= 2 and all(np.diff(t) < 0)
+    # eps = 1: the L limit is bracketed and lies above the T limit
+    assert om[(1.0, "L")] > om[(1.0, "T")]
+
+
+def test_lowest_k_phase_speed_matches_moduli(tiny):
+    _, _, s = tiny
+    v_l, v_t = _modes(s, 0.0, "L")[0]["v"], _modes(s, 0.0, "T")[0]["v"]
+    assert abs(v_l - s["v_l0"]) / s["v_l0"] < 0.10
+    assert abs(v_t - s["v_t0"]) / s["v_t0"] < 0.10
+
+
+def test_rerun_recomputes_nothing(tiny):
+    cfg, root, _ = tiny
+    outputs = [root / "samples" / "s0" / "packing.h5", run_path(root, 1, 0.2, 4)]
+    before = [p.stat().st_mtime_ns for p in outputs]
+    msgs = []
+    reproduce(cfg, root, scheduler="synchronous", progress=False, echo=msgs.append)
+    assert f"{len(task_list(cfg, root))} tasks, {len(task_list(cfg, root))} already done" \
+        in msgs[0]
+    assert [p.stat().st_mtime_ns for p in outputs] == before
+
+
+def test_killed_study_resumes_only_missing_task(tiny):
+    cfg, root, _ = tiny
+    lost = run_path(root, 0, 1.0, 2)
+    lost.unlink()  # as if the worker died before writing it
+    kept = run_path(root, 0, 1.0, 4)
+    t_kept = kept.stat().st_mtime_ns
+    msgs = []
+    reproduce(cfg, root, scheduler="synchronous", progress=False, echo=msgs.append)
+    n = len(task_list(cfg, root))
+    assert f"{n} tasks, {n - 1} already done" in msgs[0]
+    assert lost.exists() and kept.stat().st_mtime_ns == t_kept
+
+
+def test_other_config_in_same_folder_refused(tiny):
+    from granular_sound.errors import InputError
+
+    cfg, root, _ = tiny
+    other = preset("tiny")
+    other.samples = 3
+    with pytest.raises(InputError, match="samples"):
+        reproduce(other, root, scheduler="synchronous", progress=False, echo=lambda s: None)
+
+
+def test_block_times_rule():
+    from granular_sound.study import block_times
+
+    cfg = preset("paper").to_dict()
+    k = 2 * math.pi / 1371.5
+    t_max, sample_dt = block_times(cfg, 1, 1371.5, 0.8, 0.28)
+    assert t_max == pytest.approx(cfg["periods"] * 2 * math.pi / (0.28 * k))
+    assert sample_dt == 1.0  # capped at 1 t0 so spectra reach omega = pi
+    t_cap, _ = block_times(cfg, 1, 1371.5, 0.8, 0.1)
+    assert t_cap == cfg["t_cap"]
+    t_lo, dt_hi = block_times(cfg, 600, 1371.5, 0.8, 0.28)
+    assert t_lo == cfg["t_min"] and dt_hi == pytest.approx(2 * math.pi / (0.8 * 600 * k) / 40)
