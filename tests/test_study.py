@@ -112,5 +112,5 @@ def test_block_times_rule():
     assert sample_dt == 1.0  # capped at 1 t0 so spectra reach omega = pi
     t_cap, _ = block_times(cfg, 1, 1371.5, 0.8, 0.1)
     assert t_cap == cfg["t_cap"]
-    t_lo, dt_hi = block_times(cfg, 600, 1371.5, 0.8, 0.28)
+    t_lo, dt_hi = block_times(cfg, 600, 1371.5, 0.8, 2.8)
     assert t_lo == cfg["t_min"] and dt_hi == pytest.approx(2 * math.pi / (0.8 * 600 * k) / 40)
