@@ -87,7 +87,7 @@ class FireResult:
 
 
 # Why a block of iterations stopped.
-_CONVERGED, _MAX_STEPS, _REBUILD, _STUCK = 0, 1, 2, 3
+_CONVERGED, _MAX_STEPS, _REBUILD, _STUCK, _NONFINITE = 0, 1, 2, 3, 4
 # Float state st[...] and integer state ist[...] shared with the kernels.
 _DT, _ALPHA, _POWER, _V2, _F2, _FMAX2, _ENERGY, _D2MAX = range(8)
 _IT, _NPOS, _NNEG = range(3)
@@ -122,7 +122,7 @@ def _update_chunk(pos, vel, force, lo, hi, dt, keep, scale, back):
 
 
 @njit(cache=True)
-def _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly, lo, hi, part, c):
+def _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, lo, hi, part, c):
     """Forces of disks lo..hi-1 and their partial sums: F.v, |v|^2, |F|^2, energy,
     max |F_i|^2, max squared displacement since ``ref``."""
     inv_lx = 1.0 / lx
@@ -134,7 +134,8 @@ def _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly, lo, hi, part,
     fm = 0.0
     dm = 0.0
     for i in range(lo, hi):
-        fx, fy, e = particle_force(i, pos, diam, offsets, nbr, lx, ly, inv_lx, inv_ly)
+        fx, fy, e = particle_force(i, pos, diam, offsets, nbr, lx, ly, inv_lx, inv_ly,
+                                   wrap[i] != 0)
         force[i, 0] = fx
         force[i, 1] = fy
         vx = vel[i, 0]
@@ -226,27 +227,27 @@ def _decide(st, ist, prm):
 
 
 @njit(parallel=True, cache=True)
-def _forces_par(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st):
+def _forces_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st):
     n = pos.shape[0]
     nc = part.shape[0]
     for c in prange(nc):
-        _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly,
+        _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
                      c * n // nc, (c + 1) * n // nc, part, c)
     _combine(part, st)
 
 
 @njit(cache=True)
-def _forces_ser(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st):
+def _forces_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st):
     n = pos.shape[0]
     nc = part.shape[0]
     for c in range(nc):
-        _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly,
+        _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
                      c * n // nc, (c + 1) * n // nc, part, c)
     _combine(part, st)
 
 
 @njit(parallel=True, cache=True)
-def _steps_par(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st, ist, prm,
+def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, ist, prm,
                max_steps, tol, d2_limit):
     """Up to ``max_steps`` FIRE iterations; stops early at convergence (checked before each
     step), when the Verlet list became invalid (after the step), or when stuck."""
@@ -263,16 +264,18 @@ def _steps_par(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st, ist, 
             _update_chunk(pos, vel, force, c * n // nc, (c + 1) * n // nc, dt, keep, scale,
                           back)
         for c in prange(nc):
-            _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly,
+            _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
                          c * n // nc, (c + 1) * n // nc, part, c)
         _combine(part, st)
+        if not st[_FMAX2] <= 1e300 or not abs(st[_POWER]) <= 1e300:
+            return _NONFINITE
         if st[_D2MAX] > d2_limit:
             return _REBUILD
     return _MAX_STEPS
 
 
 @njit(cache=True)
-def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st, ist, prm,
+def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, ist, prm,
                max_steps, tol, d2_limit):
     """Serial twin of ``_steps_par`` (same chunks, same arithmetic, same results)."""
     n = pos.shape[0]
@@ -288,9 +291,11 @@ def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, lx, ly, part, st, ist, 
             _update_chunk(pos, vel, force, c * n // nc, (c + 1) * n // nc, dt, keep, scale,
                           back)
         for c in range(nc):
-            _force_chunk(pos, vel, force, ref, diam, offsets, nbr, lx, ly,
+            _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
                          c * n // nc, (c + 1) * n // nc, part, c)
         _combine(part, st)
+        if not st[_FMAX2] <= 1e300 or not abs(st[_POWER]) <= 1e300:
+            return _NONFINITE
         if st[_D2MAX] > d2_limit:
             return _REBUILD
     return _MAX_STEPS
@@ -324,8 +329,8 @@ class _Engine:
 
     def rebuild(self) -> None:
         self.pos[:] = self.box.wrap(self.pos)
-        self.offsets, self.nbr = build_neighbor_list(
-            self.pos, self.diam, self.box, self.skin, np.int32
+        self.offsets, self.nbr, self.wrap = build_neighbor_list(
+            self.pos, self.diam, self.box, self.skin, np.uint32, return_wrap=True
         )
         self.ref = self.pos.copy()
         self.builds += 1
@@ -333,7 +338,7 @@ class _Engine:
     def _args(self):
         b = self.box
         return (self.pos, self.vel, self.force, self.ref, self.diam, self.offsets, self.nbr,
-                b.lx, b.ly, self.part, self.st)
+                self.wrap, b.lx, b.ly, self.part, self.st)
 
     def evaluate(self) -> None:
         self._forces(*self._args())
@@ -388,6 +393,9 @@ def fire_iterate(
         if status == _STUCK:
             state.extra["stuck"] = True
             return
+        if status == _NONFINITE:
+            state.extra["nonfinite"] = True
+            return
         yield state
 
 
@@ -423,6 +431,10 @@ def fire_minimize(
         eng.sync(state)
         if status == _STUCK:
             state.extra["stuck"] = True
+            break
+        if status == _NONFINITE:
+            # NaN/inf forces (coincident disks, or an overflow): give up, not converged.
+            state.extra["nonfinite"] = True
             break
     return FireResult(
         positions=box.wrap(state.positions),

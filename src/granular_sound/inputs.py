@@ -30,7 +30,7 @@ def load_packing(
         msg = (f"{os.fspath(path)}: max |F|/m = {state.max_force:.3e} is above the tolerance "
                f"{tolerance:.1e} (not in mechanical equilibrium)")
         if not allow_relax:
-            raise InputError(msg + "; relax it first (drop --no-relax) or raise --tolerance")
+            raise InputError(msg + "; let the command relax it (--relax) or raise --tolerance")
         if echo:
             echo(msg + "; relaxing it with FIRE")
         try:

@@ -53,7 +53,11 @@ def _cell_sort(pos, lx, ly, ncx, ncy):
 @njit(cache=True)
 def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets, out,
               fill):
-    """Count (fill=False) or write (fill=True) the neighbours of particle ``i``."""
+    """Count (fill=False) or write (fill=True) the neighbours of particle ``i``.
+
+    Returns (count, wrapped): wrapped = 1 when a neighbour was found through the periodic
+    boundary (a stencil cell index that wrapped around), else 0.
+    """
     c = cell_of[i]
     cx = c % ncx
     cy = c // ncx
@@ -61,12 +65,20 @@ def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, off
     if fill:
         k = offsets[i]
     cnt = 0
+    wrapped = 0
     xi = pos[i, 0]
     yi = pos[i, 1]
+    di = diam[i]
+    inv_lx = 1.0 / lx
+    inv_ly = 1.0 / ly
     for ddy in range(-1, 2):
-        yy = (cy + ddy) % ncy
+        yy = cy + ddy
+        wy = yy < 0 or yy >= ncy
+        yy = yy % ncy
         for ddx in range(-1, 2):
-            xx = (cx + ddx) % ncx
+            xx = cx + ddx
+            wx = xx < 0 or xx >= ncx
+            xx = xx % ncx
             cc = yy * ncx + xx
             for p in range(start[cc], start[cc + 1]):
                 j = members[p]
@@ -74,39 +86,47 @@ def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, off
                     continue
                 dx = xi - pos[j, 0]
                 dy = yi - pos[j, 1]
-                dx -= lx * np.floor(dx / lx + 0.5)
-                dy -= ly * np.floor(dy / ly + 0.5)
-                rc = 0.5 * (diam[i] + diam[j]) + skin
+                dx -= lx * np.floor(dx * inv_lx + 0.5)
+                dy -= ly * np.floor(dy * inv_ly + 0.5)
+                rc = 0.5 * (di + diam[j]) + skin
                 if dx * dx + dy * dy < rc * rc:
+                    if wx or wy:
+                        wrapped = 1
                     if fill:
                         out[k] = j
                         k += 1
                     else:
                         cnt += 1
-    return cnt
+    return cnt, wrapped
 
 
 @njit(parallel=True, cache=True)
-def _scan_cells(pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets, out, fill):
-    """Count (fill=False: into offsets[i + 1]) or write (fill=True) every neighbour list."""
+def _scan_cells(pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets, out, fill,
+                wrap):
+    """Count (fill=False: into offsets[i + 1]) or write (fill=True, and the per-particle
+    wrap flags) every neighbour list."""
     n = pos.shape[0]
     for i in prange(n):
-        cnt = _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of,
-                        offsets, out, fill)
-        if not fill:
+        cnt, w = _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of,
+                           offsets, out, fill)
+        if fill:
+            wrap[i] = w
+        else:
             offsets[i + 1] = cnt
 
 
 @njit(cache=True)
 def _scan_cells_serial(pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets,
-                       out, fill):
+                       out, fill, wrap):
     """Serial twin of ``_scan_cells`` (same lists): a parallel region costs more than the
     whole scan at small N."""
     n = pos.shape[0]
     for i in range(n):
-        cnt = _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of,
-                        offsets, out, fill)
-        if not fill:
+        cnt, w = _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of,
+                           offsets, out, fill)
+        if fill:
+            wrap[i] = w
+        else:
             offsets[i + 1] = cnt
 
 
@@ -163,17 +183,26 @@ def neighbor_list(
 
 def build_neighbor_list(
     positions: np.ndarray, diameters: np.ndarray, box: Box, skin: float = 0.0,
-    index_dtype=np.int64,
-) -> tuple[np.ndarray, np.ndarray]:
+    index_dtype=np.int64, return_wrap: bool = False,
+):
     """``neighbor_list`` with a choice of index type for ``neighbors`` (offsets stay int64).
 
-    FIRE asks for int32 indices (when N < 2^31): the list is the largest array its force
-    pass streams every iteration, so halving it saves memory traffic and memory.
+    FIRE asks for uint32 indices (when N < 2^32): the list is the largest array its force
+    pass streams every iteration, so halving it saves memory and memory traffic, and
+    unsigned indices spare numba's negative-index fix-up in the gathers.
+
+    With ``return_wrap`` a third array ``wrap`` [n] (uint8) comes back: 0 means every
+    neighbour of i was found without crossing the periodic boundary. For positions
+    wrapped into the box that makes the raw difference x_i - x_j the minimum image for
+    all of i's pairs, for as long as no disk moves more than ``skin``: the caller may then
+    skip the minimum-image arithmetic (a third of the force cost). It is only set to 0 when
+    the box is at least 4 cells wide and longer than 2 (d_max + 2 skin), which is what that
+    guarantee needs.
     """
     pos = np.ascontiguousarray(positions, dtype=np.float64)
     diam = np.ascontiguousarray(diameters, dtype=np.float64)
     n = pos.shape[0]
-    if np.dtype(index_dtype) == np.int32 and n >= 2**31 - 1:
+    if np.dtype(index_dtype).itemsize == 4 and n >= 2**31 - 1:
         index_dtype = np.int64
     check_box_for_cutoff(box, diam, skin)
     rc_max = float(np.max(diam)) + skin
@@ -181,17 +210,23 @@ def build_neighbor_list(
     ncy = int(box.ly // rc_max)
     offsets = np.zeros(n + 1, dtype=np.int64)
     dummy = np.empty(0, dtype=index_dtype)
+    wrap = np.ones(n, dtype=np.uint8)
     if ncx >= 3 and ncy >= 3:
         start, members, cell_of = _cell_sort(pos, box.lx, box.ly, ncx, ncy)
         args = (pos, diam, skin, box.lx, box.ly, ncx, ncy, start, members, cell_of)
         scan = _scan_cells if n >= PARALLEL_MIN_N else _scan_cells_serial
-        scan(*args, offsets, dummy, False)
+        scan(*args, offsets, dummy, False, wrap)
         np.cumsum(offsets, out=offsets)
         out = np.empty(offsets[-1], dtype=index_dtype)
-        scan(*args, offsets, out, True)
+        scan(*args, offsets, out, True, wrap)
+        safe = min(ncx, ncy) >= 4 and min(box.lx, box.ly) > 2.0 * (rc_max + skin)
+        if not safe:
+            wrap[:] = 1
     else:
         _scan_all(pos, diam, skin, box.lx, box.ly, offsets, dummy, False)
         np.cumsum(offsets, out=offsets)
         out = np.empty(offsets[-1], dtype=index_dtype)
         _scan_all(pos, diam, skin, box.lx, box.ly, offsets, out, True)
+    if return_wrap:
+        return offsets, out, wrap
     return offsets, out
