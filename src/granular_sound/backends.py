@@ -13,13 +13,15 @@ A backend owns the contact data and the state arrays in its own memory and offer
   the sampled steps returned as a host array (see ``kernels.vv_steps``);
 - ``asarray`` / ``to_host``: moving blocks in and out.
 
-Only ``"numba"`` (CPU, :mod:`granular_sound.kernels`) exists now; an accelerator backend
-(JAX, torch) implements the same methods and is checked against the CPU one on the same
-input. Select one by name with :func:`get_backend`.
+``"numba"`` (CPU, :mod:`granular_sound.kernels`) is always there; ``"jax"``
+(:mod:`granular_sound.backends_jax`, CPU or GPU) when JAX is installed. An accelerator
+backend implements the same methods and is checked against the CPU one on the same input.
+Select one by name with :func:`get_backend`.
 """
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass
 
 import numpy as np
@@ -159,18 +161,34 @@ class NumbaBackend:
 
 
 _BACKENDS = {"numba": NumbaBackend}
+_OPTIONAL = {"jax": "jax"}  # backend name -> the package it needs (imported lazily)
+
+
+def _jax_backend():
+    from .backends_jax import JaxBackend
+
+    return JaxBackend()
+
+
+_FACTORIES = {"jax": _jax_backend}
 
 
 def available_backends() -> tuple[str, ...]:
-    return tuple(_BACKENDS)
+    """Names of the backends that can run here (optional ones only if installed)."""
+    return tuple(_BACKENDS) + tuple(k for k, pkg in _OPTIONAL.items()
+                                    if importlib.util.find_spec(pkg) is not None)
 
 
 def get_backend(name: str | object = "numba"):
     """The backend called ``name`` (or ``name`` itself if it is already a backend)."""
     if not isinstance(name, str):
         return name
-    try:
+    if name in _BACKENDS:
         return _BACKENDS[name]()
-    except KeyError:
-        raise InputError(f"backend {name!r}: available backends are "
-                         f"{', '.join(available_backends())}") from None
+    if name in _OPTIONAL:
+        if importlib.util.find_spec(_OPTIONAL[name]) is None:
+            raise InputError(f"backend {name!r} needs the {_OPTIONAL[name]} package, which is "
+                             f'not installed: pip install "granular-sound[{name}]"')
+        return _FACTORIES[name]()
+    raise InputError(f"backend {name!r}: available backends are "
+                     f"{', '.join(available_backends())}")

@@ -12,17 +12,14 @@ from numba import njit, prange
 from .box import Box
 
 
-@njit(cache=True)
-def particle_force(i, pos, diam, offsets, neighbors, lx, ly, inv_lx, inv_ly, wrap=True):
+@njit(cache=True, error_model="numpy")
+def particle_force(i, pos, diam, offsets, neighbors, lx, ly, inv_lx, inv_ly):
     """Force (fx, fy) on disk ``i`` and half its pair energies, over its neighbour list.
 
-    The one place the contact law is written: the public kernel below and FIRE's fused
-    step (fire.py) both call it, so they cannot drift apart. ``inv_lx = 1/lx`` (a multiply
-    in the minimum image instead of a divide). ``wrap=False`` skips the minimum image: the
-    caller guarantees that x_i - x_j already is the nearest image for all of i's pairs
-    (``neighbors.build_neighbor_list(..., return_wrap=True)``); the result is then the
-    same to the last bit, a third cheaper. Coincident disks (r = 0) give NaN forces
-    (numpy error model: no exception check in the loop).
+    The one place the contact law is written (with ``particle_force_nowrap``): the public
+    kernel below and FIRE's step (fire.py) call these, so they cannot drift apart.
+    ``inv_lx = 1/lx`` (a multiply in the minimum image instead of a divide). Coincident
+    disks (r = 0) give NaN forces (numpy error model: no exception check in the loop).
     """
     xi_ = pos[i, 0]
     yi_ = pos[i, 1]
@@ -30,34 +27,48 @@ def particle_force(i, pos, diam, offsets, neighbors, lx, ly, inv_lx, inv_ly, wra
     fx = 0.0
     fy = 0.0
     e = 0.0
-    if wrap:
-        for p in range(offsets[i], offsets[i + 1]):
-            j = neighbors[p]
-            dx = xi_ - pos[j, 0]
-            dy = yi_ - pos[j, 1]
-            dx -= lx * np.floor(dx * inv_lx + 0.5)
-            dy -= ly * np.floor(dy * inv_ly + 0.5)
-            s = 0.5 * (di + diam[j])
-            r = np.sqrt(dx * dx + dy * dy)
-            # Branch-free: pairs in the list but out of contact add exactly +-0.0. A branch
-            # on r < s is mispredicted for ~half the pairs of a random start (2x slower).
-            xi = max(s - r, 0.0)
-            c = xi / r
-            fx += c * dx
-            fy += c * dy
-            e += 0.25 * xi * xi
-    else:
-        for p in range(offsets[i], offsets[i + 1]):
-            j = neighbors[p]
-            dx = xi_ - pos[j, 0]
-            dy = yi_ - pos[j, 1]
-            s = 0.5 * (di + diam[j])
-            r = np.sqrt(dx * dx + dy * dy)
-            xi = max(s - r, 0.0)
-            c = xi / r
-            fx += c * dx
-            fy += c * dy
-            e += 0.25 * xi * xi
+    for p in range(offsets[i], offsets[i + 1]):
+        j = neighbors[p]
+        dx = xi_ - pos[j, 0]
+        dy = yi_ - pos[j, 1]
+        dx -= lx * np.floor(dx * inv_lx + 0.5)
+        dy -= ly * np.floor(dy * inv_ly + 0.5)
+        s = 0.5 * (di + diam[j])
+        r = np.sqrt(dx * dx + dy * dy)
+        # Branch-free: pairs in the list but out of contact add exactly +-0.0. A branch
+        # on r < s is mispredicted for ~half the pairs of a random start (2x slower).
+        xi = max(s - r, 0.0)
+        c = xi / r
+        fx += c * dx
+        fy += c * dy
+        e += 0.25 * xi * xi
+    return fx, fy, e
+
+
+@njit(cache=True, error_model="numpy")
+def particle_force_nowrap(i, pos, diam, offsets, neighbors):
+    """``particle_force`` without the minimum image, for a disk whose pairs all have
+    x_i - x_j as their nearest image (``neighbors.build_neighbor_list(...,
+    return_wrap=True)`` says which): the same result to the last bit, a third cheaper.
+    (One function with a flag instead of two was measured 1.7x slower: keep them apart.)
+    """
+    xi_ = pos[i, 0]
+    yi_ = pos[i, 1]
+    di = diam[i]
+    fx = 0.0
+    fy = 0.0
+    e = 0.0
+    for p in range(offsets[i], offsets[i + 1]):
+        j = neighbors[p]
+        dx = xi_ - pos[j, 0]
+        dy = yi_ - pos[j, 1]
+        s = 0.5 * (di + diam[j])
+        r = np.sqrt(dx * dx + dy * dy)
+        xi = max(s - r, 0.0)
+        c = xi / r
+        fx += c * dx
+        fy += c * dy
+        e += 0.25 * xi * xi
     return fx, fy, e
 
 

@@ -33,7 +33,7 @@ import numpy as np
 from numba import njit, prange
 
 from .box import Box
-from .energy import particle_force
+from .energy import particle_force, particle_force_nowrap
 from .neighbors import PARALLEL_MIN_N, build_neighbor_list
 
 # Below PARALLEL_MIN_N one thread is faster: a parallel region costs ~5-30 us to launch
@@ -43,10 +43,15 @@ from .neighbors import PARALLEL_MIN_N, build_neighbor_list
 @dataclass(frozen=True)
 class FireParams:
     """FIRE 2.0 parameters (times in t0). Defaults follow Guenole et al. (2020), Table 1,
-    with dt_start chosen for harmonic disks of unit stiffness and mass."""
+    with dt_start chosen for harmonic disks of unit stiffness and mass, and dt_max = 0.5
+    (not 10 dt_start = 1.0): the stiffest mode of a packing at phi = 0.9 has
+    omega_max^2 = 5.8 k_n/m (2/omega_max = 0.83), and with dt_max >= 0.6 FIRE keeps
+    overshooting, resetting and halving dt. dt_max = 0.5 took 6-12x fewer iterations to
+    1e-9 at phi = 0.85, 0.9 and 0.95 (N = 2048-16384, benchmarks/results_packing.md);
+    0.3-0.55 are all about as fast."""
 
     dt_start: float = 0.1
-    dt_max: float = 1.0
+    dt_max: float = 0.5
     dt_min: float = 0.002
     n_delay: int = 20
     f_inc: float = 1.1
@@ -134,8 +139,10 @@ def _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, lo, hi,
     fm = 0.0
     dm = 0.0
     for i in range(lo, hi):
-        fx, fy, e = particle_force(i, pos, diam, offsets, nbr, lx, ly, inv_lx, inv_ly,
-                                   wrap[i] != 0)
+        if wrap[i]:
+            fx, fy, e = particle_force(i, pos, diam, offsets, nbr, lx, ly, inv_lx, inv_ly)
+        else:
+            fx, fy, e = particle_force_nowrap(i, pos, diam, offsets, nbr)
         force[i, 0] = fx
         force[i, 1] = fy
         vx = vel[i, 0]

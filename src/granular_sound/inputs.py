@@ -7,7 +7,7 @@ import os
 from collections.abc import Callable
 
 from .errors import InputError
-from .io import load_configuration, load_rattlers
+from .io import load_configuration
 from .packing import MinimizationFailed, Packing, PackingState, analyse, relax
 
 
@@ -42,8 +42,4 @@ def load_packing(
             echo(f"relaxed: max |F|/m = {state.max_force:.3e}")
     elif echo:
         echo(f"{os.fspath(path)}: max |F|/m = {state.max_force:.3e} < {tolerance:.1e}")
-    stored = load_rattlers(path)
-    if stored is not None and len(stored) == packing.n and (stored != state.rattlers).any():
-        # NOTE: the stored mask is authoritative only if it agrees; recomputed otherwise.
-        pass
     return packing, state

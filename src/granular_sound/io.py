@@ -267,11 +267,3 @@ def load_configuration(path: str | os.PathLike) -> Packing:
     p = Path(path)
     fmt = detect_format(p)
     return {"hdf5": _load_hdf5, "gsd": _load_gsd, "xyz": _load_xyz}[fmt](p)
-
-
-def load_rattlers(path: str | os.PathLike) -> np.ndarray | None:
-    """The stored rattler mask of a package HDF5 file (None for other formats)."""
-    if detect_format(path) != "hdf5":
-        return None
-    with h5py.File(path, "r") as f:
-        return np.array(f["rattlers"], dtype=bool) if "rattlers" in f else None

@@ -27,30 +27,15 @@ def load_balanced(path: Path, relax: bool, tolerance: float, echo=None):
     unless ``relax``: then FIRE relaxes it (as ``inputs.load_packing`` does) and ``echo``
     is told the forces before and after.
     """
-    from ..io import load_configuration
-    from ..packing import MinimizationFailed, analyse
-    from ..packing import relax as fire_relax
+    from ..inputs import load_packing
 
     if not (isinstance(tolerance, float | int) and math.isfinite(tolerance) and tolerance > 0):
         raise InputError(f"--tolerance {tolerance!r}: must be a number > 0")
-    packing = load_configuration(path)
-    state = analyse(packing)
-    if state.max_force < tolerance:
-        return packing, state, False
-    msg = (f"{path}: max |F|/m = {state.max_force:.3e} is above the tolerance {tolerance:.1e}: "
-           "not in mechanical equilibrium")
-    if not relax:
-        raise InputError(msg + "; pass --relax to relax it with FIRE first, or raise --tolerance")
-    if echo:
-        echo(msg + "; relaxing it with FIRE")
-    try:
-        packing = fire_relax(packing, tolerance)
-    except MinimizationFailed as exc:
-        raise InputError(f"{path}: {exc}") from exc
-    state = analyse(packing)
-    if echo:
-        echo(f"relaxed: max |F|/m = {state.max_force:.3e}")
-    return packing, state, True
+    packing, state = load_packing(path, tolerance, allow_relax=relax, echo=None)
+    relaxed = "relaxed_iterations" in packing.metadata
+    if relaxed and echo:
+        echo(f"{path}: relaxed with FIRE to max |F|/m = {state.max_force:.3e}")
+    return packing, state, relaxed
 
 
 def _echo_err(message: str) -> None:
