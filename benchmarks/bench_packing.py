@@ -19,6 +19,7 @@ Examples::
     python benchmarks/bench_packing.py --n 4096 16384 --seeds 0 1 2 3
     python benchmarks/bench_packing.py --n 2097152 --json big.jsonl   # ~10 min on 2 cores
     python benchmarks/bench_packing.py --n 4096 --fire dt_max=1.0     # other FireParams
+    python benchmarks/bench_packing.py --n 2097152 --partial 2000     # cost/iteration, memory
 """
 
 from __future__ import annotations
@@ -76,6 +77,55 @@ def _child(n: int, seed: int, fire: list[str], tracemem: bool) -> dict:
     )
 
 
+def _child_partial(n: int, seed: int, fire: list[str], iterations: int) -> dict:
+    """The first ``iterations`` FIRE iterations of make_packing(n, seed): per-iteration cost
+    and peak memory at sizes too large to run to convergence here."""
+    import resource
+
+    import numba
+    import numpy as np
+
+    from granular_sound.fire import FireParams, fire_minimize
+    from granular_sound.ordering import morton_order
+    from granular_sound.packing import bidisperse_diameters, box_for, make_packing
+
+    kw = {}
+    for item in fire:
+        k, v = item.split("=")
+        kw[k] = type(getattr(FireParams(), k))(v)
+    params = FireParams(**kw)
+    t = time.perf_counter()
+    make_packing(64, seed=0, fire_params=params)
+    jit_s = time.perf_counter() - t
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t = time.perf_counter()
+    diam = bidisperse_diameters(n, 1.4, 0.5)  # exactly make_packing's initial state
+    box = box_for(diam, 0.9)
+    pos = np.random.default_rng(seed).random((n, 2)) * box.lengths
+    order = morton_order(pos, box)
+    setup_s = time.perf_counter() - t
+    marks = []
+
+    def observer(state):
+        marks.append((state.iteration, time.perf_counter(), state.neighbor_builds,
+                      state.max_force))
+
+    r = fire_minimize(pos[order], diam[order], box, 1e-9, iterations, params,
+                      observer=observer, observe_every=max(1, iterations // 10))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    # cost per iteration from the second half (past the first, denser neighbour lists)
+    (i0, t0, b0, _), (i1, t1, b1, f1) = marks[len(marks) // 2], marks[-1]
+    return dict(
+        n=n, seed=seed, threads=numba.get_num_threads(), fire=" ".join(fire) or "defaults",
+        partial_iterations=r.iterations, jit_s=round(jit_s, 3), setup_s=round(setup_s, 3),
+        time_s=round(r.wall_time, 3), neighbor_builds=r.neighbor_builds,
+        ns_per_it_particle=round((t1 - t0) / ((i1 - i0) * n) * 1e9, 2),
+        ns_per_it_particle_all=round(r.wall_time / (r.iterations * n) * 1e9, 2),
+        builds_second_half=b1 - b0, max_force=f1, rss_mib=round(rss, 1),
+        base_mib=round(base, 1),
+    )
+
+
 def _machine() -> str:
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
@@ -98,8 +148,15 @@ def main(argv=None) -> int:
     ap.add_argument("--cold-cache", action="store_true",
                     help="empty numba cache: jit_s is then the compile time")
     ap.add_argument("--no-tracemalloc", action="store_true")
+    ap.add_argument("--partial", type=int, metavar="ITERATIONS",
+                    help="run only this many FIRE iterations (per-iteration cost and "
+                         "memory at sizes too large to converge here, e.g. 2^21)")
     ap.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.child and a.partial:
+        rec = _child_partial(a.child[0], a.child[1], a.fire, a.partial)
+        print("RESULT " + json.dumps(rec), flush=True)
+        return 0
     if a.child:
         rec = _child(a.child[0], a.child[1], a.fire, not a.no_tracemalloc)
         print("RESULT " + json.dumps(rec), flush=True)
@@ -110,6 +167,10 @@ def main(argv=None) -> int:
     print(f"# {machine}, {os.cpu_count()} cpus, {a.threads} numba threads, {date}")
     cols = ("n", "seed", "time_s", "fire_s", "jit_s", "iterations", "neighbor_builds",
             "ns_per_it_particle", "rss_mib", "traced_mib", "z", "rattlers")
+    if a.partial:
+        cols = ("n", "seed", "partial_iterations", "time_s", "setup_s", "jit_s",
+                "neighbor_builds", "ns_per_it_particle", "ns_per_it_particle_all", "rss_mib",
+                "max_force")
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for n in a.n:
@@ -124,6 +185,8 @@ def main(argv=None) -> int:
                 cmd += ["--fire", *a.fire]
             if a.no_tracemalloc:
                 cmd.append("--no-tracemalloc")
+            if a.partial:
+                cmd += ["--partial", str(a.partial)]
             proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
             if cache is not None:
                 cache.cleanup()

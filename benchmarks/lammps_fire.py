@@ -61,7 +61,8 @@ def write_lammps(workdir: Path, pos, diam, box, dt: float, dt_max: float, tol: f
     with open(data, "w") as f:
         f.write("granular_sound initial configuration\n\n")
         f.write(f"{len(pos)} atoms\n2 atom types\n\n")
-        f.write(f"0.0 {float(box.lx)!r} xlo xhi\n0.0 {float(box.ly)!r} ylo yhi\n-0.5 0.5 zlo zhi\n\n")
+        f.write(f"0.0 {float(box.lx)!r} xlo xhi\n0.0 {float(box.ly)!r} ylo yhi\n")
+        f.write("-0.5 0.5 zlo zhi\n\n")
         f.write("Atoms # atomic\n\n")
         for k in range(len(pos)):
             f.write(f"{k + 1} {types[k]} {float(pos[k, 0])!r} {float(pos[k, 1])!r} 0.0\n")
@@ -125,7 +126,7 @@ def max_force_from_dump(path: Path, box) -> tuple[float, float]:
     return float(f_lmp), float(np.sqrt((f**2).sum(1)).max())
 
 
-def run_lammps(prefix: Path, mode: str, workdir: Path, inp: Path) -> dict:
+def run_lammps(prefix: Path, mode: str, workdir: Path, inp: Path, timeout: float) -> dict:
     env = dict(os.environ)
     env["LD_LIBRARY_PATH"] = f"{prefix / 'lib'}:{env.get('LD_LIBRARY_PATH', '')}"
     lmp = str(prefix / "bin" / "lmp")
@@ -143,7 +144,12 @@ def run_lammps(prefix: Path, mode: str, workdir: Path, inp: Path) -> dict:
     else:
         raise ValueError(mode)
     t = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=workdir, env=env, capture_output=True, text=True)
+    try:
+        proc = subprocess.run(cmd, cwd=workdir, env=env, capture_output=True, text=True,
+                              timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return dict(wall_s=timeout, stop=f"killed after {timeout:g} s", cmd=" ".join(cmd),
+                    timed_out=True)
     wall = time.perf_counter() - t
     if proc.returncode != 0:
         tail = (log.read_text()[-2000:] if log.exists() else "") + proc.stderr[-2000:]
@@ -170,6 +176,8 @@ print("RESULT " + json.dumps(dict(wall_s=time.perf_counter() - t, iterations=r.i
 """
     env = dict(os.environ, NUMBA_NUM_THREADS=str(threads))
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr[-2000:])
     lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
     if not lines:
         raise RuntimeError(proc.stderr[-2000:])
@@ -192,6 +200,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", help="append one JSON line per run")
     ap.add_argument("--keep", help="keep the LAMMPS files in this folder")
+    ap.add_argument("--timeout", type=float, default=1800.0, help="per LAMMPS run (s)")
     a = ap.parse_args(argv)
 
     print("| N | dt_max | code | command | wall s | loop s | iterations | builds | "
@@ -206,9 +215,12 @@ def main(argv=None) -> int:
                     wd = Path(a.keep) / f"n{n}_dtmax{dt_max}_{mode}" if a.keep else Path(tmp)
                     wd.mkdir(parents=True, exist_ok=True)
                     inp = write_lammps(wd, pos, diam, box, a.dt, dt_max, a.tol)
-                    rec = run_lammps(a.prefix, mode, wd, inp)
-                    rec["max_force_lammps"], rec["max_force"] = max_force_from_dump(
-                        wd / "final.dump", box)
+                    rec = run_lammps(a.prefix, mode, wd, inp, a.timeout)
+                    if not rec.get("timed_out"):
+                        rec["max_force_lammps"], rec["max_force"] = max_force_from_dump(
+                            wd / "final.dump", box)
+                    else:
+                        rec["max_force"] = float("nan")
                 rec.update(code="lammps", mode=mode, n=n, seed=a.seed, dt_max=dt_max)
                 recs.append(rec)
             if a.ours:

@@ -42,16 +42,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import lax
 from numba import njit, prange
 
 from . import kernels
 from .backends import OperatorData, StepState
 from .errors import InputError
-
-import jax
-import jax.numpy as jnp
-from jax import lax
 
 __all__ = ["JaxBackend", "JaxOperatorData", "padded_table", "enable_x64", "RECORD_BUFFER"]
 
@@ -98,7 +97,10 @@ def padded_table(offsets: np.ndarray, neighbors: np.ndarray,
     if n >= 2**31 - 1:
         raise InputError(f"N = {n}: the jax backend indexes particles with int32")
     z_max = max(1, int(np.diff(offsets).max())) if n else 1
-    cols = np.ascontiguousarray(np.array(columns, dtype=np.float64).reshape(len(columns), -1))
+    m = len(neighbors)
+    cols = np.empty((len(columns), m), dtype=np.float64)
+    for c, col in enumerate(columns):
+        cols[c] = col
     nbr = np.empty((z_max, n), dtype=np.int32)
     out = np.empty((len(columns), z_max, n), dtype=np.float64)
     _pad_rows(offsets, np.ascontiguousarray(neighbors, dtype=np.int32), cols, z_max, nbr, out)
@@ -158,6 +160,45 @@ def _contact_pass(tab, q, vp, eta, damped: bool, energy: bool):
         if energy:
             pe = pe + (ndq * ndq - ae * tdq * tdq)
     return fx, fy, pw, pe
+
+
+def _contact_pass_stacked(tab, q, vp, eta, damped: bool, energy: bool):
+    """As :func:`_contact_pass` (``contact_sum="stacked"``): all terms of a contact are
+    stacked into [z, n, terms, nb] and summed over the table's slots in one reduction, so
+    the gathers feed a single fused reduction (an alternative for GPUs; on the CPU XLA
+    materialises the stack and it is 3-10x slower than the loop)."""
+    nbr, nx, ny, a = tab
+    ex = nx[:, :, None]  # [z, n, 1]
+    ey = ny[:, :, None]
+    ae = a[:, :, None]
+    qj = _gather(q, nbr)  # [z, n, 2, nb]
+    dqx = q[None, :, 0] - qj[:, :, 0]
+    dqy = q[None, :, 1] - qj[:, :, 1]
+    ndq = ex * dqx + ey * dqy
+    tdq = ex * dqy - ey * dqx
+    sn = ndq
+    terms = []
+    if damped:
+        vj = _gather(vp, nbr)
+        dvn = (vp[None, :, 0] - vj[:, :, 0]) * ex + (vp[None, :, 1] - vj[:, :, 1]) * ey
+        edv = eta * dvn
+        sn = ndq + edv
+        terms.append(edv * dvn)
+    at = ae * tdq
+    terms = [-(sn * ex + at * ey), -(sn * ey - at * ex)] + terms
+    if energy:
+        terms.append(ndq * ndq - ae * tdq * tdq)
+    total = jnp.sum(jnp.stack(terms, axis=2), axis=0)  # [n, n_terms, nb]
+    fx, fy = total[:, 0], total[:, 1]
+    pw = total[:, 2] if damped else None
+    pe = total[:, -1] if energy else None
+    return fx, fy, pw, pe
+
+
+def _contacts(tab, q, vp, eta, damped, energy, contact_sum):
+    if contact_sum == "stacked":
+        return _contact_pass_stacked(tab, q, vp, eta, damped, energy)
+    return _contact_pass(tab, q, vp, eta, damped, energy)
 
 
 @jax.jit
@@ -242,26 +283,42 @@ def _record_step(carry, tab, eta, h, ph_c, ph_s, kv, damped, fixed):
     return (qn, vp, w, diss, pprev), rec
 
 
-@partial(jax.jit, static_argnames=("damped", "fixed", "n_buf"))
+def _plain_steps(m, carry, tab, eta, h, damped, unroll):
+    """m plain steps: m // unroll loop trips of ``unroll`` steps, then m % unroll single
+    steps (on a GPU every trip of a device loop costs a host round trip for its
+    predicate, which is comparable to a whole step at N <= 2^16)."""
+
+    def one(_, c):
+        return _plain_step(c, tab, eta, h, damped)
+
+    if unroll > 1:
+        def many(_, c):
+            for _u in range(unroll):
+                c = _plain_step(c, tab, eta, h, damped)
+            return c
+
+        carry = lax.fori_loop(0, m // unroll, many, carry)
+        m = m % unroll
+    return lax.fori_loop(0, m, one, carry)
+
+
+@partial(jax.jit, static_argnames=("damped", "fixed", "n_buf", "unroll"))
 def _advance(tab, q, vp, w, diss, pprev, eta, h, ph_c, ph_s, kv, n_first, n_rec, s, n_last,
-             damped, fixed, n_buf):
+             damped, fixed, n_buf, unroll):
     """n_first plain steps, then n_rec times (a record step, s - 1 plain steps before each
     but the first), then n_last plain steps. Returns the new state and the records."""
-
-    def plain(_, c):
-        return _plain_step(c, tab, eta, h, damped)
 
     def segment(r, cr):
         c, recs = cr
         m = jnp.where(r == 0, n_first, s - 1)
-        c = lax.fori_loop(0, m, plain, c)
+        c = _plain_steps(m, c, tab, eta, h, damped, unroll)
         c, rec = _record_step(c, tab, eta, h, ph_c, ph_s, kv, damped, fixed)
         return c, lax.dynamic_update_index_in_dim(recs, rec, r, 0)
 
     recs = jnp.zeros((n_buf, kernels.N_REC_FIELDS, q.shape[2]), dtype=q.dtype)
     carry = (q, vp, w, diss, pprev)
     carry, recs = lax.fori_loop(0, n_rec, segment, (carry, recs))
-    carry = lax.fori_loop(0, n_last, plain, carry)
+    carry = _plain_steps(n_last, carry, tab, eta, h, damped, unroll)
     return carry, recs
 
 
@@ -276,16 +333,22 @@ def _snapshot(tab, q, vp, w, eta, h, damped):
 class JaxBackend:
     """Backend on the default JAX device (GPU if present, else CPU).
 
-    ``dtype``: "float64" (default; enables ``jax_enable_x64``) or "float32". Methods and
-    semantics as :class:`granular_sound.backends.NumbaBackend`; the host arrays it returns
-    (records, dots, Fourier sums) are float64 whatever the device dtype.
+    ``dtype``: "float64" (default; enables ``jax_enable_x64``) or "float32". ``unroll``:
+    plain steps per trip of the device loop (None: 4 on an accelerator, 1 on the CPU).
+    Methods and semantics as :class:`granular_sound.backends.NumbaBackend`; the host arrays
+    it returns (records, dots, Fourier sums) are float64 whatever the device dtype.
     """
 
     name = "jax"
 
-    def __init__(self, dtype: str = "float64"):
+    def __init__(self, dtype: str = "float64", unroll: int | None = None):
         if dtype not in DTYPES:
             raise InputError(f"dtype {dtype!r}: the jax backend accepts {', '.join(DTYPES)}")
+        if unroll is None:
+            unroll = 1 if jax.default_backend() == "cpu" else 4
+        if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
+            raise InputError(f"unroll = {unroll!r}: must be an integer >= 1")
+        self.unroll = unroll
         if dtype == "float64":
             enable_x64()
         self.dtype = jnp.dtype(dtype)
@@ -413,7 +476,8 @@ class JaxBackend:
                 p_next = last_rec + n_last
             carry, buf = _advance(tab, state.q, state.vp, state.w, state.diss,
                                   state.pow_prev, eta, h, ph_c, ph_s, kv, n_first, n_rec, s,
-                                  n_last, damped=damped, fixed=fixed, n_buf=RECORD_BUFFER)
+                                  n_last, damped=damped, fixed=fixed, n_buf=RECORD_BUFFER,
+                                  unroll=self.unroll)
             state.q, state.vp, state.w, state.diss, state.pow_prev = carry
             state.step = p_next
             if n_rec:

@@ -104,7 +104,7 @@ def fig2_vaf(ds, stem, k_target: float = 2.93, fit_eps=(0.0, 0.2)):
     kval = float(ds["k"].values[ik])
     eps = np.asarray(ds["eps"].values, dtype=float)
     with paper_style() as plt:
-        fig, axes = plt.subplots(2, 1, figsize=(3.4, 4.6), sharex=True)
+        fig, axes = plt.subplots(2, 1, figsize=(3.4, 4.6))
         for ax, pol, lab in zip(axes, ("L", "T"), "ab", strict=True):
             if pol not in [str(p) for p in ds["pol"].values]:
                 continue
@@ -114,16 +114,20 @@ def fig2_vaf(ds, stem, k_target: float = 2.93, fit_eps=(0.0, 0.2)):
                 t, c = _curve(ds, "vaf", ie, ip, ik)
                 if not len(t):
                     continue
-                ax.plot(t, c, "o", ms=2.2, mfc="none", mew=0.5, color=f"C{ie % 9}",
-                        label=f"eps = {e:g}")
-                fit_e = any(abs(e - f) < 1e-12 for f in fit_eps)
                 om = float(ds["fit_omega"].values[ie, ip, ik])
                 ga = float(ds["fit_gamma"].values[ie, ip, ik])
+                if ie == 0 and np.isfinite(om) and om > 0:
+                    t_end = min(t[-1], 8 * 2 * np.pi / om)  # eight periods at the first eps
+                elif t_end == 0.0:
+                    t_end = t[-1]
+                shown = t <= t_end
+                every = max(1, int(shown.sum()) // 150)
+                ax.plot(t[shown][::every], c[shown][::every], "o", ms=2.2, mfc="none", mew=0.5,
+                        color=f"C{ie % 9}", label=f"eps = {e:g}")
+                fit_e = any(abs(e - f) < 1e-12 for f in fit_eps)
                 if fit_e and np.isfinite(om) and np.isfinite(ga):
-                    tt = np.linspace(0, t[-1], 400)
+                    tt = np.linspace(0, t_end, 600)
                     ax.plot(tt, np.exp(-ga * tt) * np.cos(om * tt), "-", color=f"C{ie % 9}")
-                t_end = max(t_end, min(t[-1], 12 * 2 * np.pi / max(om, 1e-3)
-                                       if np.isfinite(om) else t[-1]))
             ax.axhline(0, color="0.7", lw=0.5)
             ax.set_ylabel(f"C_{pol}(k, t)")
             ax.set_title(f"({lab}) {pol} mode, k = {kval:.3f} / d0", loc="left")

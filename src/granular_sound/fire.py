@@ -19,7 +19,12 @@ Performance notes (measured in benchmarks/results_packing.md):
   |v + dt F|^2 = |v|^2 + 2 dt F.v + dt^2 |F|^2, so no third pass is needed.
 - Sums run over a fixed number of contiguous chunks that depends on N only, and are
   added in chunk order: the result is bit-identical whatever the number of threads,
-  and the serial and parallel drivers (chosen by N) give the same numbers.
+  and the serial and parallel drivers give the same numbers. From PARALLEL_MIN_N disks on
+  the engine times both and runs the faster (``_Engine``): on a shared, loaded machine the
+  parallel one can be many times slower than one thread.
+- The contact loop skips the minimum-image arithmetic for disks none of whose pairs
+  crosses the periodic boundary (all but ~1-2 % of them; exact, see energy.py), and the
+  Verlet list holds uint32 indices.
 """
 
 from __future__ import annotations
@@ -309,7 +314,22 @@ def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st,
 
 
 class _Engine:
-    """The arrays of one minimisation and the Verlet list (rebuilt when a disk moved skin/2)."""
+    """The arrays of one minimisation and the Verlet list (rebuilt when a disk moved skin/2).
+
+    From ``PARALLEL_MIN_N`` disks on (and with more than one numba thread) it picks, while
+    it runs, the faster of the serial and the parallel kernels: it times blocks of
+    ``BLOCK`` iterations and tries the other kind for ``PROBE`` iterations now and then
+    (after ``PROBE_EVERY`` blocks, an interval that doubles each time the probe loses). On a
+    dedicated machine the parallel kernels win from N ~ 10^4 on; on a shared, loaded one
+    (other processes on the same cores) every barrier can wait for a descheduled thread,
+    and we measured them 3-4x slower than one thread even at N = 65536. Both kinds give
+    the same numbers to the last bit, so the choice never changes the result.
+    """
+
+    BLOCK = 32
+    PROBE = 4
+    PROBE_EVERY = 16
+    PROBE_EVERY_MAX = 4096
 
     def __init__(self, positions, diameters, box: Box, p: FireParams):
         self.pos = np.ascontiguousarray(positions, dtype=np.float64).copy()
@@ -327,9 +347,14 @@ class _Engine:
         self.ist = np.zeros(3, dtype=np.int64)
         self.prm = np.array([p.dt_max, p.dt_min, p.n_delay, p.f_inc, p.f_dec, p.alpha_start,
                              p.f_alpha, p.n_negative_max], dtype=np.float64)
-        parallel = n >= PARALLEL_MIN_N and numba.get_num_threads() > 1
-        self._forces = _forces_par if parallel else _forces_ser
-        self._steps = _steps_par if parallel else _steps_ser
+        self.auto = n >= PARALLEL_MIN_N and numba.get_num_threads() > 1
+        self.mode = 1 if self.auto else 0  # 0 serial, 1 parallel
+        self.cost = [None, None]  # seconds per iteration, running estimate per mode
+        self.next_probe = self.PROBE_EVERY
+        self.interval = self.PROBE_EVERY
+        self.probing = False
+        self.warm = [False, False]
+        self.blocks = 0
         self.builds = 0
         self.rebuild()
         self.evaluate()
@@ -337,7 +362,8 @@ class _Engine:
     def rebuild(self) -> None:
         self.pos[:] = self.box.wrap(self.pos)
         self.offsets, self.nbr, self.wrap = build_neighbor_list(
-            self.pos, self.diam, self.box, self.skin, np.uint32, return_wrap=True
+            self.pos, self.diam, self.box, self.skin, np.uint32, return_wrap=True,
+            parallel=self.mode == 1,
         )
         self.ref = self.pos.copy()
         self.builds += 1
@@ -348,20 +374,61 @@ class _Engine:
                 self.wrap, b.lx, b.ly, self.part, self.st)
 
     def evaluate(self) -> None:
-        self._forces(*self._args())
+        (_forces_par if self.mode == 1 else _forces_ser)(*self._args())
+
+    def _choose(self) -> int:
+        """Pick the mode of the next block (the cheaper one, the other now and then) and
+        return the block length."""
+        self.blocks += 1
+        self.probing = False
+        if self.cost[1] is None:
+            self.mode = 1
+            return self.PROBE
+        elif self.cost[0] is None:
+            self.mode = 0
+            return self.PROBE
+        else:
+            best = 0 if self.cost[0] <= self.cost[1] else 1
+            self.mode = best
+            if self.blocks >= self.next_probe:
+                self.mode = 1 - best
+                self.probing = True
+                return self.PROBE
+        return self.BLOCK
+
+    def _measured(self, c: float) -> None:
+        if not self.warm[self.mode]:  # the first call may load or compile the kernel
+            self.warm[self.mode] = True
+            return
+        old = self.cost[self.mode]
+        self.cost[self.mode] = c if old is None else 0.5 * (old + c)
+        if self.probing:
+            other = self.cost[1 - self.mode]
+            lost = other is not None and self.cost[self.mode] > other
+            self.interval = min(2 * self.interval, self.PROBE_EVERY_MAX) if lost else \
+                self.PROBE_EVERY
+            self.next_probe = self.blocks + self.interval
 
     def advance(self, max_steps: int, tol: float) -> int:
         """Run up to ``max_steps`` iterations (rebuilding the list as needed)."""
         done = 0
         while done < max_steps:
+            todo = max_steps - done
+            if self.auto:
+                todo = min(todo, self._choose())
+            steps = _steps_par if self.mode == 1 else _steps_ser
             it0 = int(self.ist[_IT])
-            status = self._steps(*self._args(), self.ist, self.prm, max_steps - done,
-                                 tol, self.d2_limit)
-            done += int(self.ist[_IT]) - it0
-            if status != _REBUILD:
+            t0 = time.perf_counter()
+            status = steps(*self._args(), self.ist, self.prm, todo, tol, self.d2_limit)
+            k = int(self.ist[_IT]) - it0
+            if self.auto and k > 0:
+                self._measured((time.perf_counter() - t0) / k)
+            done += k
+            if status == _REBUILD:
+                self.rebuild()
+                self.evaluate()
+            elif status != _MAX_STEPS:
                 return status
-            self.rebuild()
-            self.evaluate()
         return _MAX_STEPS
 
     def sync(self, state: FireState) -> None:
@@ -415,13 +482,19 @@ def fire_minimize(
     params: FireParams | None = None,
     observer: Callable[[FireState], None] | None = None,
     observe_every: int = 1000,
+    backend: str = "numba",
 ) -> FireResult:
     """Minimise the harmonic energy until max_i |F_i|/m < ``tolerance`` (d0/t0^2).
 
     Returns the relaxed positions wrapped into the box. ``converged`` is False when the
     iteration budget ran out first (the caller decides whether that is an error).
     ``observer`` is called every ``observe_every`` iterations (iteration 0 included).
+    ``backend``: "numba" (these kernels) or "jax" (``fire_jax``: the same algorithm on a
+    JAX device; not bit-identical to numba).
     """
+    if backend != "numba":
+        return _other_backend(backend)(positions, diameters, box, tolerance, max_iterations,
+                                       params, observer, observe_every)
     t0 = time.perf_counter()
     eng = _Engine(positions, diameters, box, params or FireParams())
     state = eng.new_state()
@@ -452,3 +525,19 @@ def fire_minimize(
         wall_time=time.perf_counter() - t0,
         neighbor_builds=state.neighbor_builds,
     )
+
+
+def _other_backend(backend: str):
+    """``fire_minimize`` of a non-numba backend (InputError if unknown or not installed)."""
+    import importlib.util
+
+    from .errors import InputError
+
+    if backend != "jax":
+        raise InputError(f"FIRE backend {backend!r}: accepted are numba, jax")
+    if importlib.util.find_spec("jax") is None:
+        raise InputError('FIRE backend "jax" needs the jax package, which is not installed: '
+                         'pip install "granular-sound[jax]"')
+    from .fire_jax import fire_minimize as jax_fire_minimize
+
+    return jax_fire_minimize

@@ -183,7 +183,7 @@ def neighbor_list(
 
 def build_neighbor_list(
     positions: np.ndarray, diameters: np.ndarray, box: Box, skin: float = 0.0,
-    index_dtype=np.int64, return_wrap: bool = False,
+    index_dtype=np.int64, return_wrap: bool = False, parallel: bool | None = None,
 ):
     """``neighbor_list`` with a choice of index type for ``neighbors`` (offsets stay int64).
 
@@ -197,7 +197,8 @@ def build_neighbor_list(
     all of i's pairs, for as long as no disk moves more than ``skin``: the caller may then
     skip the minimum-image arithmetic (a third of the force cost). It is only set to 0 when
     the box is at least 4 cells wide and longer than 2 (d_max + 2 skin), which is what that
-    guarantee needs.
+    guarantee needs. ``parallel`` forces the parallel or the serial scan (the same lists);
+    by default it is parallel from PARALLEL_MIN_N disks on.
     """
     pos = np.ascontiguousarray(positions, dtype=np.float64)
     diam = np.ascontiguousarray(diameters, dtype=np.float64)
@@ -214,7 +215,9 @@ def build_neighbor_list(
     if ncx >= 3 and ncy >= 3:
         start, members, cell_of = _cell_sort(pos, box.lx, box.ly, ncx, ncy)
         args = (pos, diam, skin, box.lx, box.ly, ncx, ncy, start, members, cell_of)
-        scan = _scan_cells if n >= PARALLEL_MIN_N else _scan_cells_serial
+        if parallel is None:
+            parallel = n >= PARALLEL_MIN_N
+        scan = _scan_cells if parallel else _scan_cells_serial
         scan(*args, offsets, dummy, False, wrap)
         np.cumsum(offsets, out=offsets)
         out = np.empty(offsets[-1], dtype=index_dtype)

@@ -154,12 +154,15 @@ def make_packing(
     max_iterations: int = 2_000_000,
     fire_params: FireParams | None = None,
     observer: Callable[[FireState], None] | None = None,
+    backend: str = "numba",
 ) -> Packing:
     """A packing relaxed by FIRE 2.0 from uniformly random positions drawn from ``seed``.
 
     The same seed and parameters give a bit-identical packing on the same machine
     (and the same number of threads). Particles come out in Morton order.
-    Raises ``MinimizationFailed`` when ``max_iterations`` is not enough.
+    Raises ``MinimizationFailed`` when ``max_iterations`` is not enough. ``backend``:
+    "numba" or "jax" (FIRE on a JAX device, ``fire_jax``; a different, equally relaxed
+    packing from the same start).
     """
     validate_packing_parameters(
         n, phi, size_ratio, fraction_large, aspect_ratio, tolerance, max_iterations
@@ -173,7 +176,8 @@ def make_packing(
     pos, diam = pos[order], diam[order]
     t0 = time.perf_counter()
     result = fire_minimize(
-        pos, diam, box, tolerance, max_iterations, fire_params, observer=observer
+        pos, diam, box, tolerance, max_iterations, fire_params, observer=observer,
+        backend=backend,
     )
     if not result.converged:
         raise MinimizationFailed(
@@ -198,13 +202,18 @@ def make_packing(
         minimizer="FIRE 2.0 (semi-implicit Euler)",
         version=__version__,
     )
+    if backend != "numba":
+        packing.metadata["fire_backend"] = str(backend)
     return packing
 
 
-def relax(packing: Packing, tolerance: float = 1e-9, max_iterations: int = 2_000_000) -> Packing:
-    """Relax a configuration (e.g. a file made elsewhere) by FIRE to ``tolerance``."""
+def relax(packing: Packing, tolerance: float = 1e-9, max_iterations: int = 2_000_000,
+          backend: str = "numba") -> Packing:
+    """Relax a configuration (e.g. a file made elsewhere) by FIRE to ``tolerance``
+    (``backend`` as in :func:`make_packing`)."""
     result = fire_minimize(
-        packing.positions, packing.diameters, packing.box, tolerance, max_iterations
+        packing.positions, packing.diameters, packing.box, tolerance, max_iterations,
+        backend=backend,
     )
     if not result.converged:
         raise MinimizationFailed(

@@ -111,6 +111,7 @@ def study_timestep(cfg: dict, eps: float) -> float:
 
 
 LAMBDA_BOUND = 8.0
+V_T_ESTIMATE = 0.30  # transverse sound speed at phi = 0.9 (moduli of N = 8192 samples)
 
 
 def task_simulate(packing_file: str, mods: list[dict], eps: float, k_index: int, cfg: dict,
@@ -158,10 +159,10 @@ def task_fig1(cfg: dict, out: str, threads: int | None = None) -> str:
     st = analyse(p)
     save_packing(Path(out).parent / "packing.h5", p, st)
     k = 2 * math.pi * cfg["fig1_k_index"] / p.box.lx
-    period = 2 * math.pi / (0.45 * k)  # rough T period; the figure shows the decay
+    period = 2 * math.pi / (V_T_ESTIMATE * k)  # the T period: snapshots near velocity maxima
     dt = study_timestep(cfg, cfg["fig1_eps"])
     every = max(1, int(round(min(period / 40, 1.0) / dt)))
-    times = [0.0, 0.5 * period, 2.0 * period, 6.0 * period]
+    times = [0.0, 1.0 * period, 3.0 * period, 8.0 * period]
     times = [round(t / (dt * every)) * dt * every for t in times]
     simulate(p, st, eps=cfg["fig1_eps"], modes=[Mode(cfg["fig1_k_index"], "T", "x")],
              t_max=times[-1], dt=dt, sample_every=every, amplitude=cfg["amplitude"],

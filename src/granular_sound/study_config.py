@@ -164,7 +164,7 @@ PAPER_EPS = [0.0, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0]
 PRESETS: dict[str, StudyConfig] = {}
 PRESETS["tiny"] = _preset("tiny", 1024, 2, [0.0, 0.2, 1.0], 5, periods=6.0, t_cap=600.0,
                           fig1_n=512)
-PRESETS["small"] = _preset("small", 8192, 3, [0.0, 0.1, 0.2, 0.5, 1.0], 11)
+PRESETS["small"] = _preset("small", 8192, 3, [0.0, 0.1, 0.2, 0.5, 1.0], 11, periods=6.0)
 PRESETS["medium"] = _preset("medium", 2**18, 2, PAPER_EPS, 18, t_cap=20000.0)
 PRESETS["paper"] = _preset("paper", 2**21, 2, PAPER_EPS, 24, t_cap=40000.0)
 
