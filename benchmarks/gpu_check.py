@@ -147,6 +147,8 @@ def section_device(rep: Report) -> None:
         info["numba_threads"] = f"unavailable: {exc}"
     rep.say(f"device: {info['device']} ({info['n_devices']} device(s)), jax {info['jax']}, "
             f"host cpus {info['host_cpus']}")
+    if d.platform == "cpu" and not rep.data["arguments"]["quick"]:
+        rep.say("WARNING: JAX sees no accelerator; the numbers below are for the CPU")
     rep.section("device", info)
 
 
@@ -189,8 +191,10 @@ def section_base_packing(rep: Report, n: int, seed: int):
 
 
 def _rel(a, b, name: str) -> float:
+    """max |a - b| relative to max |u| of the four u_* fields, or to max |a| (energies)."""
     x, y = a[name].values, b[name].values
-    scale = np.abs(x).max()
+    scale = (max(np.abs(a[f].values).max() for f in RECORD_FIELDS[:4])
+             if name.startswith("u_") else np.abs(x).max())
     return float(np.abs(x - y).max() / scale) if scale > 0 else float(np.abs(y).max())
 
 
@@ -285,6 +289,7 @@ def section_timings(rep: Report, base, sizes: list[int], bandwidth: float, min_t
              (f64, 4, 0.2, 10, "main"), (f32, 4, 0.2, None, "main")]
     if f64.unroll != 1:
         cases.append((JaxBackend(unroll=1), 4, 0.2, None, "unroll1"))
+    cases.append((JaxBackend(contact_sum="stacked"), 4, 0.2, None, "stacked"))
     for n in sizes:
         if rep.left() < 60:
             rep.say(f"timings: skipping N = {n} and beyond (budget)")
@@ -305,8 +310,14 @@ def section_timings(rep: Report, base, sizes: list[int], bandwidth: float, min_t
                 rep.say("timings: budget reached")
                 break
             t = time.perf_counter()
-            per, steps = time_per_step(be, op, packing, nb, eps, min_time,
-                                       every if every else 1 << 40)
+            try:
+                per, steps = time_per_step(be, op, packing, nb, eps, min_time,
+                                           every if every else 1 << 40)
+            except Exception as exc:  # noqa: BLE001 - one case failing keeps the others
+                rep.say(f"  {be.name} {case} nb {nb} eps {eps:g}: FAILED {exc!r}")
+                rows.append({"n": n, "backend": be.name, "case": case, "nb": nb,
+                             "eps": eps, "record_every": every, "error": repr(exc)})
+                continue
             if case == "host":  # the CSR layout of the numba kernels
                 nbytes = op.nbytes + (6 if eps > 0 else 4) * op.n * 2 * nb * 8
             else:
@@ -321,7 +332,7 @@ def section_timings(rep: Report, base, sizes: list[int], bandwidth: float, min_t
                    "steps_timed": steps, "wall_with_compile_s": time.perf_counter() - t}
             rows.append(row)
             frac = row["fraction_of_copy_bw"]
-            rep.say(f"  {be.name:12s} unroll {row['unroll']} nb {nb} eps {eps:g} rec "
+            rep.say(f"  {be.name:12s} {case:8s} unroll {row['unroll']} nb {nb} eps {eps:g} rec "
                     f"{every or '-'}: {per * 1e6:9.1f} us/step, {nbytes / 1e6:7.1f} MB/step, "
                     f"{row['GBps']:6.1f} GB/s"
                     + (f" = {frac:.2f} x device copy" if frac is not None else " (host)")
@@ -358,7 +369,7 @@ def section_projection(rep: Report, rows: list[dict], v_l: float, v_t: float) ->
            "steps_per_block_max": max(b["steps"] for b in blocks)}
 
     def pick(backend, nb_, eps, every=None):
-        c = [r for r in rows if r["backend"] == backend and r["nb"] == nb_
+        c = [r for r in rows if "error" not in r and r["backend"] == backend and r["nb"] == nb_
              and r["eps"] == eps and r["record_every"] == every and r["case"] == "main"]
         return max(c, key=lambda r: r["n"]) if c else None
 
@@ -418,7 +429,7 @@ def section_fire_large(rep: Report, n: int, seed: int, margin: float) -> None:
     status = None
     log = []
     while time.perf_counter() - t < budget:
-        status = eng.advance(20000, tol)
+        status = eng.advance(1000, tol)
         log.append([eng.iteration, eng.max_force, time.perf_counter() - t])
         if eng.max_force < tol or status not in (1, 2):
             break
@@ -467,16 +478,43 @@ def main(argv=None) -> int:
     rep = Report(args.out, time.perf_counter() + budget)
     rep.data["arguments"] = {"quick": q, "budget_s": budget, "base_n": base_n,
                              "sizes": sizes, "fire_n": fire_n, "steps": steps}
+    failed = []
+
+    def guarded(name, fn, *a, **kw):
+        """Run one section; a failure is recorded and the check goes on with the next."""
+        try:
+            return fn(*a, **kw)
+        except Exception as exc:  # noqa: BLE001 - report and continue
+            import traceback
+
+            rep.say(f"SECTION {name} FAILED: {type(exc).__name__}: {exc}")
+            traceback.print_exc()
+            failed.append(name)
+            rep.section(f"{name}_error", f"{type(exc).__name__}: {exc}")
+            return None
+
     section_device(rep)
-    bw = section_bandwidth(rep, 1 << (22 if q else 27))
-    base, state = section_base_packing(rep, base_n, args.seed)
-    section_equivalence(rep, base, state, steps)
-    timings = section_timings(rep, base, sizes, bw, min_time, numba_max)
-    section_projection(rep, timings["rows"], args.v_l, args.v_t)
-    section_fire_large(rep, fire_n, args.seed + 1, margin=10.0)
+    bw = guarded("bandwidth", section_bandwidth, rep, 1 << (22 if q else 27))
+    got = guarded("base_packing", section_base_packing, rep, base_n, args.seed)
+    if got is None:  # NOTE: fall back to the numba FIRE so the dynamics checks still run
+        from granular_sound.packing import analyse, make_packing
+
+        rep.say("falling back to a numba-made base packing")
+        p = make_packing(base_n, seed=args.seed)
+        got = (p, analyse(p))
+    base, state = got
+    guarded("equivalence", section_equivalence, rep, base, state, steps)
+    timings = guarded("timings", section_timings, rep, base, sizes, bw or 1.0, min_time,
+                      numba_max)
+    if timings:
+        guarded("paper_projection", section_projection, rep, timings["rows"], args.v_l,
+                args.v_t)
+    guarded("fire_large", section_fire_large, rep, fire_n, args.seed + 1, margin=10.0)
+    rep.section("failed_sections", failed)
     rep.say(f"done in {time.perf_counter() - rep.t0:.1f} s"
-            + (f"; results in {args.out}" if args.out else ""))
-    return 0
+            + (f"; results in {args.out}" if args.out else "")
+            + (f"; FAILED: {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

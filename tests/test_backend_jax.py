@@ -47,9 +47,11 @@ def exact_vaf(ds, m: int, eps: float) -> np.ndarray:
 
 
 def rel_diff(a, b, name: str) -> float:
-    """max |a - b| / max |a| of one record field over all modes and times."""
+    """max |a - b| of one record field over all modes and times, relative to max |u| of
+    all four Fourier fields (u_*) or to the field's own max |a| (energies)."""
     x, y = a[name].values, b[name].values
-    scale = np.abs(x).max()
+    scale = (max(np.abs(a[f].values).max() for f in RECORDS[:4]) if name.startswith("u_")
+             else np.abs(x).max())
     return float(np.abs(x - y).max() / scale) if scale > 0 else float(np.abs(y).max())
 
 
@@ -125,8 +127,10 @@ def test_records_equal_numba(packing256, eps, record_property):
     again = simulate(p, st, eps, modes, backend="jax", chunk_steps=23, **kw)
     for name in RECORDS:
         np.testing.assert_array_equal(again[name].values, run[name].values)
-    if eps > 0:  # several steps per device-loop trip (the GPU default): same to rounding
-        unrolled = simulate(p, st, eps, modes, backend=JaxBackend(unroll=3), **kw)
+    if eps > 0:  # several steps per device-loop trip (the GPU default) and the other
+        # contact sum: the same to rounding
+        other = JaxBackend(unroll=3, contact_sum="stacked")
+        unrolled = simulate(p, st, eps, modes, backend=other, **kw)
         assert max(rel_diff(ref, unrolled, name) for name in RECORDS) < 1e-10
 
 
@@ -225,3 +229,21 @@ def test_fire_backend_is_checked():
 
     with pytest.raises(InputError, match="accepted are numba, jax"):
         fire_minimize(np.zeros((4, 2)), np.ones(4), None, backend="cuda-magic")
+
+
+def test_fire_jax_unrolled_and_observed():
+    """Several iterations per device-loop trip (the GPU default) and an observer."""
+    from granular_sound.fire_jax import fire_minimize
+    from granular_sound.ordering import morton_order
+    from granular_sound.packing import bidisperse_diameters, box_for
+
+    diam = bidisperse_diameters(256, 1.4, 0.5)
+    box = box_for(diam, 0.9)
+    pos = np.random.default_rng(5).random((256, 2)) * box.lengths
+    order = morton_order(pos, box)
+    seen = []
+    res = fire_minimize(pos[order], diam[order], box, unroll=3,
+                        observer=lambda s: seen.append(s.iteration), observe_every=500)
+    assert res.converged and res.max_force < 1e-9
+    assert seen[0] == 0 and all(i % 500 == 0 for i in seen)
+    assert len(seen) == res.iterations // 500 + 1

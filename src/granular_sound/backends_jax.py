@@ -17,9 +17,11 @@ Layout
   threads of consecutive particles read consecutive words. Rows with fewer than z_max
   contacts are padded with j = i and zero coefficients, which add exactly 0.
 - The contacts of a row are summed in CSR order (a Python loop over the z_max columns,
-  unrolled at trace time), as the numba kernels do; the sums over particles of the
-  records and of the dissipation power are XLA reductions, whose order differs from the
-  numba chunks: results agree to rounding (1e-13 relative measured), not bitwise.
+  unrolled at trace time), as the numba kernels do (``contact_sum="stacked"`` instead sums
+  them in one XLA reduction, an alternative layout for the compiler to time on a GPU); the
+  sums over particles of the records and of the dissipation power are XLA reductions,
+  whose order differs from the numba chunks: results agree with numba to rounding
+  (~1e-15 relative measured on N = 256 and 1024), not bitwise.
 
 Steps
 -----
@@ -29,9 +31,13 @@ record's reductions on the device (L and T parts of Eq. (5), kinetic and potenti
 |D q|^2-like force square, dissipated energy), written into a device buffer of
 ``RECORD_BUFFER`` records that comes back to the host once per call. Plain steps are always
 the same loop body, so how steps are grouped into calls does not change the results
-(bitwise on a given device and XLA version). The reference positions and the phase table
-cos, sin(k . r_i(0)) are computed on the host in float64 (``kernels.phase_table``) even for
-float32 runs: at r ~ 10^3 d0 a float32 phase would be off by 1e-4 rad.
+(bitwise on a given device and XLA version; tested on the CPU). On an accelerator
+``unroll`` plain steps share one trip of the device loop, since every trip costs a host
+round trip for its predicate (how many steps run unrolled then depends on the grouping;
+benchmarks/gpu_check.py reports whether the records stay bitwise the same). The reference
+positions and the phase table cos, sin(k . r_i(0)) are computed on the host in float64
+(``kernels.phase_table``) even for float32 runs: at r ~ 10^3 d0 a float32 phase would be
+off by 1e-4 rad.
 
 float64 turns on ``jax_enable_x64`` (process-wide). float32 keeps the state, the contact
 data and the reductions in float32 (about 7 digits; see tests for the measured error).
@@ -57,6 +63,7 @@ __all__ = ["JaxBackend", "JaxOperatorData", "padded_table", "enable_x64", "RECOR
 RECORD_BUFFER = 256
 """Records per jitted call (the device buffer [RECORD_BUFFER, 8, nb]); more are split."""
 DTYPES = ("float64", "float32")
+CONTACT_SUMS = ("loop", "stacked")
 
 
 def enable_x64() -> None:
@@ -122,21 +129,27 @@ def _gather(x, j):
 
 
 def _contact_pass(tab, q, vp, eta, damped: bool, energy: bool):
-    """Contact sums of every row over the ELLPACK table (CSR order, as numba).
+    """Contact sums of every row over the ELLPACK table (in CSR order, as numba).
 
     Returns (fx, fy) [n, nb] = -(D q + B vp) (eqs. A3-A6, A15-A16; damping only if
-    ``damped``), pw [n, nb] = sum_e eta (n.dv)^2 (twice the row's dissipation power) and
-    pe [n, nb] = sum_e dq.K dq (four times the row's potential energy), the last two None
-    when not asked for.
+    ``damped``), pw [n, nb] = vp_i . (B vp)_i (the row's share of the dissipation power
+    vp.B vp) and pe [n, nb] = sum_e dq.K dq (four times the row's potential energy), the
+    last two None when not asked for.
+
+    NOTE: the elastic part -(D q), the damping part -(B vp) and pe are accumulated
+    separately and leave as one stacked array [n, terms, nb], and the power is taken from
+    -(B vp) afterwards: then every gathered neighbour value feeds a single fused kernel.
+    Computing eta (n.dv)^2 per contact instead makes XLA materialise the gathered
+    velocities for a second consumer (3.6x slower damped steps on the CPU).
     """
     nbr, nx, ny, a = tab
     qx, qy = q[:, 0], q[:, 1]
+    zero = jnp.zeros_like(qx)
+    fx, fy = zero, zero
     if damped:
         vx, vy = vp[:, 0], vp[:, 1]
-    fx = jnp.zeros_like(qx)
-    fy = jnp.zeros_like(qx)
-    pw = jnp.zeros_like(qx) if damped else None
-    pe = jnp.zeros_like(qx) if energy else None
+        bx, by = zero, zero
+    pe = zero
     for e in range(nbr.shape[0]):
         j = nbr[e]
         ex = nx[e][:, None]
@@ -147,19 +160,25 @@ def _contact_pass(tab, q, vp, eta, damped: bool, energy: bool):
         dqy = qy - qj[:, 1]
         ndq = ex * dqx + ey * dqy
         tdq = ex * dqy - ey * dqx
-        sn = ndq
+        at = ae * tdq
+        fx = fx - (ndq * ex + at * ey)
+        fy = fy - (ndq * ey - at * ex)
         if damped:
             vj = _gather(vp, j)
-            dvn = (vx - vj[:, 0]) * ex + (vy - vj[:, 1]) * ey
-            edv = eta * dvn
-            pw = pw + edv * dvn
-            sn = ndq + edv
-        at = ae * tdq
-        fx = fx - (sn * ex + at * ey)
-        fy = fy - (sn * ey - at * ex)
+            edv = eta * ((vx - vj[:, 0]) * ex + (vy - vj[:, 1]) * ey)
+            bx = bx - edv * ex
+            by = by - edv * ey
         if energy:
             pe = pe + (ndq * ndq - ae * tdq * tdq)
-    return fx, fy, pw, pe
+    parts = [fx, fy] + ([bx, by] if damped else []) + ([pe] if energy else [])
+    t = jnp.stack(parts, axis=1)
+    fx, fy = t[:, 0], t[:, 1]
+    pw = None
+    if damped:
+        bx, by = t[:, 2], t[:, 3]
+        fx, fy = fx + bx, fy + by
+        pw = -(vx * bx + vy * by)
+    return fx, fy, pw, (t[:, -1] if energy else None)
 
 
 def _contact_pass_stacked(tab, q, vp, eta, damped: bool, energy: bool):
@@ -183,7 +202,7 @@ def _contact_pass_stacked(tab, q, vp, eta, damped: bool, energy: bool):
         dvn = (vp[None, :, 0] - vj[:, :, 0]) * ex + (vp[None, :, 1] - vj[:, :, 1]) * ey
         edv = eta * dvn
         sn = ndq + edv
-        terms.append(edv * dvn)
+        terms.append(0.5 * edv * dvn)
     at = ae * tdq
     terms = [-(sn * ex + at * ey), -(sn * ey - at * ex)] + terms
     if energy:
@@ -201,9 +220,9 @@ def _contacts(tab, q, vp, eta, damped, energy, contact_sum):
     return _contact_pass(tab, q, vp, eta, damped, energy)
 
 
-@jax.jit
-def _force(tab, eta, q, v):
-    fx, fy, _, _ = _contact_pass(tab, q, v, eta, True, False)
+@partial(jax.jit, static_argnames=("contact_sum",))
+def _force(tab, eta, q, v, contact_sum="loop"):
+    fx, fy, _, _ = _contacts(tab, q, v, eta, True, False, contact_sum)
     return jnp.stack([fx, fy], axis=1)
 
 
@@ -241,33 +260,33 @@ def _dot(x, y):
     return jnp.sum(x[:, 0] * y[:, 0] + x[:, 1] * y[:, 1], axis=0)
 
 
-def _plain_step(carry, tab, eta, h, damped):
+def _plain_step(carry, tab, eta, h, damped, contact_sum):
     """One step of ``kernels.vv_steps`` without a record: (q, vp, w, W, P) -> next."""
     q, vp, w, diss, pprev = carry
-    fx, fy, pw, _ = _contact_pass(tab, q, vp, eta, damped, False)
+    fx, fy, pw, _ = _contacts(tab, q, vp, eta, damped, False, contact_sum)
     acc = jnp.stack([fx, fy], axis=1)
     w = w + h * acc
     qn = q + h * w
     if damped:
         vp = w + (0.5 * h) * acc
-        pwt = jnp.sum(0.5 * pw, axis=0)
+        pwt = jnp.sum(pw, axis=0)
         diss = diss + (0.5 * h) * (pprev + pwt)
         pprev = pwt
     return qn, vp, w, diss, pprev
 
 
-def _record_step(carry, tab, eta, h, ph_c, ph_s, kv, damped, fixed):
+def _record_step(carry, tab, eta, h, ph_c, ph_s, kv, damped, fixed, contact_sum):
     """One step that also returns its record [8, nb] (fields ``kernels.REC_FIELDS``)."""
     q, vp, w, diss, pprev = carry
     hh = 0.5 * h
-    fx, fy, pw, pe = _contact_pass(tab, q, vp, eta, damped, True)
+    fx, fy, pw, pe = _contacts(tab, q, vp, eta, damped, True, contact_sum)
     acc = jnp.stack([fx, fy], axis=1)
     v = w + hh * acc
     w = w + h * acc
     qn = q + h * w
     if damped:
         vp = w + hh * acc
-        pwt = jnp.sum(0.5 * pw, axis=0)
+        pwt = jnp.sum(pw, axis=0)
         diss = diss + hh * (pprev + pwt)
         pprev = pwt
     vx, vy = v[:, 0], v[:, 1]
@@ -283,18 +302,18 @@ def _record_step(carry, tab, eta, h, ph_c, ph_s, kv, damped, fixed):
     return (qn, vp, w, diss, pprev), rec
 
 
-def _plain_steps(m, carry, tab, eta, h, damped, unroll):
+def _plain_steps(m, carry, tab, eta, h, damped, unroll, contact_sum):
     """m plain steps: m // unroll loop trips of ``unroll`` steps, then m % unroll single
     steps (on a GPU every trip of a device loop costs a host round trip for its
     predicate, which is comparable to a whole step at N <= 2^16)."""
 
     def one(_, c):
-        return _plain_step(c, tab, eta, h, damped)
+        return _plain_step(c, tab, eta, h, damped, contact_sum)
 
     if unroll > 1:
         def many(_, c):
             for _u in range(unroll):
-                c = _plain_step(c, tab, eta, h, damped)
+                c = _plain_step(c, tab, eta, h, damped, contact_sum)
             return c
 
         carry = lax.fori_loop(0, m // unroll, many, carry)
@@ -302,30 +321,30 @@ def _plain_steps(m, carry, tab, eta, h, damped, unroll):
     return lax.fori_loop(0, m, one, carry)
 
 
-@partial(jax.jit, static_argnames=("damped", "fixed", "n_buf", "unroll"))
+@partial(jax.jit, static_argnames=("damped", "fixed", "n_buf", "unroll", "contact_sum"))
 def _advance(tab, q, vp, w, diss, pprev, eta, h, ph_c, ph_s, kv, n_first, n_rec, s, n_last,
-             damped, fixed, n_buf, unroll):
+             damped, fixed, n_buf, unroll=1, contact_sum="loop"):
     """n_first plain steps, then n_rec times (a record step, s - 1 plain steps before each
     but the first), then n_last plain steps. Returns the new state and the records."""
 
     def segment(r, cr):
         c, recs = cr
         m = jnp.where(r == 0, n_first, s - 1)
-        c = _plain_steps(m, c, tab, eta, h, damped, unroll)
-        c, rec = _record_step(c, tab, eta, h, ph_c, ph_s, kv, damped, fixed)
+        c = _plain_steps(m, c, tab, eta, h, damped, unroll, contact_sum)
+        c, rec = _record_step(c, tab, eta, h, ph_c, ph_s, kv, damped, fixed, contact_sum)
         return c, lax.dynamic_update_index_in_dim(recs, rec, r, 0)
 
     recs = jnp.zeros((n_buf, kernels.N_REC_FIELDS, q.shape[2]), dtype=q.dtype)
     carry = (q, vp, w, diss, pprev)
     carry, recs = lax.fori_loop(0, n_rec, segment, (carry, recs))
-    carry = _plain_steps(n_last, carry, tab, eta, h, damped, unroll)
+    carry = _plain_steps(n_last, carry, tab, eta, h, damped, unroll, contact_sum)
     return carry, recs
 
 
-@partial(jax.jit, static_argnames=("damped",))
-def _snapshot(tab, q, vp, w, eta, h, damped):
+@partial(jax.jit, static_argnames=("damped", "contact_sum"))
+def _snapshot(tab, q, vp, w, eta, h, damped, contact_sum="loop"):
     """(q_p, v_p) of the next step p from its state (q_p, vp_p, w_{p-1/2})."""
-    fx, fy, _, _ = _contact_pass(tab, q, vp, eta, damped, False)
+    fx, fy, _, _ = _contacts(tab, q, vp, eta, damped, False, contact_sum)
     return q, w + (0.5 * h) * jnp.stack([fx, fy], axis=1)
 
 
@@ -335,15 +354,22 @@ class JaxBackend:
 
     ``dtype``: "float64" (default; enables ``jax_enable_x64``) or "float32". ``unroll``:
     plain steps per trip of the device loop (None: 4 on an accelerator, 1 on the CPU).
+    ``contact_sum``: "loop" (the contacts of a row added slot by slot, CSR order) or
+    "stacked" (one reduction over the slots; see ``_contact_pass_stacked``).
     Methods and semantics as :class:`granular_sound.backends.NumbaBackend`; the host arrays
     it returns (records, dots, Fourier sums) are float64 whatever the device dtype.
     """
 
     name = "jax"
 
-    def __init__(self, dtype: str = "float64", unroll: int | None = None):
+    def __init__(self, dtype: str = "float64", unroll: int | None = None,
+                 contact_sum: str = "loop"):
         if dtype not in DTYPES:
             raise InputError(f"dtype {dtype!r}: the jax backend accepts {', '.join(DTYPES)}")
+        if contact_sum not in CONTACT_SUMS:
+            raise InputError(f"contact_sum {contact_sum!r}: accepted are "
+                             f"{', '.join(CONTACT_SUMS)}")
+        self.contact_sum = contact_sum
         if unroll is None:
             unroll = 1 if jax.default_backend() == "cpu" else 4
         if isinstance(unroll, bool) or not isinstance(unroll, int) or unroll < 1:
@@ -393,7 +419,8 @@ class JaxBackend:
     # -- the operations of the seam
     def force(self, data: JaxOperatorData, eta: float, q, v):
         """-(D q) - eta (B/eta_n) v for blocks q, v [n, 2, nb] (a device array)."""
-        return _force(self._tab(data), self._scalar(eta), self.asarray(q), self.asarray(v))
+        return _force(self._tab(data), self._scalar(eta), self.asarray(q), self.asarray(v),
+                      contact_sum=self.contact_sum)
 
     def phases(self, data: JaxOperatorData, k: np.ndarray):
         """cos, sin(k_b . r_i(0)) [n, nb] on the device (computed in float64 on the host)."""
@@ -450,7 +477,8 @@ class JaxBackend:
         if want_snap:
             pending += self._run(ctx, state, snap_step - 1, s)
             tab, eta_d, h = ctx[0], ctx[1], ctx[2]
-            snap = _snapshot(tab, state.q, state.vp, state.w, eta_d, h, damped)
+            snap = _snapshot(tab, state.q, state.vp, state.w, eta_d, h, damped,
+                             contact_sum=self.contact_sum)
         pending += self._run(ctx, state, p_end, s)
         for r1, n_rec, buf in pending:
             records[r1 // s - first: r1 // s - first + n_rec] = np.asarray(buf)[:n_rec]
@@ -475,9 +503,10 @@ class JaxBackend:
                 n_last = p_end - last_rec if n_rec == left else 0
                 p_next = last_rec + n_last
             carry, buf = _advance(tab, state.q, state.vp, state.w, state.diss,
-                                  state.pow_prev, eta, h, ph_c, ph_s, kv, n_first, n_rec, s,
-                                  n_last, damped=damped, fixed=fixed, n_buf=RECORD_BUFFER,
-                                  unroll=self.unroll)
+                                  state.pow_prev, eta, h, ph_c, ph_s, kv, n_first, n_rec,
+                                  s if n_rec else 1, n_last, damped=damped, fixed=fixed,
+                                  n_buf=RECORD_BUFFER, unroll=self.unroll,
+                                  contact_sum=self.contact_sum)
             state.q, state.vp, state.w, state.diss, state.pow_prev = carry
             state.step = p_next
             if n_rec:
