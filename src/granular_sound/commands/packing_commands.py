@@ -22,6 +22,7 @@ def pack(
     tolerance: float = typer.Option(1e-9, "--tolerance", help="stop at max |F|/m below this"),
     max_iterations: int = typer.Option(2_000_000, "--max-iterations", help="FIRE budget"),
     overwrite: bool = typer.Option(True, "--overwrite/--no-overwrite"),
+    backend: str = typer.Option("numba", "--backend", help="FIRE kernels: numba (CPU) or jax"),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Make a jammed packing by FIRE 2.0 from random positions and write it to HDF5."""
@@ -33,6 +34,12 @@ def pack(
     if out.suffix.lower() not in (".h5", ".hdf5"):
         raise InputError(f"--out {str(out)!r}: packings are written as HDF5 (.h5 or .hdf5)")
     check_writable(out, overwrite)
+    if backend not in ("numba", "jax"):
+        raise InputError(f"--backend {backend!r}: accepted backends are numba and jax")
+    if backend == "jax":
+        from ..backends import get_backend
+
+        get_backend("jax")  # a clear error now if JAX is not installed
     observer = None
     if not quiet:
         def observer(state):
@@ -40,7 +47,7 @@ def pack(
                        f"E/N {state.energy / n:.6e}  dt {state.dt:.3f}", err=True)
     try:
         packing = make_packing(n, seed, phi, size_ratio, fraction_large, aspect_ratio, tolerance,
-                               max_iterations, observer=observer)
+                               max_iterations, observer=observer, backend=backend)
     except MinimizationFailed as exc:
         typer.echo(f"error: {exc}; nothing written", err=True)
         raise typer.Exit(1) from None
