@@ -56,11 +56,12 @@ def test_max_acceleration_below_tolerance_recomputed(packing1024):
 
 
 def test_z_and_pressure_at_phi_09(packing1024):
-    # Ranges from our own runs: N = 1024, phi = 0.9, seeds 0..7 gave Z = 4.889 +- 0.012
-    # (4.874 .. 4.916) and p = 0.0303 +- 0.0004 (0.0299 .. 0.0312); mean +- ~4 sd.
+    # Ranges from our own runs: N = 1024, phi = 0.9, seeds 0..11 with FIRE 2.0 as shipped
+    # gave Z = 4.884 +- 0.010 (4.866 .. 4.906) and p = 0.0300 +- 0.0006 (0.0287 .. 0.0312);
+    # the bounds are the mean +- ~5 standard deviations.
     _, st = packing1024
-    assert 4.83 < st.z < 4.95
-    assert 0.0285 < st.pressure < 0.0320
+    assert 4.83 < st.z < 4.94
+    assert 0.0270 < st.pressure < 0.0330
     assert st.n_rattlers < 10
     assert st.jammed(1e-9)
 

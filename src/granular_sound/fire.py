@@ -313,6 +313,23 @@ def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st,
     return _MAX_STEPS
 
 
+@njit(cache=True)
+def _wrap_inplace(pos, lx, ly):
+    """Box.wrap in place (numpy's float mod, then L folded to 0), without temporaries."""
+    for i in range(pos.shape[0]):
+        for a in range(2):
+            length = lx if a == 0 else ly
+            m = np.fmod(pos[i, a], length)
+            if m != 0.0:
+                if m < 0.0:
+                    m += length
+            else:
+                m = 0.0
+            if m >= length:
+                m = 0.0
+            pos[i, a] = m
+
+
 class _Engine:
     """The arrays of one minimisation and the Verlet list (rebuilt when a disk moved skin/2).
 
@@ -360,7 +377,7 @@ class _Engine:
         self.evaluate()
 
     def rebuild(self) -> None:
-        self.pos[:] = self.box.wrap(self.pos)
+        _wrap_inplace(self.pos, self.box.lx, self.box.ly)
         self.offsets, self.nbr, self.wrap = build_neighbor_list(
             self.pos, self.diam, self.box, self.skin, np.uint32, return_wrap=True,
             parallel=self.mode == 1,

@@ -8,6 +8,7 @@ boxes are refused with a clear message.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -50,84 +51,132 @@ def _cell_sort(pos, lx, ly, ncx, ncy):
     return counts, members, cell_of
 
 
-@njit(cache=True)
-def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets, out,
-              fill):
-    """Count (fill=False) or write (fill=True) the neighbours of particle ``i``.
+# Neighbours written straight into a per-particle row of the scratch table in the first
+# scan; particles with more (rare: dense random starts) are scanned again into the list.
+_ROW = 16
 
-    Returns (count, wrapped): wrapped = 1 when a neighbour was found through the periodic
-    boundary (a stencil cell index that wrapped around), else 0.
+
+@njit(cache=True)
+def _sorted_copies(pos, diam, members):
+    """Positions and diameters in cell order, so the candidate loops read contiguously,
+    and the place of each particle in that order."""
+    n = members.shape[0]
+    xs = np.empty(n)
+    ys = np.empty(n)
+    ds = np.empty(n)
+    slot = np.empty(n, dtype=np.int64)
+    for p in range(n):
+        j = members[p]
+        xs[p] = pos[j, 0]
+        ys[p] = pos[j, 1]
+        ds[p] = diam[j]
+        slot[j] = p
+    return xs, ys, ds, slot
+
+
+@njit(cache=True, inline="always")
+def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of, xs, ys, ds,
+              buf, base, limit):
+    """Neighbours of particle ``i``, as places in cell order (``members`` maps them to
+    particles): the first ``limit`` go to buf[base:base + limit].
+
+    Returns (count, wrapped): the number of neighbours (all of them, also past
+    ``limit``; only the first ``limit - 1`` are kept whole: the last slot also takes the
+    writes of rejected candidates) and wrapped = 1 when one was found through the
+    periodic boundary (a stencil cell index that wrapped around). Branch-free inner
+    loop: every candidate is written at the next free slot and kept only if it passes
+    (2x faster than branching).
     """
     c = cell_of[i]
     cx = c % ncx
     cy = c // ncx
-    k = 0
-    if fill:
-        k = offsets[i]
-    cnt = 0
-    wrapped = 0
+    me = slot[i]
     xi = pos[i, 0]
     yi = pos[i, 1]
     di = diam[i]
     inv_lx = 1.0 / lx
     inv_ly = 1.0 / ly
+    cnt = 0
+    wrapped = 0
+    last = base + limit - 1
     for ddy in range(-1, 2):
         yy = cy + ddy
-        wy = yy < 0 or yy >= ncy
-        yy = yy % ncy
+        wy = 0
+        if yy < 0:
+            yy += ncy
+            wy = 1
+        elif yy >= ncy:
+            yy -= ncy
+            wy = 1
         for ddx in range(-1, 2):
             xx = cx + ddx
-            wx = xx < 0 or xx >= ncx
-            xx = xx % ncx
+            w = wy
+            if xx < 0:
+                xx += ncx
+                w = 1
+            elif xx >= ncx:
+                xx -= ncx
+                w = 1
             cc = yy * ncx + xx
             for p in range(start[cc], start[cc + 1]):
-                j = members[p]
-                if j == i:
-                    continue
-                dx = xi - pos[j, 0]
-                dy = yi - pos[j, 1]
+                dx = xi - xs[p]
+                dy = yi - ys[p]
                 dx -= lx * np.floor(dx * inv_lx + 0.5)
                 dy -= ly * np.floor(dy * inv_ly + 0.5)
-                rc = 0.5 * (di + diam[j]) + skin
-                if dx * dx + dy * dy < rc * rc:
-                    if wx or wy:
-                        wrapped = 1
-                    if fill:
-                        out[k] = j
-                        k += 1
-                    else:
-                        cnt += 1
+                rc = 0.5 * (di + ds[p]) + skin
+                ok = np.int64((dx * dx + dy * dy < rc * rc) & (p != me))
+                buf[min(base + cnt, last)] = p
+                cnt += ok
+                wrapped |= ok & w
     return cnt, wrapped
 
 
-@njit(parallel=True, cache=True)
-def _scan_cells(pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets, out, fill,
-                wrap):
-    """Count (fill=False: into offsets[i + 1]) or write (fill=True, and the per-particle
-    wrap flags) every neighbour list."""
-    n = pos.shape[0]
-    for i in prange(n):
-        cnt, w = _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of,
-                           offsets, out, fill)
-        if fill:
-            wrap[i] = w
-        else:
-            offsets[i + 1] = cnt
+@njit(cache=True)
+def _scan_rows(lo, hi, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, xs, ys,
+               ds, slot, rows, counts, wrap):
+    """First scan of particles lo..hi-1: counts, wrap flags, and the rows that fit."""
+    for i in range(lo, hi):
+        cnt, w = _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of,
+                           xs, ys, ds, rows, i * (_ROW + 1), _ROW + 1)
+        counts[i + 1] = cnt
+        wrap[i] = w
 
 
 @njit(cache=True)
-def _scan_cells_serial(pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, offsets,
-                       out, fill, wrap):
-    """Serial twin of ``_scan_cells`` (same lists): a parallel region costs more than the
-    whole scan at small N."""
+def _fill_rows(lo, hi, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, xs, ys,
+               ds, slot, rows, offsets, out):
+    """Copy the rows of lo..hi-1 into the CSR list (rescanning the particles that overflowed)."""
+    for i in range(lo, hi):
+        k = offsets[i]
+        cnt = offsets[i + 1] - k
+        if cnt <= _ROW:
+            r = i * (_ROW + 1)
+            for m in range(cnt):
+                out[k + m] = members[rows[r + m]]
+        else:  # one spare slot at the end takes the writes of rejected candidates
+            tmp = np.empty(cnt + 1, dtype=rows.dtype)
+            _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of, xs, ys,
+                      ds, tmp, 0, cnt + 1)
+            for m in range(cnt):
+                out[k + m] = members[tmp[m]]
+
+
+@njit(parallel=True, cache=True)
+def _scan_cells(pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, xs, ys, ds, slot,
+                rows, counts, wrap, nchunk):
     n = pos.shape[0]
-    for i in range(n):
-        cnt, w = _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of,
-                           offsets, out, fill)
-        if fill:
-            wrap[i] = w
-        else:
-            offsets[i + 1] = cnt
+    for c in prange(nchunk):
+        _scan_rows(c * n // nchunk, (c + 1) * n // nchunk, pos, diam, skin, lx, ly, ncx, ncy,
+                   start, members, cell_of, xs, ys, ds, slot, rows, counts, wrap)
+
+
+@njit(parallel=True, cache=True)
+def _fill_cells(pos, diam, skin, lx, ly, ncx, ncy, start, members, cell_of, xs, ys, ds, slot,
+                rows, offsets, out, nchunk):
+    n = pos.shape[0]
+    for c in prange(nchunk):
+        _fill_rows(c * n // nchunk, (c + 1) * n // nchunk, pos, diam, skin, lx, ly, ncx, ncy,
+                   start, members, cell_of, xs, ys, ds, slot, rows, offsets, out)
 
 
 @njit(cache=True)
@@ -214,14 +263,24 @@ def build_neighbor_list(
     wrap = np.ones(n, dtype=np.uint8)
     if ncx >= 3 and ncy >= 3:
         start, members, cell_of = _cell_sort(pos, box.lx, box.ly, ncx, ncy)
-        args = (pos, diam, skin, box.lx, box.ly, ncx, ncy, start, members, cell_of)
+        xs, ys, ds, slot = _sorted_copies(pos, diam, members)
         if parallel is None:
             parallel = n >= PARALLEL_MIN_N
-        scan = _scan_cells if parallel else _scan_cells_serial
-        scan(*args, offsets, dummy, False, wrap)
+        args = (pos, diam, skin, box.lx, box.ly, ncx, ncy, start, members, cell_of, xs, ys, ds,
+                slot)
+        rows = np.empty(n * (_ROW + 1), dtype=np.uint32 if n < 2**32 else np.int64)
+        if parallel:
+            nchunk = min(n, 64 * max(1, numba.get_num_threads()))
+            _scan_cells(*args, rows, offsets, wrap, nchunk)
+        else:
+            _scan_rows(0, n, *args, rows, offsets, wrap)
         np.cumsum(offsets, out=offsets)
         out = np.empty(offsets[-1], dtype=index_dtype)
-        scan(*args, offsets, out, True, wrap)
+        if parallel:
+            _fill_cells(*args, rows, offsets, out, nchunk)
+        else:
+            _fill_rows(0, n, *args, rows, offsets, out)
+        del rows
         safe = min(ncx, ncy) >= 4 and min(box.lx, box.ly) > 2.0 * (rc_max + skin)
         if not safe:
             wrap[:] = 1
