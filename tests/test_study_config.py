@@ -48,6 +48,7 @@ def test_dump_config_then_edit_and_pass_back(tmp_path, capsys):
         ("samples = 0", "samples"),
         ("phi = 1.5", "phi"),
         ('model = "lorentz"', "model"),
+        ('backend = "cuda"', "backend"),
         ("bogus = 1", "unknown study parameter"),
         ("n = [1", "not valid TOML"),
     ],

@@ -65,7 +65,7 @@ def task_pack(cfg: dict, s: int, out: str, threads: int | None = None) -> str:
 
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     p = make_packing(cfg["n"], cfg["seed"] + s, cfg["phi"], cfg["size_ratio"],
-                     cfg["fraction_large"], 1.0, cfg["tolerance"])
+                     cfg["fraction_large"], 1.0, cfg["tolerance"], backend=cfg["backend"])
     save_packing(out, p)
     return out
 
@@ -137,7 +137,7 @@ def task_simulate(packing_file: str, mods: list[dict], eps: float, k_index: int,
     modes = [Mode(k_index, pol, d) for pol in cfg["pols"] for d in cfg["dirs"]]
     simulate(packing, state, eps=eps, modes=modes, t_max=t_max, dt=dt, sample_every=every,
              amplitude=cfg["amplitude"], fixed_positions=cfg["fixed_positions"],
-             out=out, progress=False, packing_path=packing_file,
+             out=out, progress=False, packing_path=packing_file, backend=cfg["backend"],
              checkpoint=str(out) + ".ckpt", resume=Path(str(out) + ".ckpt").exists())
     return out
 
@@ -155,7 +155,7 @@ def task_fig1(cfg: dict, out: str, threads: int | None = None) -> str:
 
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     p = make_packing(cfg["fig1_n"], cfg["seed"] + 1000, cfg["phi"], cfg["size_ratio"],
-                     cfg["fraction_large"], 1.0, cfg["tolerance"])
+                     cfg["fraction_large"], 1.0, cfg["tolerance"], backend=cfg["backend"])
     st = analyse(p)
     save_packing(Path(out).parent / "packing.h5", p, st)
     k = 2 * math.pi * cfg["fig1_k_index"] / p.box.lx
@@ -166,7 +166,7 @@ def task_fig1(cfg: dict, out: str, threads: int | None = None) -> str:
     times = [round(t / (dt * every)) * dt * every for t in times]
     simulate(p, st, eps=cfg["fig1_eps"], modes=[Mode(cfg["fig1_k_index"], "T", "x")],
              t_max=times[-1], dt=dt, sample_every=every, amplitude=cfg["amplitude"],
-             out=out, progress=False, snapshot_times=times)
+             out=out, progress=False, snapshot_times=times, backend=cfg["backend"])
     return out
 
 

@@ -52,6 +52,7 @@ class StudyConfig:
     samples_per_period: int = 40  # of the L mode, sets sample_every
     fixed_positions: bool = False
     dt: float = 0.0  # integrator step (t0); 0: the study's rule (see study.study_timestep)
+    backend: str = "numba"  # kernels of FIRE and the dynamics: numba (CPU) or jax (GPU)
     model: str = "paper"
     fig1: bool = True  # the N = 2048 snapshot figure (Fig. 1)
     fig1_n: int = 2048
@@ -95,6 +96,8 @@ class StudyConfig:
              "periods, t_min must be > 0 and t_cap >= t_min")
         need(self.samples_per_period >= 8,
              f"samples_per_period = {self.samples_per_period!r}: must be >= 8")
+        need(self.backend in ("numba", "jax"),
+             f"backend = {self.backend!r}: accepted backends are numba and jax")
         need(self.dt >= 0, f"dt = {self.dt!r}: must be >= 0 (0: automatic)")
         need(self.model in ("paper", "dho"), f"model = {self.model!r}: accepted: paper, dho")
         need(self.fig1_n >= 16, f"fig1_n = {self.fig1_n!r}: must be >= 16")

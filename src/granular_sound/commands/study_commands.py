@@ -21,6 +21,8 @@ def reproduce(
     workers: int = typer.Option(None, "--workers", help="local cluster worker processes"),
     overwrite: bool = typer.Option(False, "--overwrite",
                                    help="reuse a folder that holds another study's config"),
+    backend: str = typer.Option(None, "--backend",
+                                help="numba (CPU) or jax (GPU); overrides the config"),
     no_progress: bool = typer.Option(False, "--no-progress"),
 ) -> None:
     """Run the paper's study: packings, moduli, dynamics, analysis, figures 1-7, report."""
@@ -29,6 +31,8 @@ def reproduce(
     from ..study_config import preset as get_preset
 
     cfg = StudyConfig.from_toml(config) if config is not None else get_preset(preset)
+    if backend is not None:
+        cfg.backend = backend
     cfg.validate()
     if dump_config:
         typer.echo(cfg.to_toml(), nl=False)
