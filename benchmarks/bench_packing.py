@@ -3,9 +3,9 @@
 Each (N, seed) runs in a fresh child process (so its peak memory is its own and the numba
 thread count is set before numba loads), which reports
 
-- ``jit_s``: the first call, make_packing(64) (numba kernels loaded from the on-disk cache,
-  or compiled when the cache is cold: ``--cold-cache`` points NUMBA_CACHE_DIR at an empty
-  folder to measure the compile itself);
+- ``jit_s``: a warm-up before the timed run that loads every numba kernel, the parallel
+  ones included (from the on-disk cache, or compiled when the cache is cold:
+  ``--cold-cache`` points NUMBA_CACHE_DIR at an empty folder to measure the compile);
 - ``time_s``: make_packing(N, seed) after that (FIRE + neighbour lists + Morton orders);
 - ``fire_s``: the FIRE part of it alone (packing metadata ``wall_time``);
 - iterations, neighbour-list builds, ns per iteration per particle (time_s / (it N));
@@ -34,6 +34,27 @@ import tempfile
 import time
 
 
+def _warm(params) -> float:
+    """Load (or compile) every numba kernel packing uses, the parallel ones included (they
+    only run from fire.PARALLEL_MIN_N disks on), and return the seconds it took."""
+    import numpy as np
+
+    from granular_sound import fire
+    from granular_sound.neighbors import build_neighbor_list
+    from granular_sound.packing import bidisperse_diameters, box_for, make_packing
+
+    t = time.perf_counter()
+    make_packing(64, seed=0, fire_params=params)
+    d = bidisperse_diameters(256, 1.4, 0.5)
+    box = box_for(d, 0.9)
+    pos = np.random.default_rng(0).random((256, 2)) * box.lengths
+    build_neighbor_list(pos, d, box, params.skin, np.uint32, return_wrap=True, parallel=True)
+    eng = fire._Engine(pos, d, box, params)
+    eng.auto = True
+    eng.advance(40, 1e-9)
+    return time.perf_counter() - t
+
+
 def _child(n: int, seed: int, fire: list[str], tracemem: bool) -> dict:
     import resource
     import tracemalloc
@@ -48,9 +69,7 @@ def _child(n: int, seed: int, fire: list[str], tracemem: bool) -> dict:
         k, v = item.split("=")
         kw[k] = type(getattr(FireParams(), k))(v)
     params = FireParams(**kw)
-    t = time.perf_counter()
-    make_packing(64, seed=0, fire_params=params)
-    jit_s = time.perf_counter() - t
+    jit_s = _warm(params)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if tracemem:
         tracemalloc.start()
@@ -87,16 +106,14 @@ def _child_partial(n: int, seed: int, fire: list[str], iterations: int) -> dict:
 
     from granular_sound.fire import FireParams, fire_minimize
     from granular_sound.ordering import morton_order
-    from granular_sound.packing import bidisperse_diameters, box_for, make_packing
+    from granular_sound.packing import bidisperse_diameters, box_for
 
     kw = {}
     for item in fire:
         k, v = item.split("=")
         kw[k] = type(getattr(FireParams(), k))(v)
     params = FireParams(**kw)
-    t = time.perf_counter()
-    make_packing(64, seed=0, fire_params=params)
-    jit_s = time.perf_counter() - t
+    jit_s = _warm(params)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t = time.perf_counter()
     diam = bidisperse_diameters(n, 1.4, 0.5)  # exactly make_packing's initial state

@@ -164,10 +164,10 @@ def run_ours(n: int, seed: int, threads: int, dt_max: float, tol: float) -> dict
     code = f"""
 import json, time
 from granular_sound.fire import FireParams, fire_minimize
-from granular_sound.packing import make_packing
 import sys; sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
 from lammps_fire import initial_configuration
-make_packing(64, seed=0)
+from bench_packing import _warm
+_warm(FireParams(dt_max={dt_max!r}))  # load every kernel (parallel ones too) first
 pos, diam, box = initial_configuration({n}, {seed})
 t = time.perf_counter()
 r = fire_minimize(pos, diam, box, {tol!r}, 10_000_000, FireParams(dt_max={dt_max!r}))

@@ -8,7 +8,9 @@ then relaxed by FIRE until max_i |F_i|/m < tolerance.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import json
 import math
 import numbers
 import time
@@ -200,6 +202,7 @@ def make_packing(
         fire_max_force=float(result.max_force),
         wall_time=float(time.perf_counter() - t0),
         minimizer="FIRE 2.0 (semi-implicit Euler)",
+        fire_params=json.dumps(dataclasses.asdict(fire_params or FireParams())),
         version=__version__,
     )
     if backend != "numba":
