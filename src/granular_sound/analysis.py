@@ -159,7 +159,8 @@ def read_run(path) -> RunRecord:
         raise InputError(f"run file {path} does not exist; accepted: an existing run file")
     try:
         with xr.open_dataset(
-            path, engine="h5netcdf", decode_times=False, decode_timedelta=False
+            path, engine="h5netcdf", decode_times=False, decode_timedelta=False,
+            phony_dims="access",  # a plain HDF5 file (e.g. a packing) opens, then is refused
         ) as ds:
             ds = ds.load()
     except Exception as exc:  # noqa: BLE001 - any failure to parse means "unreadable"

@@ -514,6 +514,14 @@ def fire_minimize(
                                        params, observer, observe_every)
     t0 = time.perf_counter()
     eng = _Engine(positions, diameters, box, params or FireParams())
+    return run_engine(eng, box, tolerance, max_iterations, observer, observe_every, t0)
+
+
+def run_engine(eng, box: Box, tolerance: float, max_iterations: int,
+               observer: Callable[[FireState], None] | None, observe_every: int,
+               t0: float) -> FireResult:
+    """Drive a FIRE engine (``new_state``, ``advance(steps, tolerance) -> status``,
+    ``sync(state)``) to convergence, the budget, or a stop; shared by every backend."""
     state = eng.new_state()
     every = max(1, int(observe_every))
     while True:
@@ -533,6 +541,8 @@ def fire_minimize(
             # NaN/inf forces (coincident disks, or an overflow): give up, not converged.
             state.extra["nonfinite"] = True
             break
+    if hasattr(eng, "build_time"):
+        state.extra["build_time"] = eng.build_time
     return FireResult(
         positions=box.wrap(state.positions),
         iterations=state.iteration,

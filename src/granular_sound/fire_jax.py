@@ -47,6 +47,7 @@ from .fire import (
     FireParams,
     FireResult,
     FireState,
+    run_engine,
 )
 from .neighbors import check_box_for_cutoff, neighbor_list
 
@@ -298,31 +299,4 @@ def fire_minimize(
     """
     t0 = time.perf_counter()
     eng = JaxFireEngine(positions, diameters, box, params or FireParams(), unroll)
-    state = eng.new_state()
-    every = max(1, int(observe_every))
-    while True:
-        if observer is not None and state.iteration % every == 0:
-            observer(state)
-        if state.max_force < tolerance or state.iteration >= max_iterations:
-            break
-        steps = max_iterations - state.iteration
-        if observer is not None:
-            steps = min(steps, every - state.iteration % every)
-        status = eng.advance(steps, tolerance)
-        eng.sync(state)
-        if status == _STUCK:
-            state.extra["stuck"] = True
-            break
-        if status == _NONFINITE:
-            state.extra["nonfinite"] = True
-            break
-    state.extra["build_time"] = eng.build_time
-    return FireResult(
-        positions=box.wrap(state.positions),
-        iterations=state.iteration,
-        max_force=state.max_force,
-        energy=state.energy,
-        converged=state.max_force < tolerance,
-        wall_time=time.perf_counter() - t0,
-        neighbor_builds=state.neighbor_builds,
-    )
+    return run_engine(eng, box, tolerance, max_iterations, observer, observe_every, t0)
