@@ -145,6 +145,31 @@ def test_fused_steps_match_textbook_scheme(system, eta):
     np.testing.assert_allclose(recs[-1, kernels.REC_W], w, rtol=1e-12, atol=1e-30)
 
 
+@pytest.mark.parametrize("nb", [1, 3])
+@pytest.mark.parametrize("eta", [0.0, 0.3])
+def test_lean_steps_bitwise_equal_to_recording_steps(system, nb, eta):
+    """Steps without a record take the lean kernels (a scalar one for nb = 1); they must give
+    bitwise the state and dissipated energy of the full kernel, which records every step."""
+    packing, state = system
+    op = build_operator(packing, state)
+    from granular_sound.dynamics import Integrator
+    from granular_sound.waves import initial_velocities, mode_block, mode_product
+
+    modes = mode_product([1, 2, 3], ["L"], ["x"])[:nb]
+    k, e = mode_block(packing.box, modes)
+    r0 = packing.positions[op.active]
+    out = []
+    for every in (1, 10_000):
+        integ = Integrator(op, r0, eta, 0.05, k)
+        st, _ = integ.start(initial_velocities(r0, k, e))
+        integ.advance(st, 37, every)
+        recs, _, _ = integ.advance(st, 10_000 - 37, 10_000)  # one record, at step 10000
+        out.append((st.q.copy(), st.w.copy(), st.vp.copy(), st.diss.copy(), recs))
+    for x, y in zip(out[0], out[1], strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert np.abs(out[0][0]).max() > 0 and (eta == 0) == (out[0][3][0] == 0)
+
+
 def test_serial_and_parallel_bitwise_equal(system):
     packing, state = system
     op = build_operator(packing, state)

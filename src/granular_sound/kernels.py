@@ -360,6 +360,66 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
                 snap_v[i, 1, b] = vy
 
 
+@njit(inline="always", fastmath=False)
+def _lean_chunk_1(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
+    """A step of ``_vv_chunk`` without record or snapshot for one state vector (nb = 1).
+
+    The same arithmetic in the same order as ``_vv_chunk`` (so bitwise the same result),
+    with the state of row i in scalars: no loop over the block and no per-row work arrays,
+    which halves the cost of a single vector (benchmarks/bench_dynamics.py).
+    """
+    n = q.shape[0]
+    damped = eta != 0.0
+    hh = 0.5 * h
+    pws = 0.0
+    for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        qx = q[i, 0, 0]
+        qy = q[i, 1, 0]
+        fx = 0.0
+        fy = 0.0
+        if damped:
+            vx = vp[i, 0, 0]
+            vy = vp[i, 1, 0]
+            pw = 0.0
+            for e in range(offsets[i], offsets[i + 1]):
+                j = neighbors[e]
+                ex = nx[e]
+                ey = ny[e]
+                ae = a[e]
+                dqx = qx - q[j, 0, 0]
+                dqy = qy - q[j, 1, 0]
+                dvn = (vx - vp[j, 0, 0]) * ex + (vy - vp[j, 1, 0]) * ey
+                edv = eta * dvn
+                pw += edv * dvn
+                sn = ex * dqx + ey * dqy + edv
+                at = ae * (ex * dqy - ey * dqx)
+                fx -= sn * ex + at * ey
+                fy -= sn * ey - at * ex
+            pws += 0.5 * pw
+        else:
+            for e in range(offsets[i], offsets[i + 1]):
+                j = neighbors[e]
+                ex = nx[e]
+                ey = ny[e]
+                ae = a[e]
+                dqx = qx - q[j, 0, 0]
+                dqy = qy - q[j, 1, 0]
+                sn = ex * dqx + ey * dqy
+                at = ae * (ex * dqy - ey * dqx)
+                fx -= sn * ex + at * ey
+                fy -= sn * ey - at * ex
+        wx = w[i, 0, 0] + h * fx
+        wy = w[i, 1, 0] + h * fy
+        w[i, 0, 0] = wx
+        w[i, 1, 0] = wy
+        qn[i, 0, 0] = qx + h * wx
+        qn[i, 1, 0] = qy + h * wy
+        if damped:
+            vpn[i, 0, 0] = wx + hh * fx
+            vpn[i, 1, 0] = wy + hh * fy
+    part[c, _P_POW, 0] = pws
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every, rec_offset,
              ph_c, ph_s, kx, ky, fixed, qa, qb, pa, pb, w, diss, pow_prev, records, part,
@@ -405,10 +465,19 @@ def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every
             q, qn, vp, vpn = qb, qa, pb, pa
         rec = p % sample_every == 0
         snap = p == snap_step
-        if parallel:
+        lean1 = nb == 1 and not (rec or snap)  # the scalar kernel for a single vector
+        if parallel and lean1:
+            for c in prange(nchunk):
+                _lean_chunk_1(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
+                              part)
+        elif parallel:
             for c in prange(nchunk):
                 _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed,
                           q, qn, vp, vpn, w, part, rec, snap, snap_q, snap_v)
+        elif lean1:
+            for c in range(nchunk):
+                _lean_chunk_1(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
+                              part)
         else:
             for c in range(nchunk):
                 _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed,
