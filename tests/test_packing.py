@@ -91,18 +91,36 @@ def test_forces_are_minus_energy_gradient():
             assert f[i, a] == pytest.approx(fd / (2 * h), rel=1e-6, abs=1e-9)
 
 
-def test_cell_list_equals_brute_force():
+@pytest.mark.parametrize("lx, ly", [(15.0, 11.0), (4.5, 4.5), (6.0, 30.0), (44.0, 41.0)])
+@pytest.mark.parametrize("parallel", [False, True])
+def test_cell_list_equals_brute_force(lx, ly, parallel):
+    """Boxes of 3, 4 and many cells a side; positions given outside the box (the list must
+    not depend on the periodic image they are given in); serial and parallel scans."""
+    from granular_sound.neighbors import build_neighbor_list
+
     rng = np.random.default_rng(2)
-    box = Box(15.0, 11.0)
-    pos = rng.random((300, 2)) * box.lengths
-    diam = np.where(rng.random(300) < 0.5, 1 / 1.2, 1.4 / 1.2)
-    off, nbr = neighbor_list(pos, diam, box, skin=0.3)
-    got = {(i, int(j)) for i in range(300) for j in nbr[off[i]:off[i + 1]]}
+    box = Box(lx, ly)
+    n = max(8, int(0.9 * lx * ly))
+    inside = rng.random((n, 2)) * box.lengths
+    pos = inside + box.lengths * rng.integers(-2, 3, size=(n, 2))
+    pos[0] = [-1e-17, box.ly * (1 - 1e-16)]
+    diam = np.where(rng.random(n) < 0.5, 1 / 1.2, 1.4 / 1.2)
+    off, nbr, wrap = build_neighbor_list(pos, diam, box, 0.3, return_wrap=True,
+                                         parallel=parallel)
+    got = {(i, int(j)) for i in range(n) for j in nbr[off[i]:off[i + 1]]}
     dr = box.minimum_image(pos[:, None] - pos[None])
     r = np.sqrt((dr**2).sum(-1))
     cut = 0.5 * (diam[:, None] + diam[None]) + 0.3
     want = {(i, j) for i, j in zip(*np.nonzero(r < cut), strict=True) if i != j}
-    assert got == want
+    assert got == want and len(want) > n
+    # wrap[i] = 0 promises that, for positions wrapped into the box, x_i - x_j is the
+    # nearest image for every neighbour j of i
+    w = box.wrap(pos)
+    for i in np.nonzero(wrap == 0)[0]:
+        js = nbr[off[i]:off[i + 1]]
+        raw = w[i] - w[js]
+        np.testing.assert_array_equal(raw, box.minimum_image(raw))
+    assert (wrap == 0).any() == (min(lx, ly) > 4 * (1.4 / 1.2 + 0.3))
 
 
 def test_fire_two_overlapping_disks_separate():

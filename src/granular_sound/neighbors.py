@@ -57,9 +57,9 @@ _ROW = 16
 
 
 @njit(cache=True)
-def _sorted_copies(pos, diam, members):
-    """Positions and diameters in cell order, so the candidate loops read contiguously,
-    and the place of each particle in that order."""
+def _sorted_copies(pos, diam, members, lx, ly):
+    """Positions wrapped into the box and diameters in cell order, so the candidate loops
+    read contiguously, and the place of each particle in that order."""
     n = members.shape[0]
     xs = np.empty(n)
     ys = np.empty(n)
@@ -67,8 +67,8 @@ def _sorted_copies(pos, diam, members):
     slot = np.empty(n, dtype=np.int64)
     for p in range(n):
         j = members[p]
-        xs[p] = pos[j, 0]
-        ys[p] = pos[j, 1]
+        xs[p] = _wrap1(pos[j, 0], lx)
+        ys[p] = _wrap1(pos[j, 1], ly)
         ds[p] = diam[j]
         slot[j] = p
     return xs, ys, ds, slot
@@ -85,14 +85,16 @@ def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of, xs, ys
     writes of rejected candidates) and wrapped = 1 when one was found through the
     periodic boundary (a stencil cell index that wrapped around). Branch-free inner
     loop: every candidate is written at the next free slot and kept only if it passes
-    (2x faster than branching).
+    (2x faster than branching). Coordinates are the wrapped copies ``xs``, ``ys``, so
+    the minimum image is needed only for stencil cells across the boundary: in a box of
+    at least 3 cells a pair of inner cells closer than the cutoff is its nearest image.
     """
     c = cell_of[i]
     cx = c % ncx
     cy = c // ncx
     me = slot[i]
-    xi = pos[i, 0]
-    yi = pos[i, 1]
+    xi = xs[me]
+    yi = ys[me]
     di = diam[i]
     inv_lx = 1.0 / lx
     inv_ly = 1.0 / ly
@@ -118,16 +120,25 @@ def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of, xs, ys
                 xx -= ncx
                 w = 1
             cc = yy * ncx + xx
-            for p in range(start[cc], start[cc + 1]):
-                dx = xi - xs[p]
-                dy = yi - ys[p]
-                dx -= lx * np.floor(dx * inv_lx + 0.5)
-                dy -= ly * np.floor(dy * inv_ly + 0.5)
-                rc = 0.5 * (di + ds[p]) + skin
-                ok = np.int64((dx * dx + dy * dy < rc * rc) & (p != me))
-                buf[min(base + cnt, last)] = p
-                cnt += ok
-                wrapped |= ok & w
+            if w:  # a stencil cell across the boundary: minimum image per candidate
+                for p in range(start[cc], start[cc + 1]):
+                    dx = xi - xs[p]
+                    dy = yi - ys[p]
+                    dx -= lx * np.floor(dx * inv_lx + 0.5)
+                    dy -= ly * np.floor(dy * inv_ly + 0.5)
+                    rc = 0.5 * (di + ds[p]) + skin
+                    ok = np.int64((dx * dx + dy * dy < rc * rc) & (p != me))
+                    buf[min(base + cnt, last)] = p
+                    cnt += ok
+                    wrapped |= ok
+            else:  # an inner cell: x_i - x_j is the nearest image (box >= 3 cells wide)
+                for p in range(start[cc], start[cc + 1]):
+                    dx = xi - xs[p]
+                    dy = yi - ys[p]
+                    rc = 0.5 * (di + ds[p]) + skin
+                    ok = np.int64((dx * dx + dy * dy < rc * rc) & (p != me))
+                    buf[min(base + cnt, last)] = p
+                    cnt += ok
     return cnt, wrapped
 
 
@@ -263,7 +274,7 @@ def build_neighbor_list(
     wrap = np.ones(n, dtype=np.uint8)
     if ncx >= 3 and ncy >= 3:
         start, members, cell_of = _cell_sort(pos, box.lx, box.ly, ncx, ncy)
-        xs, ys, ds, slot = _sorted_copies(pos, diam, members)
+        xs, ys, ds, slot = _sorted_copies(pos, diam, members, box.lx, box.ly)
         if parallel is None:
             parallel = n >= PARALLEL_MIN_N
         args = (pos, diam, skin, box.lx, box.ly, ncx, ncy, start, members, cell_of, xs, ys, ds,
