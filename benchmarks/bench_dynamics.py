@@ -107,8 +107,10 @@ def step_bytes(op, nb: int, damped: bool) -> int:
     return op.nbytes + state_arrays * op.n * 2 * nb * 8
 
 
-def time_steps(op, packing, nb: int, eps: float, min_time: float, parallel: bool) -> float:
-    """Wall seconds per step of the fused kernel (no record steps)."""
+def time_steps(op, packing, nb: int, eps: float, min_time: float, parallel: bool,
+               repeats: int = 3) -> float:
+    """Wall seconds per step of the fused kernel (no record steps): the best of ``repeats``
+    timings of ~min_time/repeats seconds each."""
     modes = as_modes([(1 + (i % 4), "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
     k, e = mode_block(packing.box, modes)
     r0 = packing.positions[op.active]
@@ -121,9 +123,15 @@ def time_steps(op, packing, nb: int, eps: float, min_time: float, parallel: bool
         t0 = time.perf_counter()
         integ.advance(state, n, huge)
         wall = time.perf_counter() - t0
-        if wall >= min_time:
-            return wall / n
-        n = int(n * max(2.0, 1.2 * min_time / max(wall, 1e-6)))
+        if wall >= min_time / repeats:
+            break
+        n = int(n * max(2.0, 1.2 * min_time / repeats / max(wall, 1e-6)))
+    best = wall / n
+    for _ in range(repeats - 1):  # best of several: the machine may be shared
+        t0 = time.perf_counter()
+        integ.advance(state, n, huge)
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
 
 
 def time_force_layouts(op, nb: int, repeats: int = 20) -> tuple[float, float]:

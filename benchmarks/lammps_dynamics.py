@@ -26,8 +26,9 @@ A = 1e-3 is the same physics to O(A). The mapping:
   with eta_n = eps, so with unit masses (m_eff = 1/2) gamma_n = 2 eps. Kt = 0, gamma_t = 0,
   xmu = 0, dampflag = 0: no tangential force and no torque, so rotation is never excited.
   gran/hooke has no history, so no shear-history fix is created.
-* Masses: ``set atom * mass 1.0`` after read_data (the data file's density would give
-  m = rho pi r^2 in 2d); the script dumps them once (``--check``) and verifies m_i = 1.
+* Masses: ``set atom * mass 1.0`` after read_data (from the data file's density LAMMPS
+  would give m = rho 4/3 pi r^3, a sphere's volume, even with dimension 2); the script
+  dumps them once (``--check``) and prints their range (1 exactly).
 * ``fix nve/sphere`` (velocity Verlet; the damping force of step n+1 is evaluated at the
   half-step velocity v_n + dt/2 a_n, ours at the predicted v_n + dt a_n: both are one force
   evaluation per step), ``timestep`` dt, ``neighbor 0.3 bin``, ``neigh_modify delay 0 every
@@ -50,8 +51,10 @@ masses and the velocities.
 
 Timing: LAMMPS' own "Loop time of X on P procs for S steps" (setup and read_data excluded)
 divided by S; ours: bench_dynamics.time_steps (fused steps, no record steps), best of
-``--repeats`` calls. Modes: ``mpi2`` = mpirun -np 2, ``serial`` = 1 process, ``omp2`` = 1
-process x 2 OpenMP threads (-sf omp -pk omp 2: gran/hooke/omp, nve/sphere/omp).
+``--repeats`` calls (``--serial-ours``: also on 1 thread). Modes: ``mpi2`` = mpirun -np 2,
+``serial`` = 1 process, ``omp2`` = 1 process x 2 OpenMP threads (-sf omp -pk omp 2:
+gran/hooke/omp, nve/sphere/omp). On 2 cores a 2-thread timing is only meaningful when
+nothing else runs (a busy core stalls every barrier): the load average is printed per size.
 """
 
 from __future__ import annotations
@@ -204,15 +207,16 @@ def read_dump(path: Path) -> tuple[list[str], np.ndarray]:
     return lines[k].split()[2:], np.loadtxt(lines[k + 1:], ndmin=2)
 
 
-def time_ours(packing, eps: float, nb: int, repeats: int, min_time: float) -> float:
-    """Best of ``repeats`` seconds per step (all numba threads) for a block of nb vectors."""
+def time_ours(packing, eps: float, nb: int, repeats: int, min_time: float,
+              parallel: bool = True) -> float:
+    """Best of ``repeats`` seconds per step (all numba threads, or 1) for nb vectors."""
     sys.path.insert(0, str(HERE))
     from bench_dynamics import time_steps
 
     from granular_sound.operators import build_operator
 
     op = build_operator(packing)
-    return min(time_steps(op, packing, nb, eps, min_time, True) for _ in range(repeats))
+    return min(time_steps(op, packing, nb, eps, min_time, parallel) for _ in range(repeats))
 
 
 def ours_velocities(packing, eps: float, dt: float, steps: int) -> np.ndarray:
@@ -301,6 +305,8 @@ def main(argv=None) -> int:
                     help="our block sizes nb (ms per vector = per step / nb)")
     ap.add_argument("--repeats", type=int, default=3, help="ours: best of this many calls")
     ap.add_argument("--min-time", type=float, default=1.0, help="ours: seconds per call")
+    ap.add_argument("--serial-ours", action="store_true",
+                    help="also time ours on 1 thread (nb = 1), to set beside LAMMPS serial")
     ap.add_argument("--check", action="store_true",
                     help="velocity cross-check and mass check at the smallest size")
     ap.add_argument("--check-steps", type=int, default=100)
@@ -329,6 +335,8 @@ def main(argv=None) -> int:
         steps = (a.steps[0] if len(a.steps) == 1 else a.steps[idx]) if a.steps else \
             DEFAULT_STEPS.get(log2n, 10)
         _, _, v0 = wave(packing)
+        print(f"# 2^{log2n}: N = {packing.n}, {steps} LAMMPS steps, load average "
+              f"{os.getloadavg()[0]:.2f}", flush=True)
         with tempfile.TemporaryDirectory() as tmp:
             wd = a.keep / f"n2e{log2n}" if a.keep else Path(tmp)
             wd.mkdir(parents=True, exist_ok=True)
@@ -371,13 +379,24 @@ def main(argv=None) -> int:
                     row[f"ours_nb{nb}"] = 1e3 * t / nb
                     print(f"# 2^{log2n} eps {eps:g} ours nb = {nb}: {1e3 * t:.3f} ms/step, "
                           f"{1e3 * t / nb:.3f} ms per vector", flush=True)
+                if a.serial_ours:
+                    t = time_ours(packing, eps, 1, a.repeats, a.min_time, parallel=False)
+                    emit(dict(kind="ours", n=packing.n, eps=eps, dt=a.dt, nb=1, threads=1,
+                              s_per_step=t, ms_per_vector_step=1e3 * t))
+                    row["ours_serial"] = 1e3 * t
+                    print(f"# 2^{log2n} eps {eps:g} ours nb = 1, 1 thread: {1e3 * t:.3f} "
+                          "ms/step", flush=True)
                 rows.append(row)
 
     modes = a.modes
     others = [nb for nb in a.blocks if nb != 1]
     head = ["N", "eps"] + [f"LAMMPS {m} ms/step" for m in modes]
     head += ["ours nb=1 ms/step"] + [f"ours nb={nb} ms/vector" for nb in others]
+    if a.serial_ours:
+        head += ["ours 1 thread ms/step"]
     head += ["LAMMPS best / ours nb=1"]
+    if a.serial_ours and "serial" in modes:
+        head += ["LAMMPS serial / ours 1 thread"]
     print()
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
@@ -386,7 +405,11 @@ def main(argv=None) -> int:
         ours = r.get("ours_nb1", float("nan"))
         cells = [f"2^{r['log2n']}", f"{r['eps']:g}"] + [fmt(r[m]) for m in modes]
         cells += [fmt(ours)] + [fmt(r[f"ours_nb{nb}"]) for nb in others]
+        if a.serial_ours:
+            cells += [fmt(r["ours_serial"])]
         cells += [f"{best / ours:.1f}" if math.isfinite(ours) else "-"]
+        if a.serial_ours and "serial" in modes:
+            cells += [f"{r['serial'] / r['ours_serial']:.1f}"]
         print("| " + " | ".join(cells) + " |")
     builds = sorted({r[f"builds_{m}"] for r in rows for m in modes} - {None})
     print(f"\n# dt = {a.dt:g}; LAMMPS neighbour list builds per run: {builds} "

@@ -145,17 +145,18 @@ def test_fused_steps_match_textbook_scheme(system, eta):
     np.testing.assert_allclose(recs[-1, kernels.REC_W], w, rtol=1e-12, atol=1e-30)
 
 
-@pytest.mark.parametrize("nb", [1, 3])
+@pytest.mark.parametrize("nb", [1, 3, 4, 6])
 @pytest.mark.parametrize("eta", [0.0, 0.3])
 def test_lean_steps_bitwise_equal_to_recording_steps(system, nb, eta):
-    """Steps without a record take the lean kernels (a scalar one for nb = 1); they must give
-    bitwise the state and dissipated energy of the full kernel, which records every step."""
+    """Steps without a record take the lean kernel (state in scalars, lanes of 4 and then
+    single lanes); it must give bitwise the state and dissipated energy of the full kernel,
+    which records every step."""
     packing, state = system
     op = build_operator(packing, state)
     from granular_sound.dynamics import Integrator
     from granular_sound.waves import initial_velocities, mode_block, mode_product
 
-    modes = mode_product([1, 2, 3], ["L"], ["x"])[:nb]
+    modes = mode_product([1, 2, 3], ["L", "T"], ["x"])[:nb]
     k, e = mode_block(packing.box, modes)
     r0 = packing.positions[op.active]
     out = []

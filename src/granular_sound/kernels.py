@@ -361,63 +361,76 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
 
 
 @njit(inline="always", fastmath=False)
-def _lean_chunk_1(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
-    """A step of ``_vv_chunk`` without record or snapshot for one state vector (nb = 1).
-
-    The same arithmetic in the same order as ``_vv_chunk`` (so bitwise the same result),
-    with the state of row i in scalars: no loop over the block and no per-row work arrays,
-    which halves the cost of a single vector (benchmarks/bench_dynamics.py).
-    """
-    n = q.shape[0]
+def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
+    """Lane b of row i of a lean step, in scalars (see ``_lean_chunk``)."""
     damped = eta != 0.0
     hh = 0.5 * h
-    pws = 0.0
+    qx = q[i, 0, b]
+    qy = q[i, 1, b]
+    fx = 0.0
+    fy = 0.0
+    if damped:
+        vx = vp[i, 0, b]
+        vy = vp[i, 1, b]
+        pw = 0.0
+        for e in range(offsets[i], offsets[i + 1]):
+            j = neighbors[e]
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            dqx = qx - q[j, 0, b]
+            dqy = qy - q[j, 1, b]
+            dvn = (vx - vp[j, 0, b]) * ex + (vy - vp[j, 1, b]) * ey
+            edv = eta * dvn
+            pw += edv * dvn
+            sn = ex * dqx + ey * dqy + edv
+            at = ae * (ex * dqy - ey * dqx)
+            fx -= sn * ex + at * ey
+            fy -= sn * ey - at * ex
+        part[c, _P_POW, b] += 0.5 * pw
+    else:
+        for e in range(offsets[i], offsets[i + 1]):
+            j = neighbors[e]
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            dqx = qx - q[j, 0, b]
+            dqy = qy - q[j, 1, b]
+            sn = ex * dqx + ey * dqy
+            at = ae * (ex * dqy - ey * dqx)
+            fx -= sn * ex + at * ey
+            fy -= sn * ey - at * ex
+    wx = w[i, 0, b] + h * fx
+    wy = w[i, 1, b] + h * fy
+    w[i, 0, b] = wx
+    w[i, 1, b] = wy
+    qn[i, 0, b] = qx + h * wx
+    qn[i, 1, b] = qy + h * wy
+    if damped:
+        vpn[i, 0, b] = wx + hh * fx
+        vpn[i, 1, b] = wy + hh * fy
+
+
+@njit(inline="always", fastmath=False)
+def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
+    """A step of ``_vv_chunk`` without record or snapshot, one state vector ("lane") at a
+    time with the state of the row in scalars.
+
+    The same arithmetic in the same order per vector as ``_vv_chunk`` (so bitwise the same
+    result). For a single vector it is 1.5-2x faster than the loop over the block of
+    ``_vv_chunk`` (no per-row work arrays loaded and stored at every contact); for blocks
+    the block loop is faster (it is vectorised over the block; scalar lanes, one by one
+    or four at a time, were measured no faster per vector than nb = 1), so ``vv_steps``
+    uses this for nb = 1 only (benchmarks/bench_dynamics.py).
+    """
+    n = q.shape[0]
+    nb = q.shape[2]
+    for b in range(nb):
+        part[c, _P_POW, b] = 0.0
     for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-        qx = q[i, 0, 0]
-        qy = q[i, 1, 0]
-        fx = 0.0
-        fy = 0.0
-        if damped:
-            vx = vp[i, 0, 0]
-            vy = vp[i, 1, 0]
-            pw = 0.0
-            for e in range(offsets[i], offsets[i + 1]):
-                j = neighbors[e]
-                ex = nx[e]
-                ey = ny[e]
-                ae = a[e]
-                dqx = qx - q[j, 0, 0]
-                dqy = qy - q[j, 1, 0]
-                dvn = (vx - vp[j, 0, 0]) * ex + (vy - vp[j, 1, 0]) * ey
-                edv = eta * dvn
-                pw += edv * dvn
-                sn = ex * dqx + ey * dqy + edv
-                at = ae * (ex * dqy - ey * dqx)
-                fx -= sn * ex + at * ey
-                fy -= sn * ey - at * ex
-            pws += 0.5 * pw
-        else:
-            for e in range(offsets[i], offsets[i + 1]):
-                j = neighbors[e]
-                ex = nx[e]
-                ey = ny[e]
-                ae = a[e]
-                dqx = qx - q[j, 0, 0]
-                dqy = qy - q[j, 1, 0]
-                sn = ex * dqx + ey * dqy
-                at = ae * (ex * dqy - ey * dqx)
-                fx -= sn * ex + at * ey
-                fy -= sn * ey - at * ex
-        wx = w[i, 0, 0] + h * fx
-        wy = w[i, 1, 0] + h * fy
-        w[i, 0, 0] = wx
-        w[i, 1, 0] = wy
-        qn[i, 0, 0] = qx + h * wx
-        qn[i, 1, 0] = qy + h * wy
-        if damped:
-            vpn[i, 0, 0] = wx + hh * fx
-            vpn[i, 1, 0] = wy + hh * fy
-    part[c, _P_POW, 0] = pws
+        for b in range(nb):
+            _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
+                       c)
 
 
 @njit(parallel=True, cache=True, fastmath=False)
@@ -465,19 +478,17 @@ def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every
             q, qn, vp, vpn = qb, qa, pb, pa
         rec = p % sample_every == 0
         snap = p == snap_step
-        lean1 = nb == 1 and not (rec or snap)  # the scalar kernel for a single vector
-        if parallel and lean1:
+        lean = nb == 1 and not (rec or snap)  # the scalar kernel for a single vector
+        if parallel and lean:
             for c in prange(nchunk):
-                _lean_chunk_1(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
-                              part)
+                _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part)
         elif parallel:
             for c in prange(nchunk):
                 _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed,
                           q, qn, vp, vpn, w, part, rec, snap, snap_q, snap_v)
-        elif lean1:
+        elif lean:
             for c in range(nchunk):
-                _lean_chunk_1(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
-                              part)
+                _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part)
         else:
             for c in range(nchunk):
                 _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed,
