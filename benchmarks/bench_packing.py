@@ -55,7 +55,7 @@ def _warm(params) -> float:
     return time.perf_counter() - t
 
 
-def _child(n: int, seed: int, fire: list[str], tracemem: bool) -> dict:
+def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0) -> dict:
     import resource
     import tracemalloc
 
@@ -74,7 +74,14 @@ def _child(n: int, seed: int, fire: list[str], tracemem: bool) -> dict:
     if tracemem:
         tracemalloc.start()
     t = time.perf_counter()
-    p = make_packing(n, seed=seed, fire_params=params, max_iterations=10_000_000)
+    def report(state):  # --progress: one line per `progress` iterations on stderr
+        print(f"# it {state.iteration} max|F| {state.max_force:.3e} builds "
+              f"{state.neighbor_builds} {time.perf_counter() - t:.1f} s", file=sys.stderr,
+              flush=True)
+
+    p = make_packing(n, seed=seed, fire_params=params, max_iterations=10_000_000,
+                     observer=report if progress else None,
+                     observe_every=progress or 1000)
     time_s = time.perf_counter() - t
     traced = tracemalloc.get_traced_memory()[1] / 2**20 if tracemem else None
     if tracemem:
@@ -168,6 +175,8 @@ def main(argv=None) -> int:
     ap.add_argument("--partial", type=int, metavar="ITERATIONS",
                     help="run only this many FIRE iterations (per-iteration cost and "
                          "memory at sizes too large to converge here, e.g. 2^21)")
+    ap.add_argument("--progress", type=int, default=0, metavar="ITERATIONS",
+                    help="print the FIRE state to stderr every this many iterations")
     ap.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.child and a.partial:
@@ -175,7 +184,7 @@ def main(argv=None) -> int:
         print("RESULT " + json.dumps(rec), flush=True)
         return 0
     if a.child:
-        rec = _child(a.child[0], a.child[1], a.fire, not a.no_tracemalloc)
+        rec = _child(a.child[0], a.child[1], a.fire, not a.no_tracemalloc, a.progress)
         print("RESULT " + json.dumps(rec), flush=True)
         return 0
 
@@ -204,12 +213,16 @@ def main(argv=None) -> int:
                 cmd.append("--no-tracemalloc")
             if a.partial:
                 cmd += ["--partial", str(a.partial)]
-            proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+            if a.progress:
+                cmd += ["--progress", str(a.progress)]
+            proc = subprocess.run(cmd, env=env, stdout=subprocess.PIPE, text=True,
+                                  stderr=None if a.progress else subprocess.PIPE)
             if cache is not None:
                 cache.cleanup()
             lines = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
             if proc.returncode != 0 or not lines:
-                print(f"N={n} seed={seed} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
+                print(f"N={n} seed={seed} failed:\n{(proc.stderr or '')[-2000:]}",
+                      file=sys.stderr)
                 continue
             rec = json.loads(lines[-1][7:])
             rec.update(machine=machine, cpus=os.cpu_count(), date=date,

@@ -157,6 +157,7 @@ def make_packing(
     fire_params: FireParams | None = None,
     observer: Callable[[FireState], None] | None = None,
     backend: str = "numba",
+    observe_every: int = 1000,
 ) -> Packing:
     """A packing relaxed by FIRE 2.0 from uniformly random positions drawn from ``seed``.
 
@@ -179,7 +180,7 @@ def make_packing(
     t0 = time.perf_counter()
     result = fire_minimize(
         pos, diam, box, tolerance, max_iterations, fire_params, observer=observer,
-        backend=backend,
+        observe_every=observe_every, backend=backend,
     )
     if not result.converged:
         raise MinimizationFailed(
