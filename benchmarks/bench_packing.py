@@ -55,20 +55,26 @@ def _warm(params) -> float:
     return time.perf_counter() - t
 
 
+def _fire_params(fire: list[str]):
+    """FireParams from --fire KEY=VALUE items (each value cast to the field's type)."""
+    from granular_sound.fire import FireParams
+
+    kw = {}
+    for item in fire:
+        k, v = item.split("=")
+        kw[k] = type(getattr(FireParams(), k))(v)
+    return FireParams(**kw)
+
+
 def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0) -> dict:
     import resource
     import tracemalloc
 
     import numba
 
-    from granular_sound.fire import FireParams
     from granular_sound.packing import analyse, make_packing
 
-    kw = {}
-    for item in fire:
-        k, v = item.split("=")
-        kw[k] = type(getattr(FireParams(), k))(v)
-    params = FireParams(**kw)
+    params = _fire_params(fire)
     jit_s = _warm(params)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if tracemem:
@@ -111,15 +117,11 @@ def _child_partial(n: int, seed: int, fire: list[str], iterations: int) -> dict:
     import numba
     import numpy as np
 
-    from granular_sound.fire import FireParams, fire_minimize
+    from granular_sound.fire import fire_minimize
     from granular_sound.ordering import morton_order
     from granular_sound.packing import bidisperse_diameters, box_for
 
-    kw = {}
-    for item in fire:
-        k, v = item.split("=")
-        kw[k] = type(getattr(FireParams(), k))(v)
-    params = FireParams(**kw)
+    params = _fire_params(fire)
     jit_s = _warm(params)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t = time.perf_counter()

@@ -172,22 +172,11 @@ def parse_log(text: str) -> dict:
 
 
 def run_lammps(prefix: Path, mode: str, workdir: Path, inp: Path, timeout: float) -> dict:
-    env = dict(os.environ)
-    env["LD_LIBRARY_PATH"] = f"{prefix / 'lib'}:{env.get('LD_LIBRARY_PATH', '')}"
-    lmp = str(prefix / "bin" / "lmp")
+    sys.path.insert(0, str(HERE))
+    from lammps_fire import lammps_command
+
     log = workdir / f"log.{inp.suffix[1:]}.{mode}"
-    base = [lmp, "-in", inp.name, "-log", log.name, "-screen", "none"]
-    if mode == "mpi2":
-        cmd = [str(prefix / "bin" / "mpirun"), "-np", "2", *base]
-        env["OMP_NUM_THREADS"] = "1"
-    elif mode == "omp2":
-        cmd = [*base, "-sf", "omp", "-pk", "omp", "2"]
-        env["OMP_NUM_THREADS"] = "2"
-    elif mode == "serial":
-        cmd = base
-        env["OMP_NUM_THREADS"] = "1"
-    else:
-        raise ValueError(mode)
+    cmd, env = lammps_command(prefix, mode, inp.name, log.name)
     t = time.perf_counter()
     proc = subprocess.run(cmd, cwd=workdir, env=env, capture_output=True, text=True,
                           timeout=timeout)

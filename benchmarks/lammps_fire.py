@@ -126,12 +126,13 @@ def max_force_from_dump(path: Path, box) -> tuple[float, float]:
     return float(f_lmp), float(np.sqrt((f**2).sum(1)).max())
 
 
-def run_lammps(prefix: Path, mode: str, workdir: Path, inp: Path, timeout: float) -> dict:
+def lammps_command(prefix: Path, mode: str, inp_name: str, log_name: str):
+    """(command, environment) running LAMMPS from the environment ``prefix`` on the input
+    ``inp_name`` in one of the modes mpi2 (mpirun -np 2), omp2 (2 OpenMP threads), serial;
+    shared with lammps_dynamics.py."""
     env = dict(os.environ)
     env["LD_LIBRARY_PATH"] = f"{prefix / 'lib'}:{env.get('LD_LIBRARY_PATH', '')}"
-    lmp = str(prefix / "bin" / "lmp")
-    log = workdir / f"log.{mode}"
-    base = [lmp, "-in", inp.name, "-log", log.name, "-screen", "none"]
+    base = [str(prefix / "bin" / "lmp"), "-in", inp_name, "-log", log_name, "-screen", "none"]
     if mode == "mpi2":
         cmd = [str(prefix / "bin" / "mpirun"), "-np", "2", *base]
         env["OMP_NUM_THREADS"] = "1"
@@ -142,7 +143,13 @@ def run_lammps(prefix: Path, mode: str, workdir: Path, inp: Path, timeout: float
         cmd = base
         env["OMP_NUM_THREADS"] = "1"
     else:
-        raise ValueError(mode)
+        raise ValueError(f"LAMMPS mode {mode!r}: accepted are mpi2, omp2, serial")
+    return cmd, env
+
+
+def run_lammps(prefix: Path, mode: str, workdir: Path, inp: Path, timeout: float) -> dict:
+    log = workdir / f"log.{mode}"
+    cmd, env = lammps_command(prefix, mode, inp.name, log.name)
     t = time.perf_counter()
     try:
         proc = subprocess.run(cmd, cwd=workdir, env=env, capture_output=True, text=True,

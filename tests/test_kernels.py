@@ -145,12 +145,13 @@ def test_fused_steps_match_textbook_scheme(system, eta):
     np.testing.assert_allclose(recs[-1, kernels.REC_W], w, rtol=1e-12, atol=1e-30)
 
 
-@pytest.mark.parametrize("nb", [1, 3, 4, 6])
+@pytest.mark.parametrize("nb", [1, 3])
 @pytest.mark.parametrize("eta", [0.0, 0.3])
 def test_lean_steps_bitwise_equal_to_recording_steps(system, nb, eta):
-    """Steps without a record take the lean kernel (state in scalars, lanes of 4 and then
-    single lanes); it must give bitwise the state and dissipated energy of the full kernel,
-    which records every step."""
+    """Steps without a record must give bitwise the state and dissipated energy of steps
+    that record (which also compute energies and Fourier sums): for nb = 1 this compares the
+    scalar kernel ``_lean_chunk`` with the block kernel, for nb = 3 it checks that the
+    record branch of the block kernel leaves the state alone."""
     packing, state = system
     op = build_operator(packing, state)
     from granular_sound.dynamics import Integrator

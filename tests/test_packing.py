@@ -7,7 +7,6 @@ from granular_sound.crystal import triangular_crystal
 from granular_sound.energy import harmonic_energy_naive, harmonic_forces
 from granular_sound.errors import InputError
 from granular_sound.fire import fire_minimize
-from granular_sound.neighbors import neighbor_list
 from granular_sound.packing import MinimizationFailed, analyse, make_packing
 
 
