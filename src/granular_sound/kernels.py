@@ -22,7 +22,9 @@ Conventions (units d0 = m = k_n = 1, so the mass drops out and force = accelerat
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -361,45 +363,31 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
 
 
 @njit(inline="always", fastmath=False)
-def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
-    """Lane b of row i of a lean step, in scalars (see ``_lean_chunk``)."""
-    damped = eta != 0.0
+def _kdq(ex, ey, ae, dqx, dqy, edv):
+    """(K dq + n edv) of one contact and lane: n (n.dq + edv) - a t (t.dq), t = (-ey, ex).
+    The arithmetic of ``_contacts_undamped`` / ``_contacts_damped`` in the same order."""
+    sn = ex * dqx + ey * dqy + edv
+    at = ae * (ex * dqy - ey * dqx)
+    return sn * ex + at * ey, sn * ey - at * ex
+
+
+@njit(inline="always", fastmath=False)
+def _kdq0(ex, ey, ae, dqx, dqy):
+    """``_kdq`` without damping (edv = 0 is not the same bits: +0.0 would be added)."""
+    sn = ex * dqx + ey * dqy
+    at = ae * (ex * dqy - ey * dqx)
+    return sn * ex + at * ey, sn * ey - at * ex
+
+
+@njit(inline="always", fastmath=False)
+def _dvn(ex, ey, dvx, dvy):
+    return dvx * ex + dvy * ey
+
+
+@njit(inline="always", fastmath=False)
+def _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w):
+    """The velocity-Verlet update of lane b of row i from its force (fx, fy)."""
     hh = 0.5 * h
-    qx = q[i, 0, b]
-    qy = q[i, 1, b]
-    fx = 0.0
-    fy = 0.0
-    if damped:
-        vx = vp[i, 0, b]
-        vy = vp[i, 1, b]
-        pw = 0.0
-        for e in range(offsets[i], offsets[i + 1]):
-            j = neighbors[e]
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            dqx = qx - q[j, 0, b]
-            dqy = qy - q[j, 1, b]
-            dvn = (vx - vp[j, 0, b]) * ex + (vy - vp[j, 1, b]) * ey
-            edv = eta * dvn
-            pw += edv * dvn
-            sn = ex * dqx + ey * dqy + edv
-            at = ae * (ex * dqy - ey * dqx)
-            fx -= sn * ex + at * ey
-            fy -= sn * ey - at * ex
-        part[c, _P_POW, b] += 0.5 * pw
-    else:
-        for e in range(offsets[i], offsets[i + 1]):
-            j = neighbors[e]
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            dqx = qx - q[j, 0, b]
-            dqy = qy - q[j, 1, b]
-            sn = ex * dqx + ey * dqy
-            at = ae * (ex * dqy - ey * dqx)
-            fx -= sn * ex + at * ey
-            fy -= sn * ey - at * ex
     wx = w[i, 0, b] + h * fx
     wy = w[i, 1, b] + h * fy
     w[i, 0, b] = wx
@@ -412,29 +400,157 @@ def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
 
 
 @njit(inline="always", fastmath=False)
+def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
+    """Lane b of row i of a lean step, in scalars (see ``_lean_chunk``)."""
+    damped = eta != 0.0
+    qx = q[i, 0, b]
+    qy = q[i, 1, b]
+    fx = 0.0
+    fy = 0.0
+    if damped:
+        vx = vp[i, 0, b]
+        vy = vp[i, 1, b]
+        pw = 0.0
+        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            dvn = _dvn(ex, ey, vx - vp[j, 0, b], vy - vp[j, 1, b])
+            edv = eta * dvn
+            pw += edv * dvn
+            gx, gy = _kdq(ex, ey, a[e], qx - q[j, 0, b], qy - q[j, 1, b], edv)
+            fx -= gx
+            fy -= gy
+        part[c, _P_POW, b] += 0.5 * pw
+    else:
+        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
+            j = np.uint32(neighbors[e])
+            gx, gy = _kdq0(nx[e], ny[e], a[e], qx - q[j, 0, b], qy - q[j, 1, b])
+            fx -= gx
+            fy -= gy
+    _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w)
+
+
+@njit(inline="always", fastmath=False)
+def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
+    """Lanes b..b+3 of row i of a lean step, the row state in scalars: the arithmetic of
+    ``_row_lane1`` per lane, written out for four lanes side by side so that LLVM's SLP
+    vectoriser packs them into SIMD registers (``vv_steps`` is compiled with it on): one
+    pass over a row's contacts then serves four state vectors at the cost of ~1.5.
+    (Written out by hand: helpers that pass 4-tuples make numba's parfor array analysis
+    fail with "Dimension mismatch" once inlined into the parallel ``_vv_steps``.)"""
+    damped = eta != 0.0
+    b1 = b + 1
+    b2 = b + 2
+    b3 = b + 3
+    x0 = q[i, 0, b]
+    x1 = q[i, 0, b1]
+    x2 = q[i, 0, b2]
+    x3 = q[i, 0, b3]
+    y0 = q[i, 1, b]
+    y1 = q[i, 1, b1]
+    y2 = q[i, 1, b2]
+    y3 = q[i, 1, b3]
+    fx0 = fx1 = fx2 = fx3 = 0.0
+    fy0 = fy1 = fy2 = fy3 = 0.0
+    lo = np.uint64(offsets[i])
+    hi = np.uint64(offsets[i + 1])
+    if damped:
+        u0 = vp[i, 0, b]
+        u1 = vp[i, 0, b1]
+        u2 = vp[i, 0, b2]
+        u3 = vp[i, 0, b3]
+        v0 = vp[i, 1, b]
+        v1 = vp[i, 1, b1]
+        v2 = vp[i, 1, b2]
+        v3 = vp[i, 1, b3]
+        pw0 = pw1 = pw2 = pw3 = 0.0
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            d0 = _dvn(ex, ey, u0 - vp[j, 0, b], v0 - vp[j, 1, b])
+            d1 = _dvn(ex, ey, u1 - vp[j, 0, b1], v1 - vp[j, 1, b1])
+            d2 = _dvn(ex, ey, u2 - vp[j, 0, b2], v2 - vp[j, 1, b2])
+            d3 = _dvn(ex, ey, u3 - vp[j, 0, b3], v3 - vp[j, 1, b3])
+            g0 = eta * d0
+            g1 = eta * d1
+            g2 = eta * d2
+            g3 = eta * d3
+            pw0 += g0 * d0
+            pw1 += g1 * d1
+            pw2 += g2 * d2
+            pw3 += g3 * d3
+            gx0, gy0 = _kdq(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b], g0)
+            gx1, gy1 = _kdq(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1], g1)
+            gx2, gy2 = _kdq(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2], g2)
+            gx3, gy3 = _kdq(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3], g3)
+            fx0 -= gx0
+            fx1 -= gx1
+            fx2 -= gx2
+            fx3 -= gx3
+            fy0 -= gy0
+            fy1 -= gy1
+            fy2 -= gy2
+            fy3 -= gy3
+        part[c, _P_POW, b] += 0.5 * pw0
+        part[c, _P_POW, b1] += 0.5 * pw1
+        part[c, _P_POW, b2] += 0.5 * pw2
+        part[c, _P_POW, b3] += 0.5 * pw3
+    else:
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            gx0, gy0 = _kdq0(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
+            gx1, gy1 = _kdq0(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1])
+            gx2, gy2 = _kdq0(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2])
+            gx3, gy3 = _kdq0(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3])
+            fx0 -= gx0
+            fx1 -= gx1
+            fx2 -= gx2
+            fx3 -= gx3
+            fy0 -= gy0
+            fy1 -= gy1
+            fy2 -= gy2
+            fy3 -= gy3
+    _finish_lane(i, b, h, damped, x0, y0, fx0, fy0, q, qn, vpn, w)
+    _finish_lane(i, b1, h, damped, x1, y1, fx1, fy1, q, qn, vpn, w)
+    _finish_lane(i, b2, h, damped, x2, y2, fx2, fy2, q, qn, vpn, w)
+    _finish_lane(i, b3, h, damped, x3, y3, fx3, fy3, q, qn, vpn, w)
+
+
+@njit(inline="always", fastmath=False)
 def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
-    """A step of ``_vv_chunk`` without record or snapshot, one state vector ("lane") at a
-    time with the state of the row in scalars.
+    """A step of ``_vv_chunk`` without record or snapshot, with the state of a row in
+    scalars: columns in groups of four (``_row_lane4``, SIMD over the group), the rest one
+    at a time (``_row_lane1``).
 
     The same arithmetic in the same order per vector as ``_vv_chunk`` (so bitwise the same
-    result). For a single vector it is 1.5-2x faster than the loop over the block of
-    ``_vv_chunk`` (no per-row work arrays loaded and stored at every contact); for blocks
-    the block loop is faster (it is vectorised over the block; scalar lanes, one by one
-    or four at a time, were measured no faster per vector than nb = 1), so ``vv_steps``
-    uses this for nb = 1 only (benchmarks/bench_dynamics.py).
+    result, tested). The loop over the block of ``_vv_chunk`` loads and stores its per-row
+    work arrays at every contact and is not vectorised; this is 1.5-2x faster for one
+    vector and ~3x faster per vector for blocks of four (benchmarks/bench_dynamics.py).
+    The group loop sits inside the row loop, so the contacts of a row are read from
+    memory once for the whole block.
     """
     n = q.shape[0]
     nb = q.shape[2]
+    n4 = nb - nb % 4
     for b in range(nb):
         part[c, _P_POW, b] = 0.0
     for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-        for b in range(nb):
+        for b in range(0, n4, 4):
+            _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
+                       c)
+        for b in range(n4, nb):
             _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
                        c)
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every, rec_offset,
+def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every, rec_offset,
              ph_c, ph_s, kx, ky, fixed, qa, qb, pa, pb, w, diss, pow_prev, records, part,
              snap_step, snap_q, snap_v, parallel):
     """Advance Eq. (1), m q'' = -D q - B q', by ``n_steps`` steps of size ``h`` (t0).
@@ -478,7 +594,7 @@ def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every
             q, qn, vp, vpn = qb, qa, pb, pa
         rec = p % sample_every == 0
         snap = p == snap_step
-        lean = nb == 1 and not (rec or snap)  # the scalar kernel for a single vector
+        lean = not (rec or snap)  # the row-in-registers kernel
         if parallel and lean:
             for c in prange(nchunk):
                 _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part)
@@ -529,6 +645,29 @@ def vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every
                 records[r, REC_PE, b] = pe
                 records[r, REC_F2, b] = f2
                 records[r, REC_W, b] = diss[b]
+
+
+@contextmanager
+def _slp_vectorize():
+    """Numba's SLP vectoriser switched on while a kernel compiles (numba reads the flag
+    each time it builds an LLVM pass pipeline, so this affects nothing else). Numba keeps
+    it off by default after miscompilations in other code (numba PR #8852); the kernels
+    that use it are tested bitwise against the kernels without it (tests/test_kernels.py).
+    """
+    old = numba.config.SLP_VECTORIZE
+    numba.config.SLP_VECTORIZE = 1
+    try:
+        yield
+    finally:
+        numba.config.SLP_VECTORIZE = old
+
+
+def vv_steps(*args):
+    """``_vv_steps`` (the docstring there) compiled with the SLP vectoriser, which packs
+    the four lanes of ``_row_lane4`` into SIMD registers (~3x faster per vector for
+    blocks of four; on a cached kernel this costs nothing)."""
+    with _slp_vectorize():
+        return _vv_steps(*args)
 
 
 @njit(inline="always", fastmath=False)
