@@ -170,6 +170,8 @@ def main(argv=None) -> int:
     ap.add_argument("--base-n", type=int, default=1024)
     ap.add_argument("--cache", type=Path, default=Path(__file__).resolve().parent / ".cache")
     ap.add_argument("--min-time", type=float, default=1.0, help="seconds per measurement")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="timings per measurement, the best is kept (a shared VM scatters)")
     ap.add_argument("--stream-elements", type=int, default=1 << 26,
                     help="triad array length for the DRAM floor (>> caches)")
     ap.add_argument("--t-max", type=float, default=2e4, help="paper-size study t_max (t0)")
@@ -196,7 +198,8 @@ def main(argv=None) -> int:
                 same, _ = triad_bandwidth(max(nbytes // 24, 1 << 12))
                 best = math.inf
                 for parallel in ([False, True] if threads > 1 else [False]):
-                    t = time_steps(op, packing, nb, eps, args.min_time, parallel)
+                    t = time_steps(op, packing, nb, eps, args.min_time, parallel,
+                                   args.repeats)
                     best = min(best, t)
                     bw = nbytes / t / 1e9
                     print(f"| 2^{log2n} | {nb} | {eps:g} | {threads if parallel else 1} | "
