@@ -22,11 +22,11 @@ Conventions (units d0 = m = k_n = 1, so the mass drops out and force = accelerat
 from __future__ import annotations
 
 import math
-from contextlib import contextmanager
 
-import numba
 import numpy as np
 from numba import njit, prange
+
+from .simd import slp_vectorize
 
 CHUNK = 128
 """Rows per chunk: the unit of parallel work and of the deterministic reductions."""
@@ -802,26 +802,10 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
                 records[r, REC_W, b] = diss[b]
 
 
-@contextmanager
-def _slp_vectorize():
-    """Numba's SLP vectoriser switched on while a kernel compiles (numba reads the flag
-    each time it builds an LLVM pass pipeline, so this affects nothing else). Numba keeps
-    it off by default after miscompilations in other code (numba PR #8852); the kernels
-    that use it are tested bitwise against the kernels without it (tests/test_kernels.py).
-    """
-    old = numba.config.SLP_VECTORIZE
-    numba.config.SLP_VECTORIZE = 1
-    try:
-        yield
-    finally:
-        numba.config.SLP_VECTORIZE = old
-
-
 def vv_steps(*args):
-    """``_vv_steps`` (the docstring there) compiled with the SLP vectoriser, which packs
-    the four lanes of ``_row_lane4`` into SIMD registers (~3x faster per vector for
-    blocks of four; on a cached kernel this costs nothing)."""
-    with _slp_vectorize():
+    """``_vv_steps`` (the docstring there) compiled with the SLP vectoriser (``simd.py``),
+    which packs the lanes of ``_row_lane4`` / ``_row_lane8`` into SIMD registers."""
+    with slp_vectorize():
         return _vv_steps(*args)
 
 
