@@ -676,15 +676,15 @@ def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
 @njit(inline="always", fastmath=False)
 def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
     """A step of ``_vv_chunk`` without record or snapshot, with the state of a row in
-    scalars: columns in groups of four (``_row_lane4``, SIMD over the group), the rest one
-    at a time (``_row_lane1``).
+    scalars: columns in SIMD groups of eight (``_row_lane8``), then four
+    (``_row_lane4``), the rest one at a time (``_row_lane1``).
 
     The same arithmetic in the same order per vector as ``_vv_chunk`` (so bitwise the same
     result, tested). The loop over the block of ``_vv_chunk`` loads and stores its per-row
     work arrays at every contact and is not vectorised; this is 1.5-2x faster for one
-    vector and ~3x faster per vector for blocks of four (benchmarks/bench_dynamics.py).
-    The group loop sits inside the row loop, so the contacts of a row are read from
-    memory once for the whole block.
+    vector and 1.5-2.5x faster per vector for blocks of four and eight
+    (benchmarks/bench_dynamics.py, BENCHMARKS.md). The group loop sits inside the row
+    loop, so the contacts of a row are read from memory once for the whole block.
     """
     n = q.shape[0]
     nb = q.shape[2]
