@@ -178,6 +178,9 @@ def main(argv=None) -> int:
     ap.add_argument("--paper-modes", type=int, default=8 * 2 * 2 * 11,
                     help="mode count of the study: k x pol x dir x eps (default 8x2x2x11)")
     args = ap.parse_args(argv)
+    if args.repeats < 1 or args.min_time <= 0:
+        ap.error(f"--repeats {args.repeats} / --min-time {args.min_time}: need an integer "
+                 ">= 1 and a positive number of seconds")
     sizes = sorted(set(args.sizes + ([21] if args.full else [])))
     threads = numba.get_num_threads()
     print(f"# numba threads: {threads}; load average {os.getloadavg()[0]:.2f}")

@@ -152,8 +152,8 @@ def test_lean_steps_bitwise_equal_to_recording_steps(packing1024, nb, eta):
     bitwise the state and dissipated energy of steps that record (the block kernel
     ``_vv_chunk``, which also computes energies and Fourier sums). nb = 1 and 3 take
     single lanes only, nb = 4 one SIMD group of four (``_row_lane4``, compiled with the
-    SLP vectoriser), nb = 6 a group of four and two single lanes, nb = 8 a group of
-    eight (``_row_lane8``), nb = 13 eight, four and one."""
+    SLP vectoriser), nb = 6 a group of four and two single lanes, nb = 8 two groups,
+    nb = 13 three groups and one lane."""
     packing, state = packing1024  # made here, so this runs without the reference data
     op = build_operator(packing, state)
     from granular_sound.dynamics import Integrator

@@ -1,7 +1,7 @@
 """Compiling numba kernels with LLVM's SLP vectoriser.
 
-Some hot loops are written as independent "lanes" side by side in scalars (four or eight
-state vectors of the linear dynamics, ``kernels._row_lane4`` / ``_row_lane8``). LLVM's SLP
+Some hot loops are written as independent "lanes" side by side in scalars (four state
+vectors of the linear dynamics, ``kernels._row_lane4``). LLVM's SLP
 ("superword-level parallelism") vectoriser packs such lanes into one SIMD register;
 numba keeps it off by default, after miscompilations reported in other code (numba PR
 #8852). ``slp_vectorize()`` switches it on while a kernel compiles: numba reads the flag
