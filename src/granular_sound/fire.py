@@ -22,9 +22,11 @@ Performance notes (measured in benchmarks/results_packing.md):
   and the serial and parallel drivers give the same numbers. From PARALLEL_MIN_N disks on
   the engine times both and runs the faster (``_Engine``): on a shared, loaded machine the
   parallel one can be many times slower than one thread.
-- The contact loop skips the minimum-image arithmetic for disks none of whose pairs
-  crosses the periodic boundary (all but ~1-2 % of them; exact, see energy.py), and the
-  Verlet list holds uint32 indices.
+- The force pass (``fire_forces.force_chunk``) runs over the Verlet list in groups of four
+  rows, four disks at a time in SIMD registers (exact: the same bits as row by row). It
+  skips the minimum-image arithmetic for groups none of whose pairs crosses the periodic
+  boundary (all but ~1-2 % of them; exact, see energy.py), and the Verlet list holds
+  uint32 indices.
 """
 
 from __future__ import annotations
@@ -38,8 +40,9 @@ import numpy as np
 from numba import njit, prange
 
 from .box import Box
-from .energy import particle_force, particle_force_nowrap
+from .fire_forces import force_chunk, group_layout
 from .neighbors import PARALLEL_MIN_N, build_neighbor_list
+from .simd import slp_vectorize
 
 # Below PARALLEL_MIN_N one thread is faster: a parallel region costs ~5-30 us to launch
 # (up to ms on a loaded machine), more than a pass of both kernels at N = 4096.
@@ -132,47 +135,6 @@ def _update_chunk(pos, vel, force, lo, hi, dt, keep, scale, back):
 
 
 @njit(cache=True)
-def _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, lo, hi, part, c):
-    """Forces of disks lo..hi-1 and their partial sums: F.v, |v|^2, |F|^2, energy,
-    max |F_i|^2, max squared displacement since ``ref``."""
-    inv_lx = 1.0 / lx
-    inv_ly = 1.0 / ly
-    pw = 0.0
-    v2 = 0.0
-    f2 = 0.0
-    en = 0.0
-    fm = 0.0
-    dm = 0.0
-    for i in range(lo, hi):
-        if wrap[i]:
-            fx, fy, e = particle_force(i, pos, diam, offsets, nbr, lx, ly, inv_lx, inv_ly)
-        else:
-            fx, fy, e = particle_force_nowrap(i, pos, diam, offsets, nbr)
-        force[i, 0] = fx
-        force[i, 1] = fy
-        vx = vel[i, 0]
-        vy = vel[i, 1]
-        pw += fx * vx + fy * vy
-        v2 += vx * vx + vy * vy
-        ff = fx * fx + fy * fy
-        f2 += ff
-        en += e
-        if ff > fm:
-            fm = ff
-        dx = pos[i, 0] - ref[i, 0]
-        dy = pos[i, 1] - ref[i, 1]
-        d2 = dx * dx + dy * dy
-        if d2 > dm:
-            dm = d2
-    part[c, 0] = pw
-    part[c, 1] = v2
-    part[c, 2] = f2
-    part[c, 3] = en
-    part[c, 4] = fm
-    part[c, 5] = dm
-
-
-@njit(cache=True)
 def _combine(part, st):
     """Add the chunk sums in chunk order (deterministic) into the state."""
     pw = 0.0
@@ -239,28 +201,28 @@ def _decide(st, ist, prm):
 
 
 @njit(parallel=True, cache=True)
-def _forces_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st):
+def _forces_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase, gmode, ell):
     n = pos.shape[0]
     nc = part.shape[0]
     for c in prange(nc):
-        _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
-                     c * n // nc, (c + 1) * n // nc, part, c)
+        force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
+                    c * n // nc, (c + 1) * n // nc, part, c, gfirst, gbase, gmode, ell)
     _combine(part, st)
 
 
 @njit(cache=True)
-def _forces_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st):
+def _forces_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase, gmode, ell):
     n = pos.shape[0]
     nc = part.shape[0]
     for c in range(nc):
-        _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
-                     c * n // nc, (c + 1) * n // nc, part, c)
+        force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
+                    c * n // nc, (c + 1) * n // nc, part, c, gfirst, gbase, gmode, ell)
     _combine(part, st)
 
 
 @njit(parallel=True, cache=True)
-def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, ist, prm,
-               max_steps, tol, d2_limit):
+def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase, gmode, ell,
+               ist, prm, max_steps, tol, d2_limit):
     """Up to ``max_steps`` FIRE iterations; stops early at convergence (checked before each
     step), when the Verlet list became invalid (after the step), or when stuck."""
     n = pos.shape[0]
@@ -276,8 +238,8 @@ def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st,
             _update_chunk(pos, vel, force, c * n // nc, (c + 1) * n // nc, dt, keep, scale,
                           back)
         for c in prange(nc):
-            _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
-                         c * n // nc, (c + 1) * n // nc, part, c)
+            force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
+                        c * n // nc, (c + 1) * n // nc, part, c, gfirst, gbase, gmode, ell)
         _combine(part, st)
         if not st[_FMAX2] <= 1e300 or not abs(st[_POWER]) <= 1e300:
             return _NONFINITE
@@ -287,8 +249,8 @@ def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st,
 
 
 @njit(cache=True)
-def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, ist, prm,
-               max_steps, tol, d2_limit):
+def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase, gmode, ell,
+               ist, prm, max_steps, tol, d2_limit):
     """Serial twin of ``_steps_par`` (same chunks, same arithmetic, same results)."""
     n = pos.shape[0]
     nc = part.shape[0]
@@ -303,8 +265,8 @@ def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st,
             _update_chunk(pos, vel, force, c * n // nc, (c + 1) * n // nc, dt, keep, scale,
                           back)
         for c in range(nc):
-            _force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
-                         c * n // nc, (c + 1) * n // nc, part, c)
+            force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
+                        c * n // nc, (c + 1) * n // nc, part, c, gfirst, gbase, gmode, ell)
         _combine(part, st)
         if not st[_FMAX2] <= 1e300 or not abs(st[_POWER]) <= 1e300:
             return _NONFINITE
@@ -382,16 +344,19 @@ class _Engine:
             self.pos, self.diam, self.box, self.skin, np.uint32, return_wrap=True,
             parallel=self.mode == 1,
         )
+        self.groups = group_layout(self.offsets, self.nbr, self.wrap, self.part.shape[0],
+                                   parallel=self.mode == 1)
         self.ref = self.pos.copy()
         self.builds += 1
 
     def _args(self):
         b = self.box
         return (self.pos, self.vel, self.force, self.ref, self.diam, self.offsets, self.nbr,
-                self.wrap, b.lx, b.ly, self.part, self.st)
+                self.wrap, b.lx, b.ly, self.part, self.st, *self.groups)
 
     def evaluate(self) -> None:
-        (_forces_par if self.mode == 1 else _forces_ser)(*self._args())
+        with slp_vectorize():  # fire_forces.force_chunk's lanes vectorise (when compiled)
+            (_forces_par if self.mode == 1 else _forces_ser)(*self._args())
 
     def _choose(self) -> int:
         """Pick the mode of the next block (the cheaper one, the other now and then) and
@@ -436,7 +401,8 @@ class _Engine:
             steps = _steps_par if self.mode == 1 else _steps_ser
             it0 = int(self.ist[_IT])
             t0 = time.perf_counter()
-            status = steps(*self._args(), self.ist, self.prm, todo, tol, self.d2_limit)
+            with slp_vectorize():
+                status = steps(*self._args(), self.ist, self.prm, todo, tol, self.d2_limit)
             k = int(self.ist[_IT]) - it0
             if self.auto and k > 0:
                 self._measured((time.perf_counter() - t0) / k)
