@@ -52,13 +52,13 @@ def main(argv=None) -> int:
         ap.error(f"--sizes {a.sizes}: accepted are 10..26 (log2 N)")
 
     import numba
-
     from bench_dynamics import get_packing, triad_bandwidth
+
     from granular_sound import fire
     from granular_sound.simd import slp_vectorize
 
     bw, _ = triad_bandwidth(2**25)
-    print(f"# {numba.get_num_threads()} numba threads, triad {bw / 1e9:.1f} GB/s, "
+    print(f"# {numba.get_num_threads()} numba threads, triad {bw:.1f} GB/s, "
           f"{time.strftime('%Y-%m-%d %H:%M')}")
     print("| N | pairs/disk | padding | force pass 1 thread (ms) | force pass all (ms) | "
           "iteration 1 thread (ms) | iteration all (ms) | floor (ms) | iteration / floor |")
@@ -76,17 +76,17 @@ def main(argv=None) -> int:
             eng.mode = mode
             forces = fire._forces_par if mode else fire._forces_ser
             with slp_vectorize():
-                row[f"f{mode}"] = _best(lambda: forces(*args), a.calls, a.repeats)
+                row[f"f{mode}"] = _best(lambda f=forces, x=args: f(*x), a.calls, a.repeats)
                 builds = eng.builds
-                row[f"i{mode}"] = _best(lambda: eng.advance(a.calls, -1.0), 1, a.repeats) \
-                    / a.calls
+                row[f"i{mode}"] = _best(lambda e=eng: e.advance(a.calls, -1.0), 1,
+                                        a.repeats) / a.calls
             if eng.builds != builds:
                 print(f"# N = {n}: the list was rebuilt while timing; iteration times "
                       "include builds", file=sys.stderr)
         # force pass: read x, v, x_ref, d, the groups' bases, write F; the list itself;
         # update pass: read v, F, x, write v, x
         nbytes = n * (16 * 3 + 8 + 2 + 16) + ell.nbytes + n * (16 * 3 + 16 * 2)
-        floor = nbytes / bw
+        floor = nbytes / (bw * 1e9)
         print(f"| {n} | {len(eng.nbr) / n:.2f} | {ell.size / len(eng.nbr) - 1:.0%} | "
               f"{row['f0'] * 1e3:.2f} | {row['f1'] * 1e3:.2f} | {row['i0'] * 1e3:.2f} | "
               f"{row['i1'] * 1e3:.2f} | {floor * 1e3:.2f} | {row['i1'] / floor:.1f} |",

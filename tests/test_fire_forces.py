@@ -103,7 +103,7 @@ def test_grouped_pass_is_bitwise_the_row_by_row_pass(n, nc, aspect):
     offsets, nbr, wrap = build_neighbor_list(pos, d, box, SKIN, np.uint32, return_wrap=True)
     groups = group_layout(offsets, nbr, wrap, nc)
     ref = pos.copy()
-    for step in range(3):
+    for _ in range(3):
         force, part = _grouped(pos, vel, ref, d, box, offsets, nbr, wrap, nc, groups)
         f_rows, e_rows = _row_by_row(pos, d, box, offsets, nbr)
         np.testing.assert_array_equal(force, f_rows)

@@ -201,7 +201,8 @@ def _decide(st, ist, prm):
 
 
 @njit(parallel=True, cache=True)
-def _forces_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase, gmode, ell):
+def _forces_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst,
+                gbase, gmode, ell):
     n = pos.shape[0]
     nc = part.shape[0]
     for c in prange(nc):
@@ -211,7 +212,8 @@ def _forces_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st
 
 
 @njit(cache=True)
-def _forces_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase, gmode, ell):
+def _forces_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst,
+                gbase, gmode, ell):
     n = pos.shape[0]
     nc = part.shape[0]
     for c in range(nc):
@@ -221,8 +223,8 @@ def _forces_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st
 
 
 @njit(parallel=True, cache=True)
-def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase, gmode, ell,
-               ist, prm, max_steps, tol, d2_limit):
+def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst,
+               gbase, gmode, ell, ist, prm, max_steps, tol, d2_limit):
     """Up to ``max_steps`` FIRE iterations; stops early at convergence (checked before each
     step), when the Verlet list became invalid (after the step), or when stuck."""
     n = pos.shape[0]
@@ -249,8 +251,8 @@ def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st,
 
 
 @njit(cache=True)
-def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase, gmode, ell,
-               ist, prm, max_steps, tol, d2_limit):
+def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst,
+               gbase, gmode, ell, ist, prm, max_steps, tol, d2_limit):
     """Serial twin of ``_steps_par`` (same chunks, same arithmetic, same results)."""
     n = pos.shape[0]
     nc = part.shape[0]

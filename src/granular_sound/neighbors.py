@@ -101,6 +101,7 @@ def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of, xs, ys
     cnt = 0
     wrapped = 0
     last = base + limit - 1
+    inner_x = cx >= 1 and cx + 1 < ncx
     for ddy in range(-1, 2):
         yy = cy + ddy
         wy = 0
@@ -110,6 +111,19 @@ def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of, xs, ys
         elif yy >= ncy:
             yy -= ncy
             wy = 1
+        if inner_x and not wy:
+            # the three cells of this stencil row are contiguous in cell order: one loop
+            # over them (the same candidates in the same order as cell by cell, so the
+            # same list; one loop exit instead of three)
+            r0 = yy * ncx + cx - 1
+            for p in range(start[r0], start[r0 + 3]):
+                dx = xi - xs[p]
+                dy = yi - ys[p]
+                rc = 0.5 * (di + ds[p]) + skin
+                ok = np.int64((dx * dx + dy * dy < rc * rc) & (p != me))
+                buf[min(base + cnt, last)] = p
+                cnt += ok
+            continue
         for ddx in range(-1, 2):
             xx = cx + ddx
             w = wy
