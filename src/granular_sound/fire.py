@@ -19,7 +19,7 @@ Performance notes (measured in benchmarks/results_packing.md):
   |v + dt F|^2 = |v|^2 + 2 dt F.v + dt^2 |F|^2, so no third pass is needed.
 - Sums run over a fixed number of contiguous chunks that depends on N only, and are
   added in chunk order: the result is bit-identical whatever the number of threads,
-  and the serial and parallel drivers give the same numbers. From PARALLEL_MIN_N disks on
+  and the serial and parallel drivers give the same numbers. From _Engine.AUTO_MIN_N disks on
   the engine times both and runs the faster (``_Engine``): on a shared, loaded machine the
   parallel one can be many times slower than one thread.
 - The force pass (``fire_forces.force_chunk``) runs over the Verlet list in groups of four
@@ -41,11 +41,8 @@ from numba import njit, prange
 
 from .box import Box
 from .fire_forces import force_chunk, group_layout
-from .neighbors import PARALLEL_MIN_N, build_neighbor_list
+from .neighbors import build_neighbor_list
 from .simd import slp_vectorize
-
-# Below PARALLEL_MIN_N one thread is faster: a parallel region costs ~5-30 us to launch
-# (up to ms on a loaded machine), more than a pass of both kernels at N = 4096.
 
 
 @dataclass(frozen=True)
@@ -297,20 +294,28 @@ def _wrap_inplace(pos, lx, ly):
 class _Engine:
     """The arrays of one minimisation and the Verlet list (rebuilt when a disk moved skin/2).
 
-    From ``PARALLEL_MIN_N`` disks on (and with more than one numba thread) it picks, while
-    it runs, the faster of the serial and the parallel kernels: it times blocks of
-    ``BLOCK`` iterations and tries the other kind for ``PROBE`` iterations now and then
-    (after ``PROBE_EVERY`` blocks, an interval that doubles each time the probe loses). On a
-    dedicated machine the parallel kernels win from N ~ 10^4 on; on a shared, loaded one
-    (other processes on the same cores) every barrier can wait for a descheduled thread,
-    and we measured them 3-4x slower than one thread even at N = 65536. Both kinds give
-    the same numbers to the last bit, so the choice never changes the result.
+    From ``AUTO_MIN_N`` disks on (and with more than one numba thread) it picks, while it
+    runs, the faster of the serial and the parallel kernels: it times blocks of ``BLOCK``
+    iterations and tries the other kind for ``PROBE`` iterations now and then (after
+    ``PROBE_EVERY`` iterations, an interval that doubles each time the probe loses; one
+    thread must be ``SERIAL_MARGIN`` cheaper to be preferred). After
+    each switch, ``SETTLE`` iterations run untimed first: the first iterations on the
+    other kind pay for moving the arrays between the cores' caches (and for waking the
+    threads), and timing them made the parallel kernels look slower than they are (the
+    engine then ran 1.2-1.4x slower than parallel-only at N = 8192-16384). On a dedicated
+    machine the parallel kernels win from N ~ 4096 on; on a shared, loaded one (other
+    processes on the same cores) every barrier can wait for a descheduled thread, and we
+    measured them 3-4x slower than one thread even at N = 65536. Both kinds give the same
+    numbers to the last bit, so the choice never changes the result.
     """
 
-    BLOCK = 32
-    PROBE = 4
-    PROBE_EVERY = 16
-    PROBE_EVERY_MAX = 4096
+    AUTO_MIN_N = 4096
+    BLOCK = 64
+    PROBE = 16
+    SETTLE = 8
+    PROBE_EVERY = 512
+    PROBE_EVERY_MAX = 65536
+    SERIAL_MARGIN = 0.9
 
     def __init__(self, positions, diameters, box: Box, p: FireParams):
         self.pos = np.ascontiguousarray(positions, dtype=np.float64).copy()
@@ -328,12 +333,13 @@ class _Engine:
         self.ist = np.zeros(3, dtype=np.int64)
         self.prm = np.array([p.dt_max, p.dt_min, p.n_delay, p.f_inc, p.f_dec, p.alpha_start,
                              p.f_alpha, p.n_negative_max], dtype=np.float64)
-        self.auto = n >= PARALLEL_MIN_N and numba.get_num_threads() > 1
+        self.auto = n >= self.AUTO_MIN_N and numba.get_num_threads() > 1
         self.mode = 1 if self.auto else 0  # 0 serial, 1 parallel
         self.cost = [None, None]  # seconds per iteration, running estimate per mode
         self.next_probe = self.PROBE_EVERY
         self.interval = self.PROBE_EVERY
         self.probing = False
+        self.switched = False  # the last block was the untimed one after a switch
         self.warm = [False, False]
         self.blocks = 0
         self.builds = 0
@@ -360,25 +366,27 @@ class _Engine:
         with slp_vectorize():  # fire_forces.force_chunk's lanes vectorise (when compiled)
             (_forces_par if self.mode == 1 else _forces_ser)(*self._args())
 
-    def _choose(self) -> int:
+    def _choose(self) -> tuple[int, bool]:
         """Pick the mode of the next block (the cheaper one, the other now and then) and
-        return the block length."""
+        return (block length, whether to time it)."""
         self.blocks += 1
-        self.probing = False
+        if self.switched:  # the untimed block after a switch is done: now time this mode
+            self.switched = False
+            return self.PROBE, True
         if self.cost[1] is None:
-            self.mode = 1
-            return self.PROBE
+            want, self.probing = 1, True
         elif self.cost[0] is None:
-            self.mode = 0
-            return self.PROBE
+            want, self.probing = 0, True
         else:
-            best = 0 if self.cost[0] <= self.cost[1] else 1
-            self.mode = best
-            if self.blocks >= self.next_probe:
-                self.mode = 1 - best
-                self.probing = True
-                return self.PROBE
-        return self.BLOCK
+            best = 0 if self.cost[0] <= self.SERIAL_MARGIN * self.cost[1] else 1
+            want, self.probing = best, False
+            if self.ist[_IT] >= self.next_probe:
+                want, self.probing = 1 - best, True
+        if want != self.mode:
+            self.mode = want
+            self.switched = True
+            return self.SETTLE, False
+        return (self.PROBE if self.probing else self.BLOCK), True
 
     def _measured(self, c: float) -> None:
         if not self.warm[self.mode]:  # the first call may load or compile the kernel
@@ -388,25 +396,28 @@ class _Engine:
         self.cost[self.mode] = c if old is None else 0.5 * (old + c)
         if self.probing:
             other = self.cost[1 - self.mode]
-            lost = other is not None and self.cost[self.mode] > other
+            lost = other is not None and (self.cost[self.mode] > other if self.mode == 1
+                                          else self.cost[0] > self.SERIAL_MARGIN * other)
             self.interval = min(2 * self.interval, self.PROBE_EVERY_MAX) if lost else \
                 self.PROBE_EVERY
-            self.next_probe = self.blocks + self.interval
+            self.next_probe = int(self.ist[_IT]) + self.interval
 
     def advance(self, max_steps: int, tol: float) -> int:
         """Run up to ``max_steps`` iterations (rebuilding the list as needed)."""
         done = 0
         while done < max_steps:
             todo = max_steps - done
+            timed = False
             if self.auto:
-                todo = min(todo, self._choose())
+                block, timed = self._choose()
+                todo = min(todo, block)
             steps = _steps_par if self.mode == 1 else _steps_ser
             it0 = int(self.ist[_IT])
             t0 = time.perf_counter()
             with slp_vectorize():
                 status = steps(*self._args(), self.ist, self.prm, todo, tol, self.d2_limit)
             k = int(self.ist[_IT]) - it0
-            if self.auto and k > 0:
+            if timed and k > 0:
                 self._measured((time.perf_counter() - t0) / k)
             done += k
             if status == _REBUILD:
