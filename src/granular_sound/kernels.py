@@ -524,10 +524,64 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
 
 
 @njit(inline="always", fastmath=False)
+def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
+    """Lanes b, b+1 of row i: ``_row_lane4`` for two lanes (blocks of 2, 3, 6, 7 ...)."""
+    damped = eta != 0.0
+    b1 = b + 1
+    x0 = q[i, 0, b]
+    x1 = q[i, 0, b1]
+    y0 = q[i, 1, b]
+    y1 = q[i, 1, b1]
+    fx0 = fx1 = 0.0
+    fy0 = fy1 = 0.0
+    lo = np.uint64(offsets[i])
+    hi = np.uint64(offsets[i + 1])
+    if damped:
+        u0 = vp[i, 0, b]
+        u1 = vp[i, 0, b1]
+        v0 = vp[i, 1, b]
+        v1 = vp[i, 1, b1]
+        pw0 = pw1 = 0.0
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            d0 = _dvn(ex, ey, u0 - vp[j, 0, b], v0 - vp[j, 1, b])
+            d1 = _dvn(ex, ey, u1 - vp[j, 0, b1], v1 - vp[j, 1, b1])
+            g0 = eta * d0
+            g1 = eta * d1
+            pw0 += g0 * d0
+            pw1 += g1 * d1
+            gx0, gy0 = _kdq(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b], g0)
+            gx1, gy1 = _kdq(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1], g1)
+            fx0 -= gx0
+            fx1 -= gx1
+            fy0 -= gy0
+            fy1 -= gy1
+        part[c, _P_POW, b] += 0.5 * pw0
+        part[c, _P_POW, b1] += 0.5 * pw1
+    else:
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            gx0, gy0 = _kdq0(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
+            gx1, gy1 = _kdq0(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1])
+            fx0 -= gx0
+            fx1 -= gx1
+            fy0 -= gy0
+            fy1 -= gy1
+    _finish_lane(i, b, h, damped, x0, y0, fx0, fy0, q, qn, vpn, w)
+    _finish_lane(i, b1, h, damped, x1, y1, fx1, fy1, q, qn, vpn, w)
+
+
+@njit(inline="always", fastmath=False)
 def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
     """A step of ``_vv_chunk`` without record or snapshot, with the state of a row in
-    scalars: columns in SIMD groups of four (``_row_lane4``), the rest one at a time
-    (``_row_lane1``).
+    scalars: columns in SIMD groups of four (``_row_lane4``), then a pair
+    (``_row_lane2``), then one (``_row_lane1``).
 
     The same arithmetic in the same order per vector as ``_vv_chunk`` (so bitwise the same
     result, tested). The loop over the block of ``_vv_chunk`` loads and stores its per-row
@@ -541,13 +595,17 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     n = q.shape[0]
     nb = q.shape[2]
     n4 = nb - nb % 4
+    n2 = nb - nb % 2
     for b in range(nb):
         part[c, _P_POW, b] = 0.0
     for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
         for b in range(0, n4, 4):
             _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
                        c)
-        for b in range(n4, nb):
+        if n2 > n4:
+            _row_lane2(i, n4, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
+                       c)
+        for b in range(n2, nb):
             _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
                        c)
 
