@@ -75,6 +75,21 @@ def _sorted_copies(pos, diam, members, lx, ly):
 
 
 @njit(cache=True, inline="always")
+def _scan_inner(p0, p1, xi, yi, di, me, xs, ys, ds, skin, buf, base, cnt, last):
+    """Candidates p0..p1-1 (places in cell order) that need no minimum image: each is
+    written at the next free slot of ``buf`` and kept if within the cutoff (branch-free;
+    see ``_scan_one``). Returns the new count."""
+    for p in range(p0, p1):
+        dx = xi - xs[p]
+        dy = yi - ys[p]
+        rc = 0.5 * (di + ds[p]) + skin
+        ok = np.int64((dx * dx + dy * dy < rc * rc) & (p != me))
+        buf[min(base + cnt, last)] = p
+        cnt += ok
+    return cnt
+
+
+@njit(cache=True, inline="always")
 def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of, xs, ys, ds,
               buf, base, limit):
     """Neighbours of particle ``i``, as places in cell order (``members`` maps them to
@@ -116,13 +131,8 @@ def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of, xs, ys
             # over them (the same candidates in the same order as cell by cell, so the
             # same list; one loop exit instead of three)
             r0 = yy * ncx + cx - 1
-            for p in range(start[r0], start[r0 + 3]):
-                dx = xi - xs[p]
-                dy = yi - ys[p]
-                rc = 0.5 * (di + ds[p]) + skin
-                ok = np.int64((dx * dx + dy * dy < rc * rc) & (p != me))
-                buf[min(base + cnt, last)] = p
-                cnt += ok
+            cnt = _scan_inner(start[r0], start[r0 + 3], xi, yi, di, me, xs, ys, ds, skin,
+                              buf, base, cnt, last)
             continue
         for ddx in range(-1, 2):
             xx = cx + ddx
@@ -146,13 +156,8 @@ def _scan_one(i, pos, diam, skin, lx, ly, ncx, ncy, start, slot, cell_of, xs, ys
                     cnt += ok
                     wrapped |= ok
             else:  # an inner cell: x_i - x_j is the nearest image (box >= 3 cells wide)
-                for p in range(start[cc], start[cc + 1]):
-                    dx = xi - xs[p]
-                    dy = yi - ys[p]
-                    rc = 0.5 * (di + ds[p]) + skin
-                    ok = np.int64((dx * dx + dy * dy < rc * rc) & (p != me))
-                    buf[min(base + cnt, last)] = p
-                    cnt += ok
+                cnt = _scan_inner(start[cc], start[cc + 1], xi, yi, di, me, xs, ys, ds, skin,
+                                  buf, base, cnt, last)
     return cnt, wrapped
 
 
