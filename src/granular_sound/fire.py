@@ -53,7 +53,10 @@ class FireParams:
     omega_max^2 = 5.8 k_n/m (2/omega_max = 0.83), and with dt_max >= 0.6 FIRE keeps
     overshooting, resetting and halving dt. dt_max = 0.5 took 6-12x fewer iterations to
     1e-9 at phi = 0.85, 0.9 and 0.95 (N = 2048-16384, benchmarks/results_packing.md);
-    0.3-0.55 are all about as fast."""
+    0.3-0.55 are all about as fast. alpha_start = 0.1 (FIRE 1's value, Bitzek et al.
+    2006), not 0.25: 13 % fewer iterations over 23 runs at phi = 0.9 (N = 4096-262144,
+    fewer in 17 of them), 31 % and 14 % fewer at phi = 0.85 and 0.95, and the same Z and
+    pressure (BENCHMARKS.md, "FIRE parameters")."""
 
     dt_start: float = 0.1
     dt_max: float = 0.5
@@ -61,7 +64,7 @@ class FireParams:
     n_delay: int = 20
     f_inc: float = 1.1
     f_dec: float = 0.5
-    alpha_start: float = 0.25
+    alpha_start: float = 0.1
     f_alpha: float = 0.99
     n_negative_max: int = 2000
     skin: float = 0.3
