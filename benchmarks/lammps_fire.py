@@ -208,6 +208,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", help="append one JSON line per run")
     ap.add_argument("--keep", help="keep the LAMMPS files in this folder")
     ap.add_argument("--timeout", type=float, default=1800.0, help="per LAMMPS run (s)")
+    ap.add_argument("--min-modify", default="", metavar="KEYWORDS",
+                    help='extra LAMMPS min_modify keywords, e.g. "alpha0 0.1" (our default '
+                         'alpha_start) for a like-for-like FIRE')
     a = ap.parse_args(argv)
 
     print("| N | dt_max | code | command | wall s | loop s | iterations | builds | "
@@ -221,14 +224,15 @@ def main(argv=None) -> int:
                 with tempfile.TemporaryDirectory() as tmp:
                     wd = Path(a.keep) / f"n{n}_dtmax{dt_max}_{mode}" if a.keep else Path(tmp)
                     wd.mkdir(parents=True, exist_ok=True)
-                    inp = write_lammps(wd, pos, diam, box, a.dt, dt_max, a.tol)
+                    inp = write_lammps(wd, pos, diam, box, a.dt, dt_max, a.tol, a.min_modify)
                     rec = run_lammps(a.prefix, mode, wd, inp, a.timeout)
                     if not rec.get("timed_out"):
                         rec["max_force_lammps"], rec["max_force"] = max_force_from_dump(
                             wd / "final.dump", box)
                     else:
                         rec["max_force"] = float("nan")
-                rec.update(code="lammps", mode=mode, n=n, seed=a.seed, dt_max=dt_max)
+                rec.update(code="lammps", mode=mode, n=n, seed=a.seed, dt_max=dt_max,
+                           min_modify=a.min_modify)
                 recs.append(rec)
             if a.ours:
                 rec = run_ours(n, a.seed, a.threads, dt_max, a.tol)
