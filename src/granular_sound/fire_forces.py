@@ -8,14 +8,14 @@ lane] (an ELLPACK layout), each row padded to the group's longest with a pad nei
 that is out of contact. ``force_chunk`` then walks the slots of the four rows together,
 one lane per row written out in scalars, and LLVM's SLP vectoriser packs the four lanes
 (``simd.slp_vectorize``: the kernels must compile inside it). Measured at N = 2^16-2^21:
-the force pass 1.25-1.45x faster than row by row (BENCHMARKS.md).
+the force pass 1.25-1.8x faster than row by row (BENCHMARKS.md, "Packings").
 
 Exactness: a pad j of row i is a particle that is not i and not in i's Verlet list, so
 r_ij >= s_ij + skin when the list was built and r_ij >= s_ij for as long as the list is
 valid (no disk moved more than skin/2): its overlap max(s - r, 0) is exactly 0 and it adds
 exactly +-0.0 to i's sums. Each row's pairs are summed in its own list order, pads last,
 and the per-disk sums are added in disk order, so every force and every sum is bitwise
-equal to the row-by-row pass (``particle_force``), which tests/test_packing.py checks.
+equal to the row-by-row pass (``particle_force``), which tests/test_fire_forces.py checks.
 """
 
 from __future__ import annotations
