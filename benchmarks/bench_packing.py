@@ -66,7 +66,8 @@ def _fire_params(fire: list[str]):
     return FireParams(**kw)
 
 
-def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0) -> dict:
+def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0,
+           phi: float = 0.9) -> dict:
     import resource
     import tracemalloc
 
@@ -85,7 +86,7 @@ def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0
               f"{state.neighbor_builds} {time.perf_counter() - t:.1f} s", file=sys.stderr,
               flush=True)
 
-    p = make_packing(n, seed=seed, fire_params=params, max_iterations=10_000_000,
+    p = make_packing(n, seed=seed, phi=phi, fire_params=params, max_iterations=10_000_000,
                      observer=report if progress else None,
                      observe_every=progress or 1000)
     time_s = time.perf_counter() - t
@@ -96,7 +97,8 @@ def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0
     m = p.metadata
     st = analyse(p) if n <= 300_000 else None
     return dict(
-        n=n, seed=seed, threads=numba.get_num_threads(), fire=" ".join(fire) or "defaults",
+        n=n, seed=seed, phi=phi, threads=numba.get_num_threads(),
+        fire=" ".join(fire) or "defaults",
         jit_s=round(jit_s, 3), time_s=round(time_s, 3), fire_s=round(m["wall_time"], 3),
         iterations=m["iterations"], neighbor_builds=m["neighbor_builds"],
         ns_per_it_particle=round(time_s / (m["iterations"] * n) * 1e9, 2),
@@ -109,7 +111,8 @@ def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0
     )
 
 
-def _child_partial(n: int, seed: int, fire: list[str], iterations: int) -> dict:
+def _child_partial(n: int, seed: int, fire: list[str], iterations: int,
+                   phi: float = 0.9) -> dict:
     """The first ``iterations`` FIRE iterations of make_packing(n, seed): per-iteration cost
     and peak memory at sizes too large to run to convergence here."""
     import resource
@@ -126,7 +129,7 @@ def _child_partial(n: int, seed: int, fire: list[str], iterations: int) -> dict:
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t = time.perf_counter()
     diam = bidisperse_diameters(n, 1.4, 0.5)  # exactly make_packing's initial state
-    box = box_for(diam, 0.9)
+    box = box_for(diam, phi)
     pos = np.random.default_rng(seed).random((n, 2)) * box.lengths
     order = morton_order(pos, box)
     setup_s = time.perf_counter() - t
@@ -167,6 +170,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--n", type=int, nargs="+", default=[4096, 16384, 65536, 262144])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--phi", type=float, default=0.9, help="area fraction (0 < phi < 1)")
     ap.add_argument("--threads", type=int, default=2, help="NUMBA_NUM_THREADS of each run")
     ap.add_argument("--fire", nargs="*", default=[], metavar="KEY=VALUE",
                     help="FireParams overrides, e.g. dt_max=1.0")
@@ -181,12 +185,22 @@ def main(argv=None) -> int:
                     help="print the FIRE state to stderr every this many iterations")
     ap.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if not 0.0 < a.phi < 1.0:
+        ap.error(f"--phi {a.phi}: accepted is 0 < phi < 1")
+    try:
+        _fire_params(a.fire)
+    except (ValueError, AttributeError, TypeError) as exc:
+        from granular_sound.fire import FireParams
+
+        ap.error(f"--fire {' '.join(a.fire)}: {exc}; accepted are KEY=VALUE with KEY one "
+                 f"of {', '.join(FireParams.__dataclass_fields__)}")
     if a.child and a.partial:
-        rec = _child_partial(a.child[0], a.child[1], a.fire, a.partial)
+        rec = _child_partial(a.child[0], a.child[1], a.fire, a.partial, a.phi)
         print("RESULT " + json.dumps(rec), flush=True)
         return 0
     if a.child:
-        rec = _child(a.child[0], a.child[1], a.fire, not a.no_tracemalloc, a.progress)
+        rec = _child(a.child[0], a.child[1], a.fire, not a.no_tracemalloc, a.progress,
+                     a.phi)
         print("RESULT " + json.dumps(rec), flush=True)
         return 0
 
@@ -208,7 +222,8 @@ def main(argv=None) -> int:
             if a.cold_cache:
                 cache = tempfile.TemporaryDirectory()
                 env["NUMBA_CACHE_DIR"] = cache.name
-            cmd = [sys.executable, os.path.abspath(__file__), "--child", str(n), str(seed)]
+            cmd = [sys.executable, os.path.abspath(__file__), "--child", str(n), str(seed),
+                   "--phi", str(a.phi)]
             if a.fire:
                 cmd += ["--fire", *a.fire]
             if a.no_tracemalloc:

@@ -344,7 +344,6 @@ class _Engine:
         self.probing = False
         self.switched = False  # the last block was the untimed one after a switch
         self.warm = [False, False]
-        self.blocks = 0
         self.builds = 0
         self.rebuild()
         self.evaluate()
@@ -372,7 +371,6 @@ class _Engine:
     def _choose(self) -> tuple[int, bool]:
         """Pick the mode of the next block (the cheaper one, the other now and then) and
         return (block length, whether to time it)."""
-        self.blocks += 1
         if self.switched:  # the untimed block after a switch is done: now time this mode
             self.switched = False
             return self.PROBE, True

@@ -525,7 +525,9 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
 
 @njit(inline="always", fastmath=False)
 def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
-    """Lanes b, b+1 of row i: ``_row_lane4`` for two lanes (blocks of 2, 3, 6, 7 ...)."""
+    """Lanes b, b+1 of row i: ``_row_lane4`` for two lanes (blocks of 2, 3, 6, 7 ...),
+    written out in scalars for the same reason (measured: a block of 2 at 2^18 took
+    2.9 ms per step with it, 5.1 ms as two single lanes)."""
     damped = eta != 0.0
     b1 = b + 1
     x0 = q[i, 0, b]
