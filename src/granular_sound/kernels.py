@@ -26,6 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from .prefetch import prefetch
 from .simd import slp_vectorize
 
 CHUNK = 128
@@ -34,6 +35,11 @@ PARALLEL_MIN_CHUNKS = 64
 """Below this many chunks (N < 8192) the kernels run on one thread: a parallel region costs
 ~10-100 us to open (far more on a loaded machine), more than a whole step of a small system.
 Serial and parallel runs give bitwise the same results."""
+PREFETCH_BYTES = 8192
+"""How far ahead (bytes of one state array) the lean step prefetches the state rows it will
+read and write (``_lean_chunk``). Measured at N = 2^21 (BENCHMARKS.md): 4-16 KB are alike
+and 10-20 % faster than none for blocks of four and eight; one vector is unchanged.
+Prefetching the contact data as well made one vector ~10 % slower and was dropped."""
 
 # Fields of one record (kernel output ``records[r, field, b]``).
 REC_UL_RE, REC_UL_IM, REC_UT_RE, REC_UT_IM, REC_KE, REC_PE, REC_F2, REC_W = range(8)
@@ -593,6 +599,10 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     loop, so the contacts of a row are read from memory once for the whole block (the
     second group of a row finds them in L1: an 8-lane group, one pass for eight
     columns, was measured no faster than two groups of four at 2^18 and 2^21).
+
+    The state rows ``PREFETCH_BYTES`` ahead are prefetched (q, vp to be read; qn, vpn, w to
+    be written): with a block of eight a row is 128 bytes in each of five arrays, more
+    streams than the hardware prefetcher keeps ahead of. A hint only: no value changes.
     """
     n = q.shape[0]
     nb = q.shape[2]
@@ -600,7 +610,19 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     n2 = nb - nb % 2
     for b in range(nb):
         part[c, _P_POW, b] = 0.0
+    damped = eta != 0.0
+    rl = 2 * nb  # doubles per state row
+    ahead = max(1, PREFETCH_BYTES // (8 * rl))  # rows
     for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        ip = i + ahead
+        if ip < n:  # every cache line of row ip once: flat indices that are multiples of 8
+            for o in range((ip * rl + 7) // 8 * 8, (ip + 1) * rl, 8):
+                prefetch(q, o, 0)
+                prefetch(w, o, 1)
+                prefetch(qn, o, 1)
+                if damped:
+                    prefetch(vp, o, 0)
+                    prefetch(vpn, o, 1)
         for b in range(0, n4, 4):
             _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
                        c)
