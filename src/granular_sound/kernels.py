@@ -530,6 +530,158 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
 
 
 @njit(inline="always", fastmath=False)
+def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
+    """``_row_lane4`` for eight lanes b..b+7: one pass over the contacts loads the contact
+    data once for eight state vectors, and the SLP vectoriser packs each quantity into
+    one 512-bit register (AVX-512) or two 256-bit ones."""
+    damped = eta != 0.0
+    b1 = b + 1
+    b2 = b + 2
+    b3 = b + 3
+    b4 = b + 4
+    b5 = b + 5
+    b6 = b + 6
+    b7 = b + 7
+    x0 = q[i, 0, b]
+    x1 = q[i, 0, b1]
+    x2 = q[i, 0, b2]
+    x3 = q[i, 0, b3]
+    x4 = q[i, 0, b4]
+    x5 = q[i, 0, b5]
+    x6 = q[i, 0, b6]
+    x7 = q[i, 0, b7]
+    y0 = q[i, 1, b]
+    y1 = q[i, 1, b1]
+    y2 = q[i, 1, b2]
+    y3 = q[i, 1, b3]
+    y4 = q[i, 1, b4]
+    y5 = q[i, 1, b5]
+    y6 = q[i, 1, b6]
+    y7 = q[i, 1, b7]
+    fx0 = fx1 = fx2 = fx3 = fx4 = fx5 = fx6 = fx7 = 0.0
+    fy0 = fy1 = fy2 = fy3 = fy4 = fy5 = fy6 = fy7 = 0.0
+    lo = np.uint64(offsets[i])
+    hi = np.uint64(offsets[i + 1])
+    if damped:
+        u0 = vp[i, 0, b]
+        u1 = vp[i, 0, b1]
+        u2 = vp[i, 0, b2]
+        u3 = vp[i, 0, b3]
+        u4 = vp[i, 0, b4]
+        u5 = vp[i, 0, b5]
+        u6 = vp[i, 0, b6]
+        u7 = vp[i, 0, b7]
+        v0 = vp[i, 1, b]
+        v1 = vp[i, 1, b1]
+        v2 = vp[i, 1, b2]
+        v3 = vp[i, 1, b3]
+        v4 = vp[i, 1, b4]
+        v5 = vp[i, 1, b5]
+        v6 = vp[i, 1, b6]
+        v7 = vp[i, 1, b7]
+        pw0 = pw1 = pw2 = pw3 = pw4 = pw5 = pw6 = pw7 = 0.0
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            d0 = _dvn(ex, ey, u0 - vp[j, 0, b], v0 - vp[j, 1, b])
+            d1 = _dvn(ex, ey, u1 - vp[j, 0, b1], v1 - vp[j, 1, b1])
+            d2 = _dvn(ex, ey, u2 - vp[j, 0, b2], v2 - vp[j, 1, b2])
+            d3 = _dvn(ex, ey, u3 - vp[j, 0, b3], v3 - vp[j, 1, b3])
+            d4 = _dvn(ex, ey, u4 - vp[j, 0, b4], v4 - vp[j, 1, b4])
+            d5 = _dvn(ex, ey, u5 - vp[j, 0, b5], v5 - vp[j, 1, b5])
+            d6 = _dvn(ex, ey, u6 - vp[j, 0, b6], v6 - vp[j, 1, b6])
+            d7 = _dvn(ex, ey, u7 - vp[j, 0, b7], v7 - vp[j, 1, b7])
+            g0 = eta * d0
+            g1 = eta * d1
+            g2 = eta * d2
+            g3 = eta * d3
+            g4 = eta * d4
+            g5 = eta * d5
+            g6 = eta * d6
+            g7 = eta * d7
+            pw0 += g0 * d0
+            pw1 += g1 * d1
+            pw2 += g2 * d2
+            pw3 += g3 * d3
+            pw4 += g4 * d4
+            pw5 += g5 * d5
+            pw6 += g6 * d6
+            pw7 += g7 * d7
+            gx0, gy0 = _kdq(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b], g0)
+            gx1, gy1 = _kdq(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1], g1)
+            gx2, gy2 = _kdq(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2], g2)
+            gx3, gy3 = _kdq(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3], g3)
+            gx4, gy4 = _kdq(ex, ey, ae, x4 - q[j, 0, b4], y4 - q[j, 1, b4], g4)
+            gx5, gy5 = _kdq(ex, ey, ae, x5 - q[j, 0, b5], y5 - q[j, 1, b5], g5)
+            gx6, gy6 = _kdq(ex, ey, ae, x6 - q[j, 0, b6], y6 - q[j, 1, b6], g6)
+            gx7, gy7 = _kdq(ex, ey, ae, x7 - q[j, 0, b7], y7 - q[j, 1, b7], g7)
+            fx0 -= gx0
+            fx1 -= gx1
+            fx2 -= gx2
+            fx3 -= gx3
+            fx4 -= gx4
+            fx5 -= gx5
+            fx6 -= gx6
+            fx7 -= gx7
+            fy0 -= gy0
+            fy1 -= gy1
+            fy2 -= gy2
+            fy3 -= gy3
+            fy4 -= gy4
+            fy5 -= gy5
+            fy6 -= gy6
+            fy7 -= gy7
+        part[c, _P_POW, b] += 0.5 * pw0
+        part[c, _P_POW, b1] += 0.5 * pw1
+        part[c, _P_POW, b2] += 0.5 * pw2
+        part[c, _P_POW, b3] += 0.5 * pw3
+        part[c, _P_POW, b4] += 0.5 * pw4
+        part[c, _P_POW, b5] += 0.5 * pw5
+        part[c, _P_POW, b6] += 0.5 * pw6
+        part[c, _P_POW, b7] += 0.5 * pw7
+    else:
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            gx0, gy0 = _kdq0(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
+            gx1, gy1 = _kdq0(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1])
+            gx2, gy2 = _kdq0(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2])
+            gx3, gy3 = _kdq0(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3])
+            gx4, gy4 = _kdq0(ex, ey, ae, x4 - q[j, 0, b4], y4 - q[j, 1, b4])
+            gx5, gy5 = _kdq0(ex, ey, ae, x5 - q[j, 0, b5], y5 - q[j, 1, b5])
+            gx6, gy6 = _kdq0(ex, ey, ae, x6 - q[j, 0, b6], y6 - q[j, 1, b6])
+            gx7, gy7 = _kdq0(ex, ey, ae, x7 - q[j, 0, b7], y7 - q[j, 1, b7])
+            fx0 -= gx0
+            fx1 -= gx1
+            fx2 -= gx2
+            fx3 -= gx3
+            fx4 -= gx4
+            fx5 -= gx5
+            fx6 -= gx6
+            fx7 -= gx7
+            fy0 -= gy0
+            fy1 -= gy1
+            fy2 -= gy2
+            fy3 -= gy3
+            fy4 -= gy4
+            fy5 -= gy5
+            fy6 -= gy6
+            fy7 -= gy7
+    _finish_lane(i, b, h, damped, x0, y0, fx0, fy0, q, qn, vpn, w)
+    _finish_lane(i, b1, h, damped, x1, y1, fx1, fy1, q, qn, vpn, w)
+    _finish_lane(i, b2, h, damped, x2, y2, fx2, fy2, q, qn, vpn, w)
+    _finish_lane(i, b3, h, damped, x3, y3, fx3, fy3, q, qn, vpn, w)
+    _finish_lane(i, b4, h, damped, x4, y4, fx4, fy4, q, qn, vpn, w)
+    _finish_lane(i, b5, h, damped, x5, y5, fx5, fy5, q, qn, vpn, w)
+    _finish_lane(i, b6, h, damped, x6, y6, fx6, fy6, q, qn, vpn, w)
+    _finish_lane(i, b7, h, damped, x7, y7, fx7, fy7, q, qn, vpn, w)
+
+
+@njit(inline="always", fastmath=False)
 def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
     """Lanes b, b+1 of row i: ``_row_lane4`` for two lanes (blocks of 2, 3, 6, 7 ...),
     written out in scalars for the same reason (measured: a block of 2 at 2^18 took
@@ -588,24 +740,27 @@ def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
 @njit(inline="always", fastmath=False)
 def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
     """A step of ``_vv_chunk`` without record or snapshot, with the state of a row in
-    scalars: columns in SIMD groups of four (``_row_lane4``), then a pair
-    (``_row_lane2``), then one (``_row_lane1``).
+    scalars: columns in SIMD groups of eight (``_row_lane8``), then one of four
+    (``_row_lane4``), a pair (``_row_lane2``) and one (``_row_lane1``).
 
     The same arithmetic in the same order per vector as ``_vv_chunk`` (so bitwise the same
     result, tested). The loop over the block of ``_vv_chunk`` loads and stores its per-row
     work arrays at every contact and is not vectorised; this is 1.5-2x faster for one
     vector and 1.5-2.5x faster per vector for blocks of four and eight
     (benchmarks/bench_dynamics.py, BENCHMARKS.md). The group loop sits inside the row
-    loop, so the contacts of a row are read from memory once for the whole block (the
-    second group of a row finds them in L1: an 8-lane group, one pass for eight
-    columns, was measured no faster than two groups of four at 2^18 and 2^21).
+    loop, so the contacts of a row are read from memory once for the whole block.
 
     The state rows ``PREFETCH_BYTES`` ahead are prefetched (q, vp to be read; qn, vpn, w to
     be written): with a block of eight a row is 128 bytes in each of five arrays, more
     streams than the hardware prefetcher keeps ahead of. A hint only: no value changes.
+    With the prefetch the loop for a block of eight at 2^21 runs at the speed it has in
+    cache, so the arithmetic decides, and one group of eight (512-bit registers where the
+    processor has AVX-512) beats two groups of four by 15-25 % (BENCHMARKS.md; without
+    the prefetch the two were measured alike, and the group of eight had been dropped).
     """
     n = q.shape[0]
     nb = q.shape[2]
+    n8 = nb - nb % 8
     n4 = nb - nb % 4
     n2 = nb - nb % 2
     for b in range(nb):
@@ -623,7 +778,10 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
                 if damped:
                     prefetch(vp, o, 0)
                     prefetch(vpn, o, 1)
-        for b in range(0, n4, 4):
+        for b in range(0, n8, 8):
+            _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
+                       c)
+        for b in range(n8, n4, 4):
             _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
                        c)
         if n2 > n4:
