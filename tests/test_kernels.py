@@ -145,15 +145,16 @@ def test_fused_steps_match_textbook_scheme(system, eta):
     np.testing.assert_allclose(recs[-1, kernels.REC_W], w, rtol=1e-12, atol=1e-30)
 
 
-@pytest.mark.parametrize("nb", [1, 3, 4, 6, 8, 15])
+@pytest.mark.parametrize("nb", [1, 3, 4, 6, 8, 15, 16])
 @pytest.mark.parametrize("eta", [0.0, 0.3])
 def test_lean_steps_bitwise_equal_to_recording_steps(packing1024, nb, eta):
     """Steps without a record (the row-in-registers kernel ``_lean_chunk``) must give
     bitwise the state and dissipated energy of steps that record (the block kernel
     ``_vv_chunk``, which also computes energies and Fourier sums). nb = 1 and 3 take
     single lanes only, nb = 4 one SIMD group of four (``_row_lane4``, compiled with the
-    SLP vectoriser), nb = 6 a group of four and a pair (``_row_lane2``), nb = 8 one
-    group of eight (``_row_lane8``), nb = 15 all four: 8 + 4 + 2 + 1."""
+    SLP vectoriser), nb = 6 a group of four and a pair (``_row_lane2``), nb = 15 three
+    groups of four, a pair and a lane; nb = 8 and 16 take groups of eight
+    (``_row_lane8``)."""
     packing, state = packing1024  # made here, so this runs without the reference data
     op = build_operator(packing, state)
     from granular_sound.dynamics import Integrator

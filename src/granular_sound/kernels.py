@@ -740,8 +740,9 @@ def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
 @njit(inline="always", fastmath=False)
 def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
     """A step of ``_vv_chunk`` without record or snapshot, with the state of a row in
-    scalars: columns in SIMD groups of eight (``_row_lane8``), then one of four
-    (``_row_lane4``), a pair (``_row_lane2``) and one (``_row_lane1``).
+    scalars: a block whose size is a multiple of eight in SIMD groups of eight
+    (``_row_lane8``), any other in groups of four (``_row_lane4``), then a pair
+    (``_row_lane2``), then one (``_row_lane1``).
 
     The same arithmetic in the same order per vector as ``_vv_chunk`` (so bitwise the same
     result, tested). The loop over the block of ``_vv_chunk`` loads and stores its per-row
@@ -757,10 +758,12 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     cache, so the arithmetic decides, and one group of eight (512-bit registers where the
     processor has AVX-512) beats two groups of four by 15-25 % (BENCHMARKS.md; without
     the prefetch the two were measured alike, and the group of eight had been dropped).
+    The two cases are separate row loops: with the groups of four placed after a loop of
+    groups of eight in one row loop, a block of four ran 40-50 % slower (measured at 2^18;
+    the compiled loop changes, not the work).
     """
     n = q.shape[0]
     nb = q.shape[2]
-    n8 = nb - nb % 8
     n4 = nb - nb % 4
     n2 = nb - nb % 2
     for b in range(nb):
@@ -768,28 +771,38 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     damped = eta != 0.0
     rl = 2 * nb  # doubles per state row
     ahead = max(1, PREFETCH_BYTES // (8 * rl))  # rows
-    for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-        ip = i + ahead
-        if ip < n:  # every cache line of row ip once: flat indices that are multiples of 8
-            for o in range((ip * rl + 7) // 8 * 8, (ip + 1) * rl, 8):
-                prefetch(q, o, 0)
-                prefetch(w, o, 1)
-                prefetch(qn, o, 1)
-                if damped:
-                    prefetch(vp, o, 0)
-                    prefetch(vpn, o, 1)
-        for b in range(0, n8, 8):
-            _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
-                       c)
-        for b in range(n8, n4, 4):
-            _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
-                       c)
-        if n2 > n4:
-            _row_lane2(i, n4, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
-                       c)
-        for b in range(n2, nb):
-            _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part,
-                       c)
+    if nb % 8 == 0:
+        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            _prefetch_row(i + ahead, n, rl, damped, q, qn, vp, vpn, w)
+            for b in range(0, nb, 8):
+                _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
+                           part, c)
+    else:
+        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            _prefetch_row(i + ahead, n, rl, damped, q, qn, vp, vpn, w)
+            for b in range(0, n4, 4):
+                _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
+                           part, c)
+            if n2 > n4:
+                _row_lane2(i, n4, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
+                           part, c)
+            for b in range(n2, nb):
+                _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
+                           part, c)
+
+
+@njit(inline="always")
+def _prefetch_row(ip, n, rl, damped, q, qn, vp, vpn, w):
+    """Prefetch every cache line of state row ``ip`` (``rl`` doubles per row) once: the
+    flat indices in the row that are multiples of 8. Nothing past the last row."""
+    if ip < n:
+        for o in range((ip * rl + 7) // 8 * 8, (ip + 1) * rl, 8):
+            prefetch(q, o, 0)
+            prefetch(w, o, 1)
+            prefetch(qn, o, 1)
+            if damped:
+                prefetch(vp, o, 0)
+                prefetch(vpn, o, 1)
 
 
 @njit(parallel=True, cache=True, fastmath=False)
