@@ -35,11 +35,13 @@ PARALLEL_MIN_CHUNKS = 64
 """Below this many chunks (N < 8192) the kernels run on one thread: a parallel region costs
 ~10-100 us to open (far more on a loaded machine), more than a whole step of a small system.
 Serial and parallel runs give bitwise the same results."""
-PREFETCH_BYTES = 8192
+PREFETCH_BYTES = 16384
 """How far ahead (bytes of one state array) the lean step prefetches the state rows it will
-read and write (``_lean_chunk``). Measured at N = 2^21 (BENCHMARKS.md): 4-16 KB are alike
-and 10-20 % faster than none for blocks of four and eight; one vector is unchanged.
-Prefetching the contact data as well made one vector ~10 % slower and was dropped."""
+read and write (``_lean_chunk``): 16 KB in each of up to five arrays, well inside a 256 KB
+L2. Measured at N = 2^21 (BENCHMARKS.md): 4-32 KB all make blocks of four and eight 10-20 %
+faster than no prefetch, 16-32 KB ~5 % faster than 4-8 KB for a block of eight; one vector
+is unchanged. Prefetching the contact data as well made one vector ~10 % slower and was
+dropped."""
 
 # Fields of one record (kernel output ``records[r, field, b]``).
 REC_UL_RE, REC_UL_IM, REC_UT_RE, REC_UT_IM, REC_KE, REC_PE, REC_F2, REC_W = range(8)
