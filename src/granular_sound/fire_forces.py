@@ -24,11 +24,20 @@ import numpy as np
 from numba import njit, prange
 
 from .energy import particle_force, particle_force_nowrap
+from .prefetch import prefetch
 
 # Modes of a group: no pair of its rows crosses the boundary / some pair does (minimum image)
 # / row by row, for a group that padding would more than double (e.g. one disk of a dense
 # random start with many more neighbours than the other three).
 NOWRAP, WRAP, ROWS = 0, 1, 2
+
+PREFETCH_GROUPS = 256
+"""How many groups (of four disks) ahead ``force_chunk`` prefetches the disks' rows
+(positions, velocities, forces, reference positions, diameters: 16 KB of positions) and
+the group's first two cache lines of the grouped list. Measured with
+benchmarks/bench_fire_kernels.py (BENCHMARKS.md): at N = 2^21 the force pass 20-26 %
+faster (2 threads 25 -> 20 ms, 1 thread 53 -> 39 ms), 64 groups alike; 2^14-2^18 unchanged
+(there the chunk is shorter than the distance, or its data sits in cache)."""
 
 
 @njit(cache=True)
@@ -192,8 +201,9 @@ def force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, lo, hi, 
     ms vs 0.6 ms at N = 2^16, two threads); the two slot loops (without / with the minimum
     image) stay apart; and the per-disk sums come once, after the branches. Variants that
     summed inside each branch, or had no row-by-row branch, were compiled by LLVM into AVX
-    gathers, 1.4x slower here (1.55 vs 1.11 ms serial at 2^16). Check the timing
-    (benchmarks/bench_packing.py --kernels) after any change.
+    gathers, 1.4x slower here (1.55 vs 1.11 ms serial at 2^16). The rows
+    ``PREFETCH_GROUPS`` groups ahead are prefetched (20-26 % at 2^21). Check the timing
+    (benchmarks/bench_fire_kernels.py) after any change.
     """
     inv_lx = 1.0 / lx
     inv_ly = 1.0 / ly
@@ -207,6 +217,17 @@ def force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, lo, hi, 
     g1 = gfirst[c + 1]
     for g in range(g0, g1):
         i = lo + 4 * (g - g0)
+        gp = g + PREFETCH_GROUPS
+        if gp < g1:  # a hint only: no value changes
+            ip = lo + 4 * (gp - g0)
+            prefetch(pos, 2 * ip, 0)
+            prefetch(vel, 2 * ip, 0)
+            prefetch(ref, 2 * ip, 0)
+            prefetch(force, 2 * ip, 1)
+            prefetch(diam, ip, 0)
+            kb = gbase[gp]
+            prefetch(ell, kb, 0)
+            prefetch(ell, kb + 16, 0)
         mode = gmode[g]
         e0 = e1 = e2 = e3 = 0.0
         if mode == ROWS:
