@@ -4,11 +4,11 @@ then the force pass), one thread and all threads, on jammed packings.
 
 Packings are k x k tilings of a FIRE packing of ``--base-n`` disks (bench_dynamics.py's
 cache), every disk then displaced by a Gaussian of width 0.01 d0 so that FIRE has work to
-do; a Verlet list of skin 0.3 then stays valid for all timed iterations. Each figure is
-the best of ``--repeats`` timings of ``--calls`` calls. The memory floor is the bytes an
-iteration must stream (154 B per disk: positions, velocities, forces, reference positions,
-diameters, group bases; plus the grouped Verlet list) over the triad bandwidth measured in
-the same run.
+do; a Verlet list of the default skin (0.45 d0) then stays valid for all timed
+iterations. Each figure is the best of ``--repeats`` timings of ``--calls`` calls. The
+memory floor is the bytes an iteration must stream (154 B per disk: positions,
+velocities, forces, reference positions, diameters, group bases; plus the grouped Verlet
+list) over the triad bandwidth measured in the same run.
 
     python benchmarks/bench_fire_kernels.py --sizes 14 16 18 21
 """

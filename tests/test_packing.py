@@ -182,3 +182,23 @@ def test_unjammed_packing_is_not_jammed():
     assert st.n_rattlers == 200  # every disk is loose
     c = find_contacts(p.positions, p.diameters, p.box)
     assert len(c) == 0 or c.overlap.max() < 1e-8  # only residual overlaps at the tolerance
+
+
+def test_skin_shrinks_to_fit_a_small_box():
+    """The default Verlet skin (0.45) would not fit the box of 10 disks at phi = 0.9
+    (side 2.99 < 2 (d_max + skin) = 3.23); the skin shrinks to half the room the minimum
+    image leaves, the packing is made and is in force balance. A box too small for any
+    skin (a side below 2 d_max) is refused."""
+    from granular_sound.fire import FireParams
+    from granular_sound.neighbors import fitted_skin
+
+    diam = np.array([1.0, 1.4]) / 1.2
+    assert fitted_skin(0.45, Box(10.0, 10.0), diam) == 0.45
+    limit = 0.5 * 2.99 - 1.4 / 1.2
+    assert fitted_skin(0.45, Box(2.99, 4.0), diam) == pytest.approx(0.5 * limit, rel=1e-15)
+    with pytest.raises(InputError, match="too small"):
+        fitted_skin(0.45, Box(2.3, 4.0), diam)
+    assert FireParams().skin == 0.45
+    p = make_packing(10, seed=0, tolerance=1e-9)
+    forces, _ = harmonic_forces(p.positions, p.diameters, p.box)
+    assert 0 < np.abs(forces).max() < 1e-9

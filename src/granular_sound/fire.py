@@ -41,7 +41,7 @@ from numba import njit, prange
 
 from .box import Box
 from .fire_forces import force_chunk, group_layout
-from .neighbors import build_neighbor_list
+from .neighbors import build_neighbor_list, fitted_skin
 from .simd import slp_vectorize
 
 
@@ -56,7 +56,10 @@ class FireParams:
     0.3-0.55 are all about as fast. alpha_start = 0.1 (FIRE 1's value, Bitzek et al.
     2006), not 0.25: 13 % fewer iterations over 23 runs at phi = 0.9 (N = 4096-262144,
     fewer in 17 of them), 31 % and 14 % fewer at phi = 0.85 and 0.95, and the same Z and
-    pressure (BENCHMARKS.md, "FIRE parameters")."""
+    pressure (BENCHMARKS.md, "FIRE parameters"). skin = 0.45 d0 (it was 0.3): at N = 2^21 the
+    first 2000 iterations take 134 s instead of 174 s (187 instead of 290 list builds), at
+    4096-65536 whole runs are 3-12 % cheaper per iteration; the longer list costs 4-9 % per
+    iteration between builds (0.6 builds still less often but costs more; BENCHMARKS.md)."""
 
     dt_start: float = 0.1
     dt_max: float = 0.5
@@ -67,7 +70,7 @@ class FireParams:
     alpha_start: float = 0.1
     f_alpha: float = 0.99
     n_negative_max: int = 2000
-    skin: float = 0.3
+    skin: float = 0.45
 
 
 @dataclass
@@ -327,7 +330,7 @@ class _Engine:
         self.force = np.zeros_like(self.pos)
         self.diam = np.ascontiguousarray(diameters, dtype=np.float64)
         self.box = box
-        self.skin = float(p.skin)
+        self.skin = fitted_skin(p.skin, box, self.diam)
         self.d2_limit = (0.5 * self.skin) ** 2
         self.part = np.zeros((_n_chunks(n), 6))
         self.st = np.zeros(8)

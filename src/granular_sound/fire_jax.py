@@ -49,7 +49,7 @@ from .fire import (
     FireState,
     run_engine,
 )
-from .neighbors import check_box_for_cutoff, neighbor_list
+from .neighbors import fitted_skin, neighbor_list
 
 __all__ = ["fire_minimize", "JaxFireEngine"]
 
@@ -182,12 +182,11 @@ class JaxFireEngine:
         enable_x64()
         self.box = box
         self.params = p
-        self.skin = float(p.skin)
-        self.d2_limit = (0.5 * self.skin) ** 2
         self.unroll = int(unroll if unroll is not None
                           else (1 if jax.default_backend() == "cpu" else 4))
         self.diam_host = np.ascontiguousarray(diameters, dtype=np.float64)
-        check_box_for_cutoff(box, self.diam_host, self.skin)
+        self.skin = fitted_skin(p.skin, box, self.diam_host)
+        self.d2_limit = (0.5 * self.skin) ** 2
         self.diam = jnp.asarray(self.diam_host)
         self.boxv = jnp.asarray([box.lx, box.ly, 1.0 / box.lx, 1.0 / box.ly])
         self.prm = jnp.asarray([p.dt_max, p.dt_min, p.n_delay, p.f_inc, p.f_dec,

@@ -172,7 +172,7 @@ def make_packing(
     )
     diam = bidisperse_diameters(n, size_ratio, fraction_large)
     box = box_for(diam, phi, aspect_ratio)
-    check_box_for_cutoff(box, diam, (fire_params or FireParams()).skin)
+    check_box_for_cutoff(box, diam)  # the skin shrinks to fit (neighbors.fitted_skin)
     rng = np.random.default_rng(seed)
     pos = rng.random((n, 2)) * box.lengths
     order = morton_order(pos, box)
