@@ -252,7 +252,8 @@ def fitted_skin(skin: float, box: Box, diameters: np.ndarray) -> float:
     """The Verlet skin to use in ``box``: ``skin``, or, where the box is too small for it
     (a handful of disks), half the largest skin the minimum image allows,
     (min(L_x, L_y) / 2 - d_max) / 2. Refuses (``check_box_for_cutoff``) a box too small
-    for any skin. The skin only sets how often the list is rebuilt, never a result."""
+    for any skin. The skin sets how often the list is rebuilt; results depend on it only at
+    round-off (the order of a row's pairs in the list)."""
     check_box_for_cutoff(box, diameters)
     limit = 0.5 * min(box.lx, box.ly) - float(np.max(diameters))
     return float(skin) if skin < limit else 0.5 * limit
