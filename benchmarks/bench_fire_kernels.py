@@ -4,7 +4,7 @@ then the force pass), one thread and all threads, on jammed packings.
 
 Packings are k x k tilings of a FIRE packing of ``--base-n`` disks (bench_dynamics.py's
 cache), every disk then displaced by a Gaussian of width 0.01 d0 so that FIRE has work to
-do; a Verlet list of the default skin (0.45 d0) then stays valid for all timed
+do; a Verlet list of the default skin (0.45 d0, or ``--skin``) then stays valid for all timed
 iterations. Each figure is the best of ``--repeats`` timings of ``--calls`` calls. The
 memory floor is the bytes an iteration must stream (154 B per disk: positions,
 velocities, forces, reference positions, diameters, group bases; plus the grouped Verlet
@@ -45,7 +45,11 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", type=Path, default=Path(__file__).resolve().parent / ".cache")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--calls", type=int, default=10)
+    ap.add_argument("--skin", type=float, default=None,
+                    help="Verlet skin (d0; default: FireParams' default)")
     a = ap.parse_args(argv)
+    if a.skin is not None and not (0 < a.skin < 2):
+        ap.error(f"--skin {a.skin}: accepted is 0 < skin < 2 (d0)")
     if a.repeats < 1 or a.calls < 1:
         ap.error(f"--repeats {a.repeats} and --calls {a.calls} must be >= 1")
     if any(s < 10 or s > 26 for s in a.sizes):
@@ -67,7 +71,8 @@ def main(argv=None) -> int:
         pk = get_packing(log2n, a.base_n, a.cache)
         n = len(pk.diameters)
         pos = pk.positions + np.random.default_rng(1).normal(0.0, 0.01, pk.positions.shape)
-        eng = fire._Engine(pos, pk.diameters, pk.box, fire.FireParams())
+        params = fire.FireParams() if a.skin is None else fire.FireParams(skin=a.skin)
+        eng = fire._Engine(pos, pk.diameters, pk.box, params)
         eng.auto = False
         args = eng._args()
         ell = eng.groups[3]

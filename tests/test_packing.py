@@ -198,7 +198,11 @@ def test_skin_shrinks_to_fit_a_small_box():
     assert fitted_skin(0.45, Box(2.99, 4.0), diam) == pytest.approx(0.5 * limit, rel=1e-15)
     with pytest.raises(InputError, match="too small"):
         fitted_skin(0.45, Box(2.3, 4.0), diam)
-    assert FireParams().skin == 0.45
+    side = np.sqrt(np.pi / 4 * 10 * (1.0 + 1.4**2) / 2 / 1.2**2 / 0.9)  # N = 10, phi = 0.9
+    assert side < 2 * (1.4 / 1.2 + FireParams().skin)  # the default skin does not fit
+    with pytest.raises(InputError, match="skin -0.1"):
+        fitted_skin(-0.1, Box(10.0, 10.0), diam)
     p = make_packing(10, seed=0, tolerance=1e-9)
+    assert p.box.lx == pytest.approx(side, rel=1e-12)
     forces, _ = harmonic_forces(p.positions, p.diameters, p.box)
     assert 0 < np.abs(forces).max() < 1e-9

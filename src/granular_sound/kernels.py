@@ -535,7 +535,8 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
 def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
     """``_row_lane4`` for eight lanes b..b+7: one pass over the contacts loads the contact
     data once for eight state vectors, and the SLP vectoriser packs each quantity into
-    one 512-bit register (AVX-512) or two 256-bit ones."""
+    one 512-bit register (AVX-512) or two 256-bit ones. Written out by hand for the reason
+    given in ``_row_lane4``; tested bitwise against the recording kernel like it."""
     damped = eta != 0.0
     b1 = b + 1
     b2 = b + 2
@@ -766,8 +767,6 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     """
     n = q.shape[0]
     nb = q.shape[2]
-    n4 = nb - nb % 4
-    n2 = nb - nb % 2
     for b in range(nb):
         part[c, _P_POW, b] = 0.0
     damped = eta != 0.0
@@ -780,6 +779,8 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
                 _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
                            part, c)
     else:
+        n4 = nb - nb % 4
+        n2 = nb - nb % 2
         for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
             _prefetch_row(i + ahead, n, rl, damped, q, qn, vp, vpn, w)
             for b in range(0, n4, 4):

@@ -253,7 +253,11 @@ def fitted_skin(skin: float, box: Box, diameters: np.ndarray) -> float:
     (a handful of disks), half the largest skin the minimum image allows,
     (min(L_x, L_y) / 2 - d_max) / 2. Refuses (``check_box_for_cutoff``) a box too small
     for any skin. The skin sets how often the list is rebuilt; results depend on it only at
-    round-off (the order of a row's pairs in the list)."""
+    round-off (the order of a row's pairs in the list). A skin that is negative or not
+    finite is refused (0 is allowed: the list is then rebuilt at every step)."""
+    if not (np.isfinite(skin) and skin >= 0):
+        raise InputError(f"Verlet skin {skin!r} is not accepted: it must be a finite "
+                         "number >= 0 (in d0)")
     check_box_for_cutoff(box, diameters)
     limit = 0.5 * min(box.lx, box.ly) - float(np.max(diameters))
     return float(skin) if skin < limit else 0.5 * limit

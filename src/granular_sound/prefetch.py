@@ -1,12 +1,13 @@
 """Software prefetch for numba kernels: ``prefetch(arr, flat_index, rw)``.
 
 A streaming kernel that reads a few arrays row by row (``kernels._lean_chunk``: the state
-rows q, w, vp of a block) keeps the hardware prefetcher busy on many streams at once; at
-N = 2^21 with a block of eight it was measured to leave the loop waiting on memory. Asking
+rows q, w, vp of a block; ``fire_forces.force_chunk``: positions, velocities, forces and
+the grouped list) keeps the hardware prefetcher busy on many streams at once; at N = 2^21
+it was measured to leave the loop waiting on memory. Asking
 for the rows a fixed distance ahead (LLVM's ``llvm.prefetch``, which compiles to
 ``prefetcht0``/``prefetchw``) lets the loads overlap the arithmetic. A prefetch changes no
 value: it is a hint, never faults, and the kernels that use it stay bitwise the same
-(tests/test_kernels.py).
+(tests/test_kernels.py, tests/test_fire_forces.py).
 """
 
 from __future__ import annotations
