@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from .energy import particle_force, particle_force_nowrap
-from .prefetch import prefetch
+from .intrinsics import prefetch
 
 # Modes of a group: no pair of its rows crosses the boundary / some pair does (minimum image)
 # / row by row, for a group that padding would more than double (e.g. one disk of a dense

@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .prefetch import prefetch
+from .intrinsics import fma, prefetch
 from .simd import slp_vectorize
 
 CHUNK = 128
@@ -221,9 +221,9 @@ def fourier_block(r0, q, v, kx, ky, fixed, part, out):
 
 # ------------------------------------------------------------- fused integrator steps
 @njit(inline="always", fastmath=False)
-def _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, fx, fy):
-    """fx, fy [nb] -= (K dq) summed over the contacts of row i; K dq = n (n.dq) - a t (t.dq)
-    with t = (-ey, ex)."""
+def _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, sx, sy, tx, ty):
+    """(sx, sy, tx, ty) [nb] += the contacts of row i, by ``_acc`` (the row's force is
+    t - s)."""
     nb = q.shape[2]
     for e in range(offsets[i], offsets[i + 1]):
         j = neighbors[e]
@@ -231,17 +231,15 @@ def _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, fx, fy):
         ey = ny[e]
         ae = a[e]
         for b in range(nb):
-            dqx = q[i, 0, b] - q[j, 0, b]
-            dqy = q[i, 1, b] - q[j, 1, b]
-            sn = ex * dqx + ey * dqy
-            at = ae * (ex * dqy - ey * dqx)
-            fx[b] -= sn * ex + at * ey
-            fy[b] -= sn * ey - at * ex
+            sx[b], sy[b], tx[b], ty[b] = _acc(ex, ey, ae, q[i, 0, b] - q[j, 0, b],
+                                              q[i, 1, b] - q[j, 1, b],
+                                              sx[b], sy[b], tx[b], ty[b])
 
 
 @njit(inline="always", fastmath=False)
-def _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, fx, fy, pw):
-    """As ``_contacts_undamped`` plus the damping eta n (n.dv); pw [nb] += eta (n.dv)^2."""
+def _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw):
+    """As ``_contacts_undamped`` with the damping, by ``_acc_damped``; pw [nb] += eta
+    (n.dv)^2."""
     nb = q.shape[2]
     for e in range(offsets[i], offsets[i + 1]):
         j = neighbors[e]
@@ -249,15 +247,10 @@ def _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, fx, fy, pw):
         ey = ny[e]
         ae = a[e]
         for b in range(nb):
-            dqx = q[i, 0, b] - q[j, 0, b]
-            dqy = q[i, 1, b] - q[j, 1, b]
-            dvn = (vp[i, 0, b] - vp[j, 0, b]) * ex + (vp[i, 1, b] - vp[j, 1, b]) * ey
-            edv = eta * dvn
-            pw[b] += edv * dvn
-            sn = ex * dqx + ey * dqy + edv
-            at = ae * (ex * dqy - ey * dqx)
-            fx[b] -= sn * ex + at * ey
-            fy[b] -= sn * ey - at * ex
+            sx[b], sy[b], tx[b], ty[b], pw[b] = _acc_damped(
+                ex, ey, ae, eta, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b],
+                vp[i, 0, b] - vp[j, 0, b], vp[i, 1, b] - vp[j, 1, b],
+                sx[b], sy[b], tx[b], ty[b], pw[b])
 
 
 @njit(inline="always", fastmath=False)
@@ -316,40 +309,44 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
     for f in range(N_PART_FIELDS):
         for b in range(nb):
             part[c, f, b] = 0.0
-    fx = np.empty(nb)
-    fy = np.empty(nb)
+    sx = np.empty(nb)
+    sy = np.empty(nb)
+    tx = np.empty(nb)
+    ty = np.empty(nb)
     pw = np.empty(nb)
     pe = np.empty(nb)
     for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
         for b in range(nb):
-            fx[b] = 0.0
-            fy[b] = 0.0
+            sx[b] = 0.0
+            sy[b] = 0.0
+            tx[b] = 0.0
+            ty[b] = 0.0
             pw[b] = 0.0
             pe[b] = 0.0
         if damped:
-            _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, fx, fy, pw)
+            _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw)
         else:
-            _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, fx, fy)
+            _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, sx, sy, tx, ty)
         if rec:
             _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe)
         for b in range(nb):
-            ax = fx[b]
-            ay = fy[b]
+            ax = tx[b] - sx[b]
+            ay = ty[b] - sy[b]
             wx = w[i, 0, b]
             wy = w[i, 1, b]
-            vx = wx + hh * ax
-            vy = wy + hh * ay
-            wx += h * ax
-            wy += h * ay
+            vx = fma(hh, ax, wx)
+            vy = fma(hh, ay, wy)
+            wx = fma(h, ax, wx)
+            wy = fma(h, ay, wy)
             w[i, 0, b] = wx
             w[i, 1, b] = wy
             qx = q[i, 0, b]
             qy = q[i, 1, b]
-            qn[i, 0, b] = qx + h * wx
-            qn[i, 1, b] = qy + h * wy
+            qn[i, 0, b] = fma(h, wx, qx)
+            qn[i, 1, b] = fma(h, wy, qy)
             if damped:
-                vpn[i, 0, b] = wx + hh * ax
-                vpn[i, 1, b] = wy + hh * ay
+                vpn[i, 0, b] = fma(hh, ax, wx)
+                vpn[i, 1, b] = fma(hh, ay, wy)
                 part[c, _P_POW, b] += 0.5 * pw[b]  # each contact is seen from both sides
             if rec:
                 part[c, _P_KE, b] += 0.5 * (vx * vx + vy * vy)
@@ -371,73 +368,79 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
 
 
 @njit(inline="always", fastmath=False)
-def _kdq(ex, ey, ae, dqx, dqy, edv):
-    """(K dq + n edv) of one contact and lane: n (n.dq + edv) - a t (t.dq), t = (-ey, ex).
-    The arithmetic of ``_contacts_undamped`` / ``_contacts_damped`` in the same order."""
-    sn = ex * dqx + ey * dqy + edv
-    at = ae * (ex * dqy - ey * dqx)
-    return sn * ex + at * ey, sn * ey - at * ex
+def _acc(ex, ey, ae, dqx, dqy, sx, sy, tx, ty):
+    """Add one contact of a row to the sums (sx, sy) = sum_j s_j n_j and (tx, ty) =
+    sum_j a_j dq_j of one lane, with s = (1 + a) n.dq and dq = q_i - q_j.
+
+    The contact block of eqs. A3-A6 is K = n n^T - a t t^T = (1 + a) n n^T - a 1 (n, t
+    orthonormal), so K dq = s n - a dq and the row's force is -(D q)_i = t - s: 10
+    operations per contact and lane with fused multiply-adds, against 17 for the product
+    written with the tangent. Returns the new (sx, sy, tx, ty)."""
+    sn = (1.0 + ae) * fma(dqx, ex, dqy * ey)
+    return fma(sn, ex, sx), fma(sn, ey, sy), fma(ae, dqx, tx), fma(ae, dqy, ty)
 
 
 @njit(inline="always", fastmath=False)
-def _kdq0(ex, ey, ae, dqx, dqy):
-    """``_kdq`` without damping (edv = 0 is not the same bits: +0.0 would be added)."""
-    sn = ex * dqx + ey * dqy
-    at = ae * (ex * dqy - ey * dqx)
-    return sn * ex + at * ey, sn * ey - at * ex
-
-
-@njit(inline="always", fastmath=False)
-def _dvn(ex, ey, dvx, dvy):
-    """n . dv of one contact and lane (the normal relative velocity of the damping)."""
-    return dvx * ex + dvy * ey
+def _acc_damped(ex, ey, ae, eta, dqx, dqy, dvx, dvy, sx, sy, tx, ty, pw):
+    """``_acc`` with the damping of eqs. A8-A11, B dv = eta n (n.dv) with dv = vp_i - vp_j:
+    s = (1 + a) n.dq + eta n.dv, and pw += eta (n.dv)^2 (the contact's dissipated power,
+    counted from both rows). Returns the new (sx, sy, tx, ty, pw)."""
+    dvn = fma(dvx, ex, dvy * ey)
+    edv = eta * dvn
+    sn = fma(1.0 + ae, fma(dqx, ex, dqy * ey), edv)
+    return (fma(sn, ex, sx), fma(sn, ey, sy), fma(ae, dqx, tx), fma(ae, dqy, ty),
+            fma(edv, dvn, pw))
 
 
 @njit(inline="always", fastmath=False)
 def _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w):
     """The velocity-Verlet update of lane b of row i from its force (fx, fy)."""
     hh = 0.5 * h
-    wx = w[i, 0, b] + h * fx
-    wy = w[i, 1, b] + h * fy
+    wx = fma(h, fx, w[i, 0, b])
+    wy = fma(h, fy, w[i, 1, b])
     w[i, 0, b] = wx
     w[i, 1, b] = wy
-    qn[i, 0, b] = qx + h * wx
-    qn[i, 1, b] = qy + h * wy
+    qn[i, 0, b] = fma(h, wx, qx)
+    qn[i, 1, b] = fma(h, wy, qy)
     if damped:
-        vpn[i, 0, b] = wx + hh * fx
-        vpn[i, 1, b] = wy + hh * fy
+        vpn[i, 0, b] = fma(hh, fx, wx)
+        vpn[i, 1, b] = fma(hh, fy, wy)
 
 
 @njit(inline="always", fastmath=False)
 def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
     """Lane b of row i of a lean step, in scalars (see ``_lean_chunk``)."""
     damped = eta != 0.0
-    qx = q[i, 0, b]
-    qy = q[i, 1, b]
-    fx = 0.0
-    fy = 0.0
+    x0 = q[i, 0, b]
+    y0 = q[i, 1, b]
+    sx0 = 0.0
+    sy0 = 0.0
+    tx0 = 0.0
+    ty0 = 0.0
+    lo = np.uint64(offsets[i])
+    hi = np.uint64(offsets[i + 1])
     if damped:
-        vx = vp[i, 0, b]
-        vy = vp[i, 1, b]
-        pw = 0.0
-        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
+        u0 = vp[i, 0, b]
+        v0 = vp[i, 1, b]
+        pw0 = 0.0
+        for e in range(lo, hi):
             j = np.uint32(neighbors[e])
             ex = nx[e]
             ey = ny[e]
-            dvn = _dvn(ex, ey, vx - vp[j, 0, b], vy - vp[j, 1, b])
-            edv = eta * dvn
-            pw += edv * dvn
-            gx, gy = _kdq(ex, ey, a[e], qx - q[j, 0, b], qy - q[j, 1, b], edv)
-            fx -= gx
-            fy -= gy
-        part[c, _P_POW, b] += 0.5 * pw
+            ae = a[e]
+            sx0, sy0, tx0, ty0, pw0 = _acc_damped(
+                ex, ey, ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
+        part[c, _P_POW, b] += 0.5 * pw0
     else:
-        for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
+        for e in range(lo, hi):
             j = np.uint32(neighbors[e])
-            gx, gy = _kdq0(nx[e], ny[e], a[e], qx - q[j, 0, b], qy - q[j, 1, b])
-            fx -= gx
-            fy -= gy
-    _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w)
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, x0 - q[j, 0, b],
+                                          y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
+    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
 
 
 @njit(inline="always", fastmath=False)
@@ -460,8 +463,10 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
     y1 = q[i, 1, b1]
     y2 = q[i, 1, b2]
     y3 = q[i, 1, b3]
-    fx0 = fx1 = fx2 = fx3 = 0.0
-    fy0 = fy1 = fy2 = fy3 = 0.0
+    sx0 = sx1 = sx2 = sx3 = 0.0
+    sy0 = sy1 = sy2 = sy3 = 0.0
+    tx0 = tx1 = tx2 = tx3 = 0.0
+    ty0 = ty1 = ty2 = ty3 = 0.0
     lo = np.uint64(offsets[i])
     hi = np.uint64(offsets[i + 1])
     if damped:
@@ -479,30 +484,18 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            d0 = _dvn(ex, ey, u0 - vp[j, 0, b], v0 - vp[j, 1, b])
-            d1 = _dvn(ex, ey, u1 - vp[j, 0, b1], v1 - vp[j, 1, b1])
-            d2 = _dvn(ex, ey, u2 - vp[j, 0, b2], v2 - vp[j, 1, b2])
-            d3 = _dvn(ex, ey, u3 - vp[j, 0, b3], v3 - vp[j, 1, b3])
-            g0 = eta * d0
-            g1 = eta * d1
-            g2 = eta * d2
-            g3 = eta * d3
-            pw0 += g0 * d0
-            pw1 += g1 * d1
-            pw2 += g2 * d2
-            pw3 += g3 * d3
-            gx0, gy0 = _kdq(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b], g0)
-            gx1, gy1 = _kdq(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1], g1)
-            gx2, gy2 = _kdq(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2], g2)
-            gx3, gy3 = _kdq(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3], g3)
-            fx0 -= gx0
-            fx1 -= gx1
-            fx2 -= gx2
-            fx3 -= gx3
-            fy0 -= gy0
-            fy1 -= gy1
-            fy2 -= gy2
-            fy3 -= gy3
+            sx0, sy0, tx0, ty0, pw0 = _acc_damped(
+                ex, ey, ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
+            sx1, sy1, tx1, ty1, pw1 = _acc_damped(
+                ex, ey, ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
+                u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
+            sx2, sy2, tx2, ty2, pw2 = _acc_damped(
+                ex, ey, ae, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
+                u2 - vp[j, 0, b2], v2 - vp[j, 1, b2], sx2, sy2, tx2, ty2, pw2)
+            sx3, sy3, tx3, ty3, pw3 = _acc_damped(
+                ex, ey, ae, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
+                u3 - vp[j, 0, b3], v3 - vp[j, 1, b3], sx3, sy3, tx3, ty3, pw3)
         part[c, _P_POW, b] += 0.5 * pw0
         part[c, _P_POW, b1] += 0.5 * pw1
         part[c, _P_POW, b2] += 0.5 * pw2
@@ -513,22 +506,18 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            gx0, gy0 = _kdq0(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
-            gx1, gy1 = _kdq0(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1])
-            gx2, gy2 = _kdq0(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2])
-            gx3, gy3 = _kdq0(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3])
-            fx0 -= gx0
-            fx1 -= gx1
-            fx2 -= gx2
-            fx3 -= gx3
-            fy0 -= gy0
-            fy1 -= gy1
-            fy2 -= gy2
-            fy3 -= gy3
-    _finish_lane(i, b, h, damped, x0, y0, fx0, fy0, q, qn, vpn, w)
-    _finish_lane(i, b1, h, damped, x1, y1, fx1, fy1, q, qn, vpn, w)
-    _finish_lane(i, b2, h, damped, x2, y2, fx2, fy2, q, qn, vpn, w)
-    _finish_lane(i, b3, h, damped, x3, y3, fx3, fy3, q, qn, vpn, w)
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, x0 - q[j, 0, b],
+                                          y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
+            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, x1 - q[j, 0, b1],
+                                          y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
+            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, x2 - q[j, 0, b2],
+                                          y2 - q[j, 1, b2], sx2, sy2, tx2, ty2)
+            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, x3 - q[j, 0, b3],
+                                          y3 - q[j, 1, b3], sx3, sy3, tx3, ty3)
+    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
+    _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
+    _finish_lane(i, b2, h, damped, x2, y2, tx2 - sx2, ty2 - sy2, q, qn, vpn, w)
+    _finish_lane(i, b3, h, damped, x3, y3, tx3 - sx3, ty3 - sy3, q, qn, vpn, w)
 
 
 @njit(inline="always", fastmath=False)
@@ -561,8 +550,10 @@ def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
     y5 = q[i, 1, b5]
     y6 = q[i, 1, b6]
     y7 = q[i, 1, b7]
-    fx0 = fx1 = fx2 = fx3 = fx4 = fx5 = fx6 = fx7 = 0.0
-    fy0 = fy1 = fy2 = fy3 = fy4 = fy5 = fy6 = fy7 = 0.0
+    sx0 = sx1 = sx2 = sx3 = sx4 = sx5 = sx6 = sx7 = 0.0
+    sy0 = sy1 = sy2 = sy3 = sy4 = sy5 = sy6 = sy7 = 0.0
+    tx0 = tx1 = tx2 = tx3 = tx4 = tx5 = tx6 = tx7 = 0.0
+    ty0 = ty1 = ty2 = ty3 = ty4 = ty5 = ty6 = ty7 = 0.0
     lo = np.uint64(offsets[i])
     hi = np.uint64(offsets[i + 1])
     if damped:
@@ -588,54 +579,30 @@ def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            d0 = _dvn(ex, ey, u0 - vp[j, 0, b], v0 - vp[j, 1, b])
-            d1 = _dvn(ex, ey, u1 - vp[j, 0, b1], v1 - vp[j, 1, b1])
-            d2 = _dvn(ex, ey, u2 - vp[j, 0, b2], v2 - vp[j, 1, b2])
-            d3 = _dvn(ex, ey, u3 - vp[j, 0, b3], v3 - vp[j, 1, b3])
-            d4 = _dvn(ex, ey, u4 - vp[j, 0, b4], v4 - vp[j, 1, b4])
-            d5 = _dvn(ex, ey, u5 - vp[j, 0, b5], v5 - vp[j, 1, b5])
-            d6 = _dvn(ex, ey, u6 - vp[j, 0, b6], v6 - vp[j, 1, b6])
-            d7 = _dvn(ex, ey, u7 - vp[j, 0, b7], v7 - vp[j, 1, b7])
-            g0 = eta * d0
-            g1 = eta * d1
-            g2 = eta * d2
-            g3 = eta * d3
-            g4 = eta * d4
-            g5 = eta * d5
-            g6 = eta * d6
-            g7 = eta * d7
-            pw0 += g0 * d0
-            pw1 += g1 * d1
-            pw2 += g2 * d2
-            pw3 += g3 * d3
-            pw4 += g4 * d4
-            pw5 += g5 * d5
-            pw6 += g6 * d6
-            pw7 += g7 * d7
-            gx0, gy0 = _kdq(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b], g0)
-            gx1, gy1 = _kdq(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1], g1)
-            gx2, gy2 = _kdq(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2], g2)
-            gx3, gy3 = _kdq(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3], g3)
-            gx4, gy4 = _kdq(ex, ey, ae, x4 - q[j, 0, b4], y4 - q[j, 1, b4], g4)
-            gx5, gy5 = _kdq(ex, ey, ae, x5 - q[j, 0, b5], y5 - q[j, 1, b5], g5)
-            gx6, gy6 = _kdq(ex, ey, ae, x6 - q[j, 0, b6], y6 - q[j, 1, b6], g6)
-            gx7, gy7 = _kdq(ex, ey, ae, x7 - q[j, 0, b7], y7 - q[j, 1, b7], g7)
-            fx0 -= gx0
-            fx1 -= gx1
-            fx2 -= gx2
-            fx3 -= gx3
-            fx4 -= gx4
-            fx5 -= gx5
-            fx6 -= gx6
-            fx7 -= gx7
-            fy0 -= gy0
-            fy1 -= gy1
-            fy2 -= gy2
-            fy3 -= gy3
-            fy4 -= gy4
-            fy5 -= gy5
-            fy6 -= gy6
-            fy7 -= gy7
+            sx0, sy0, tx0, ty0, pw0 = _acc_damped(
+                ex, ey, ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
+            sx1, sy1, tx1, ty1, pw1 = _acc_damped(
+                ex, ey, ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
+                u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
+            sx2, sy2, tx2, ty2, pw2 = _acc_damped(
+                ex, ey, ae, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
+                u2 - vp[j, 0, b2], v2 - vp[j, 1, b2], sx2, sy2, tx2, ty2, pw2)
+            sx3, sy3, tx3, ty3, pw3 = _acc_damped(
+                ex, ey, ae, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
+                u3 - vp[j, 0, b3], v3 - vp[j, 1, b3], sx3, sy3, tx3, ty3, pw3)
+            sx4, sy4, tx4, ty4, pw4 = _acc_damped(
+                ex, ey, ae, eta, x4 - q[j, 0, b4], y4 - q[j, 1, b4],
+                u4 - vp[j, 0, b4], v4 - vp[j, 1, b4], sx4, sy4, tx4, ty4, pw4)
+            sx5, sy5, tx5, ty5, pw5 = _acc_damped(
+                ex, ey, ae, eta, x5 - q[j, 0, b5], y5 - q[j, 1, b5],
+                u5 - vp[j, 0, b5], v5 - vp[j, 1, b5], sx5, sy5, tx5, ty5, pw5)
+            sx6, sy6, tx6, ty6, pw6 = _acc_damped(
+                ex, ey, ae, eta, x6 - q[j, 0, b6], y6 - q[j, 1, b6],
+                u6 - vp[j, 0, b6], v6 - vp[j, 1, b6], sx6, sy6, tx6, ty6, pw6)
+            sx7, sy7, tx7, ty7, pw7 = _acc_damped(
+                ex, ey, ae, eta, x7 - q[j, 0, b7], y7 - q[j, 1, b7],
+                u7 - vp[j, 0, b7], v7 - vp[j, 1, b7], sx7, sy7, tx7, ty7, pw7)
         part[c, _P_POW, b] += 0.5 * pw0
         part[c, _P_POW, b1] += 0.5 * pw1
         part[c, _P_POW, b2] += 0.5 * pw2
@@ -650,38 +617,30 @@ def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            gx0, gy0 = _kdq0(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
-            gx1, gy1 = _kdq0(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1])
-            gx2, gy2 = _kdq0(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2])
-            gx3, gy3 = _kdq0(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3])
-            gx4, gy4 = _kdq0(ex, ey, ae, x4 - q[j, 0, b4], y4 - q[j, 1, b4])
-            gx5, gy5 = _kdq0(ex, ey, ae, x5 - q[j, 0, b5], y5 - q[j, 1, b5])
-            gx6, gy6 = _kdq0(ex, ey, ae, x6 - q[j, 0, b6], y6 - q[j, 1, b6])
-            gx7, gy7 = _kdq0(ex, ey, ae, x7 - q[j, 0, b7], y7 - q[j, 1, b7])
-            fx0 -= gx0
-            fx1 -= gx1
-            fx2 -= gx2
-            fx3 -= gx3
-            fx4 -= gx4
-            fx5 -= gx5
-            fx6 -= gx6
-            fx7 -= gx7
-            fy0 -= gy0
-            fy1 -= gy1
-            fy2 -= gy2
-            fy3 -= gy3
-            fy4 -= gy4
-            fy5 -= gy5
-            fy6 -= gy6
-            fy7 -= gy7
-    _finish_lane(i, b, h, damped, x0, y0, fx0, fy0, q, qn, vpn, w)
-    _finish_lane(i, b1, h, damped, x1, y1, fx1, fy1, q, qn, vpn, w)
-    _finish_lane(i, b2, h, damped, x2, y2, fx2, fy2, q, qn, vpn, w)
-    _finish_lane(i, b3, h, damped, x3, y3, fx3, fy3, q, qn, vpn, w)
-    _finish_lane(i, b4, h, damped, x4, y4, fx4, fy4, q, qn, vpn, w)
-    _finish_lane(i, b5, h, damped, x5, y5, fx5, fy5, q, qn, vpn, w)
-    _finish_lane(i, b6, h, damped, x6, y6, fx6, fy6, q, qn, vpn, w)
-    _finish_lane(i, b7, h, damped, x7, y7, fx7, fy7, q, qn, vpn, w)
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, x0 - q[j, 0, b],
+                                          y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
+            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, x1 - q[j, 0, b1],
+                                          y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
+            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, x2 - q[j, 0, b2],
+                                          y2 - q[j, 1, b2], sx2, sy2, tx2, ty2)
+            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, x3 - q[j, 0, b3],
+                                          y3 - q[j, 1, b3], sx3, sy3, tx3, ty3)
+            sx4, sy4, tx4, ty4 = _acc(ex, ey, ae, x4 - q[j, 0, b4],
+                                          y4 - q[j, 1, b4], sx4, sy4, tx4, ty4)
+            sx5, sy5, tx5, ty5 = _acc(ex, ey, ae, x5 - q[j, 0, b5],
+                                          y5 - q[j, 1, b5], sx5, sy5, tx5, ty5)
+            sx6, sy6, tx6, ty6 = _acc(ex, ey, ae, x6 - q[j, 0, b6],
+                                          y6 - q[j, 1, b6], sx6, sy6, tx6, ty6)
+            sx7, sy7, tx7, ty7 = _acc(ex, ey, ae, x7 - q[j, 0, b7],
+                                          y7 - q[j, 1, b7], sx7, sy7, tx7, ty7)
+    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
+    _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
+    _finish_lane(i, b2, h, damped, x2, y2, tx2 - sx2, ty2 - sy2, q, qn, vpn, w)
+    _finish_lane(i, b3, h, damped, x3, y3, tx3 - sx3, ty3 - sy3, q, qn, vpn, w)
+    _finish_lane(i, b4, h, damped, x4, y4, tx4 - sx4, ty4 - sy4, q, qn, vpn, w)
+    _finish_lane(i, b5, h, damped, x5, y5, tx5 - sx5, ty5 - sy5, q, qn, vpn, w)
+    _finish_lane(i, b6, h, damped, x6, y6, tx6 - sx6, ty6 - sy6, q, qn, vpn, w)
+    _finish_lane(i, b7, h, damped, x7, y7, tx7 - sx7, ty7 - sy7, q, qn, vpn, w)
 
 
 @njit(inline="always", fastmath=False)
@@ -695,8 +654,10 @@ def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
     x1 = q[i, 0, b1]
     y0 = q[i, 1, b]
     y1 = q[i, 1, b1]
-    fx0 = fx1 = 0.0
-    fy0 = fy1 = 0.0
+    sx0 = sx1 = 0.0
+    sy0 = sy1 = 0.0
+    tx0 = tx1 = 0.0
+    ty0 = ty1 = 0.0
     lo = np.uint64(offsets[i])
     hi = np.uint64(offsets[i + 1])
     if damped:
@@ -710,18 +671,12 @@ def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            d0 = _dvn(ex, ey, u0 - vp[j, 0, b], v0 - vp[j, 1, b])
-            d1 = _dvn(ex, ey, u1 - vp[j, 0, b1], v1 - vp[j, 1, b1])
-            g0 = eta * d0
-            g1 = eta * d1
-            pw0 += g0 * d0
-            pw1 += g1 * d1
-            gx0, gy0 = _kdq(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b], g0)
-            gx1, gy1 = _kdq(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1], g1)
-            fx0 -= gx0
-            fx1 -= gx1
-            fy0 -= gy0
-            fy1 -= gy1
+            sx0, sy0, tx0, ty0, pw0 = _acc_damped(
+                ex, ey, ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
+            sx1, sy1, tx1, ty1, pw1 = _acc_damped(
+                ex, ey, ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
+                u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
         part[c, _P_POW, b] += 0.5 * pw0
         part[c, _P_POW, b1] += 0.5 * pw1
     else:
@@ -730,14 +685,12 @@ def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            gx0, gy0 = _kdq0(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
-            gx1, gy1 = _kdq0(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1])
-            fx0 -= gx0
-            fx1 -= gx1
-            fy0 -= gy0
-            fy1 -= gy1
-    _finish_lane(i, b, h, damped, x0, y0, fx0, fy0, q, qn, vpn, w)
-    _finish_lane(i, b1, h, damped, x1, y1, fx1, fy1, q, qn, vpn, w)
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, x0 - q[j, 0, b],
+                                          y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
+            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, x1 - q[j, 0, b1],
+                                          y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
+    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
+    _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
 
 
 @njit(inline="always", fastmath=False)

@@ -1,4 +1,4 @@
-"""The software-prefetch intrinsic (prefetch.py): it emits the processor's prefetch
+"""The software-prefetch intrinsic (intrinsics.py): it emits the processor's prefetch
 instructions, changes no value, and accepts only literal read/write flags."""
 
 import platform
@@ -8,7 +8,7 @@ import pytest
 from numba import njit
 from numba.core.errors import TypingError
 
-from granular_sound.prefetch import prefetch
+from granular_sound.intrinsics import fma, prefetch
 
 
 @njit(cache=False)
