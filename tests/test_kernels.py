@@ -175,6 +175,38 @@ def test_lean_steps_bitwise_equal_to_recording_steps(packing1024, nb, eta):
     assert np.abs(out[0][0]).max() > 0 and (eta == 0) == (out[0][3][0] == 0)
 
 
+@pytest.mark.parametrize("eta", [0.0, 0.2])
+def test_non_temporal_one_vector_steps_bitwise_equal(eta):
+    """From ``kernels.NT_MIN_ROWS`` particles on, a lean step of one vector writes q_next
+    and vp_next with non-temporal stores (``intrinsics.store_nt2``); it must give bitwise
+    the state of recording steps, like the cached path below that size. A 512 x 1024
+    crystal (2^19 disks, in a disordered order so that rows gather far away)."""
+    from granular_sound.crystal import triangular_crystal
+    from granular_sound.dynamics import Integrator
+    from granular_sound.waves import initial_velocities, mode_block, mode_product
+
+    packing = triangular_crystal(512, 1024, spacing=0.95)
+    assert packing.n >= kernels.NT_MIN_ROWS
+    perm = np.random.default_rng(3).permutation(packing.n)
+    packing = type(packing)(packing.positions[perm], packing.diameters[perm], packing.box,
+                            packing.metadata)
+    op = build_operator(packing)
+    modes = mode_product([3], ["T"], ["x"])
+    k, e = mode_block(packing.box, modes)
+    r0 = packing.positions[op.active]
+    out = []
+    for every in (1, 10_000):
+        integ = Integrator(op, r0, eta, 0.05, k)
+        st, _ = integ.start(initial_velocities(r0, k, e))
+        integ.advance(st, 5, every)  # odd: the state ends in the spare buffers
+        # (at eta = 0 vp is never written: it holds whatever np.empty gave)
+        vp = st.vp.copy() if eta > 0 else None
+        out.append((st.q.copy(), st.w.copy(), vp, st.diss.copy()))
+    for x, y in zip(out[0], out[1], strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert np.abs(out[0][0]).max() > 0 and (eta == 0) == (out[0][3][0] == 0)
+
+
 def test_serial_and_parallel_bitwise_equal(system):
     packing, state = system
     op = build_operator(packing, state)

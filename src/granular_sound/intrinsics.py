@@ -100,14 +100,15 @@ def store_nt2(typingctx, arr, index, x, y):
     return types.void(arr, index, x, y), codegen
 
 
+
 @intrinsic
-def sfence(typingctx):
-    """Store fence (``sfence``): the non-temporal stores before it are globally visible
-    before any store after it."""
+def store_fence(typingctx):
+    """A full memory fence (LLVM ``fence seq_cst``: ``mfence`` on x86-64, ``dmb ish`` on
+    ARM64): every store before it, non-temporal ones included, is visible to other threads
+    before any memory access after it. Non-temporal stores are weakly ordered, so a loop
+    that makes them ends with this before another thread may read the lines."""
     def codegen(context, builder, signature, args):
-        fnty = ir.FunctionType(ir.VoidType(), [])
-        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.x86.sse.sfence")
-        builder.call(fn, [])
+        builder.fence("seq_cst")
         return context.get_dummy_value()
 
     return types.void(), codegen

@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .intrinsics import fma, prefetch
+from .intrinsics import fma, prefetch, store_fence, store_nt2
 from .simd import slp_vectorize
 
 CHUNK = 128
@@ -42,6 +42,10 @@ L2. Measured at N = 2^21 (BENCHMARKS.md): 4-32 KB all make blocks of four and ei
 faster than no prefetch, 16-32 KB ~5 % faster than 4-8 KB for a block of eight; one vector
 is unchanged. Prefetching the contact data as well made one vector ~10 % slower and was
 dropped."""
+
+NT_MIN_ROWS = 1 << 19
+"""From this many particles on, a one-vector lean step writes q_next and vp_next with
+non-temporal stores (no write-allocate: 32 of ~270 bytes per particle less traffic)."""
 
 # Fields of one record (kernel output ``records[r, field, b]``).
 REC_UL_RE, REC_UL_IM, REC_UT_RE, REC_UT_IM, REC_KE, REC_PE, REC_F2, REC_W = range(8)
@@ -393,22 +397,29 @@ def _acc_damped(ex, ey, ae, eta, dqx, dqy, dvx, dvy, sx, sy, tx, ty, pw):
 
 
 @njit(inline="always", fastmath=False)
-def _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w):
-    """The velocity-Verlet update of lane b of row i from its force (fx, fy)."""
+def _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w, nt=False):
+    """The velocity-Verlet update of lane b of row i from its force (fx, fy). With ``nt``
+    (one vector only, nb = 1) q_next and vp_next are written by non-temporal stores."""
     hh = 0.5 * h
     wx = fma(h, fx, w[i, 0, b])
     wy = fma(h, fy, w[i, 1, b])
     w[i, 0, b] = wx
     w[i, 1, b] = wy
-    qn[i, 0, b] = fma(h, wx, qx)
-    qn[i, 1, b] = fma(h, wy, qy)
-    if damped:
-        vpn[i, 0, b] = fma(hh, fx, wx)
-        vpn[i, 1, b] = fma(hh, fy, wy)
+    if nt:
+        store_nt2(qn, 2 * i, fma(h, wx, qx), fma(h, wy, qy))
+        if damped:
+            store_nt2(vpn, 2 * i, fma(hh, fx, wx), fma(hh, fy, wy))
+    else:
+        qn[i, 0, b] = fma(h, wx, qx)
+        qn[i, 1, b] = fma(h, wy, qy)
+        if damped:
+            vpn[i, 0, b] = fma(hh, fx, wx)
+            vpn[i, 1, b] = fma(hh, fy, wy)
 
 
 @njit(inline="always", fastmath=False)
-def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
+def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c,
+               nt=False):
     """Lane b of row i of a lean step, in scalars (see ``_lean_chunk``)."""
     damped = eta != 0.0
     x0 = q[i, 0, b]
@@ -440,7 +451,7 @@ def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ae = a[e]
             sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
+    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w, nt)
 
 
 @njit(inline="always", fastmath=False)
@@ -725,7 +736,18 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     damped = eta != 0.0
     rl = 2 * nb  # doubles per state row
     ahead = max(1, PREFETCH_BYTES // (8 * rl))  # rows
-    if nb % 8 == 0:
+    if nb == 1 and n >= NT_MIN_ROWS:
+        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            ip = i + ahead
+            if ip < n and ip % 4 == 0:  # a cache line holds 4 rows
+                prefetch(q, 2 * ip, 0)
+                prefetch(w, 2 * ip, 1)
+                if damped:
+                    prefetch(vp, 2 * ip, 0)
+            _row_lane1(i, 0, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
+                       part, c, True)
+        store_fence()
+    elif nb % 8 == 0:
         for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
             _prefetch_row(i + ahead, n, rl, damped, q, qn, vp, vpn, w)
             for b in range(0, nb, 8):
