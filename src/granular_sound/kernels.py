@@ -235,7 +235,7 @@ def _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, sx, sy, tx, ty):
         ey = ny[e]
         ae = a[e]
         for b in range(nb):
-            sx[b], sy[b], tx[b], ty[b] = _acc(ex, ey, ae, q[i, 0, b] - q[j, 0, b],
+            sx[b], sy[b], tx[b], ty[b] = _acc(ex, ey, ae, 1.0 + ae, q[i, 0, b] - q[j, 0, b],
                                               q[i, 1, b] - q[j, 1, b],
                                               sx[b], sy[b], tx[b], ty[b])
 
@@ -252,7 +252,7 @@ def _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, t
         ae = a[e]
         for b in range(nb):
             sx[b], sy[b], tx[b], ty[b], pw[b] = _acc_damped(
-                ex, ey, ae, eta, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b],
+                ex, ey, ae, 1.0 + ae, eta, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b],
                 vp[i, 0, b] - vp[j, 0, b], vp[i, 1, b] - vp[j, 1, b],
                 sx[b], sy[b], tx[b], ty[b], pw[b])
 
@@ -372,7 +372,7 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
 
 
 @njit(inline="always", fastmath=False)
-def _acc(ex, ey, ae, dqx, dqy, sx, sy, tx, ty):
+def _acc(ex, ey, ae, ce, dqx, dqy, sx, sy, tx, ty):
     """Add one contact of a row to the sums (sx, sy) = sum_j s_j n_j and (tx, ty) =
     sum_j a_j dq_j of one lane, with s = (1 + a) n.dq and dq = q_i - q_j.
 
@@ -380,18 +380,18 @@ def _acc(ex, ey, ae, dqx, dqy, sx, sy, tx, ty):
     orthonormal), so K dq = s n - a dq and the row's force is -(D q)_i = t - s: 10
     operations per contact and lane with fused multiply-adds, against 17 for the product
     written with the tangent. Returns the new (sx, sy, tx, ty)."""
-    sn = (1.0 + ae) * fma(dqx, ex, dqy * ey)
+    sn = ce * fma(dqx, ex, dqy * ey)
     return fma(sn, ex, sx), fma(sn, ey, sy), fma(ae, dqx, tx), fma(ae, dqy, ty)
 
 
 @njit(inline="always", fastmath=False)
-def _acc_damped(ex, ey, ae, eta, dqx, dqy, dvx, dvy, sx, sy, tx, ty, pw):
+def _acc_damped(ex, ey, ae, ce, eta, dqx, dqy, dvx, dvy, sx, sy, tx, ty, pw):
     """``_acc`` with the damping of eqs. A8-A11, B dv = eta n (n.dv) with dv = vp_i - vp_j:
     s = (1 + a) n.dq + eta n.dv, and pw += eta (n.dv)^2 (the contact's dissipated power,
     counted from both rows). Returns the new (sx, sy, tx, ty, pw)."""
     dvn = fma(dvx, ex, dvy * ey)
     edv = eta * dvn
-    sn = fma(1.0 + ae, fma(dqx, ex, dqy * ey), edv)
+    sn = fma(ce, fma(dqx, ex, dqy * ey), edv)
     return (fma(sn, ex, sx), fma(sn, ey, sy), fma(ae, dqx, tx), fma(ae, dqy, ty),
             fma(edv, dvn, pw))
 
@@ -440,7 +440,7 @@ def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ey = ny[e]
             ae = a[e]
             sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                ex, ey, ae, 1.0 + ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
                 u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
         part[c, _P_POW, b] += 0.5 * pw0
     else:
@@ -449,7 +449,7 @@ def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, x0 - q[j, 0, b],
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, 1.0 + ae, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
     _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w, nt)
 
@@ -496,16 +496,16 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ey = ny[e]
             ae = a[e]
             sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                ex, ey, ae, 1.0 + ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
                 u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
             sx1, sy1, tx1, ty1, pw1 = _acc_damped(
-                ex, ey, ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
+                ex, ey, ae, 1.0 + ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
                 u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
             sx2, sy2, tx2, ty2, pw2 = _acc_damped(
-                ex, ey, ae, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
+                ex, ey, ae, 1.0 + ae, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
                 u2 - vp[j, 0, b2], v2 - vp[j, 1, b2], sx2, sy2, tx2, ty2, pw2)
             sx3, sy3, tx3, ty3, pw3 = _acc_damped(
-                ex, ey, ae, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
+                ex, ey, ae, 1.0 + ae, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
                 u3 - vp[j, 0, b3], v3 - vp[j, 1, b3], sx3, sy3, tx3, ty3, pw3)
         part[c, _P_POW, b] += 0.5 * pw0
         part[c, _P_POW, b1] += 0.5 * pw1
@@ -517,13 +517,13 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, x0 - q[j, 0, b],
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, 1.0 + ae, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, x1 - q[j, 0, b1],
+            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, 1.0 + ae, x1 - q[j, 0, b1],
                                           y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
-            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, x2 - q[j, 0, b2],
+            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, 1.0 + ae, x2 - q[j, 0, b2],
                                           y2 - q[j, 1, b2], sx2, sy2, tx2, ty2)
-            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, x3 - q[j, 0, b3],
+            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, 1.0 + ae, x3 - q[j, 0, b3],
                                           y3 - q[j, 1, b3], sx3, sy3, tx3, ty3)
     _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
     _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
@@ -591,28 +591,28 @@ def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ey = ny[e]
             ae = a[e]
             sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                ex, ey, ae, 1.0 + ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
                 u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
             sx1, sy1, tx1, ty1, pw1 = _acc_damped(
-                ex, ey, ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
+                ex, ey, ae, 1.0 + ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
                 u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
             sx2, sy2, tx2, ty2, pw2 = _acc_damped(
-                ex, ey, ae, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
+                ex, ey, ae, 1.0 + ae, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
                 u2 - vp[j, 0, b2], v2 - vp[j, 1, b2], sx2, sy2, tx2, ty2, pw2)
             sx3, sy3, tx3, ty3, pw3 = _acc_damped(
-                ex, ey, ae, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
+                ex, ey, ae, 1.0 + ae, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
                 u3 - vp[j, 0, b3], v3 - vp[j, 1, b3], sx3, sy3, tx3, ty3, pw3)
             sx4, sy4, tx4, ty4, pw4 = _acc_damped(
-                ex, ey, ae, eta, x4 - q[j, 0, b4], y4 - q[j, 1, b4],
+                ex, ey, ae, 1.0 + ae, eta, x4 - q[j, 0, b4], y4 - q[j, 1, b4],
                 u4 - vp[j, 0, b4], v4 - vp[j, 1, b4], sx4, sy4, tx4, ty4, pw4)
             sx5, sy5, tx5, ty5, pw5 = _acc_damped(
-                ex, ey, ae, eta, x5 - q[j, 0, b5], y5 - q[j, 1, b5],
+                ex, ey, ae, 1.0 + ae, eta, x5 - q[j, 0, b5], y5 - q[j, 1, b5],
                 u5 - vp[j, 0, b5], v5 - vp[j, 1, b5], sx5, sy5, tx5, ty5, pw5)
             sx6, sy6, tx6, ty6, pw6 = _acc_damped(
-                ex, ey, ae, eta, x6 - q[j, 0, b6], y6 - q[j, 1, b6],
+                ex, ey, ae, 1.0 + ae, eta, x6 - q[j, 0, b6], y6 - q[j, 1, b6],
                 u6 - vp[j, 0, b6], v6 - vp[j, 1, b6], sx6, sy6, tx6, ty6, pw6)
             sx7, sy7, tx7, ty7, pw7 = _acc_damped(
-                ex, ey, ae, eta, x7 - q[j, 0, b7], y7 - q[j, 1, b7],
+                ex, ey, ae, 1.0 + ae, eta, x7 - q[j, 0, b7], y7 - q[j, 1, b7],
                 u7 - vp[j, 0, b7], v7 - vp[j, 1, b7], sx7, sy7, tx7, ty7, pw7)
         part[c, _P_POW, b] += 0.5 * pw0
         part[c, _P_POW, b1] += 0.5 * pw1
@@ -628,21 +628,21 @@ def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, x0 - q[j, 0, b],
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, 1.0 + ae, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, x1 - q[j, 0, b1],
+            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, 1.0 + ae, x1 - q[j, 0, b1],
                                           y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
-            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, x2 - q[j, 0, b2],
+            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, 1.0 + ae, x2 - q[j, 0, b2],
                                           y2 - q[j, 1, b2], sx2, sy2, tx2, ty2)
-            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, x3 - q[j, 0, b3],
+            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, 1.0 + ae, x3 - q[j, 0, b3],
                                           y3 - q[j, 1, b3], sx3, sy3, tx3, ty3)
-            sx4, sy4, tx4, ty4 = _acc(ex, ey, ae, x4 - q[j, 0, b4],
+            sx4, sy4, tx4, ty4 = _acc(ex, ey, ae, 1.0 + ae, x4 - q[j, 0, b4],
                                           y4 - q[j, 1, b4], sx4, sy4, tx4, ty4)
-            sx5, sy5, tx5, ty5 = _acc(ex, ey, ae, x5 - q[j, 0, b5],
+            sx5, sy5, tx5, ty5 = _acc(ex, ey, ae, 1.0 + ae, x5 - q[j, 0, b5],
                                           y5 - q[j, 1, b5], sx5, sy5, tx5, ty5)
-            sx6, sy6, tx6, ty6 = _acc(ex, ey, ae, x6 - q[j, 0, b6],
+            sx6, sy6, tx6, ty6 = _acc(ex, ey, ae, 1.0 + ae, x6 - q[j, 0, b6],
                                           y6 - q[j, 1, b6], sx6, sy6, tx6, ty6)
-            sx7, sy7, tx7, ty7 = _acc(ex, ey, ae, x7 - q[j, 0, b7],
+            sx7, sy7, tx7, ty7 = _acc(ex, ey, ae, 1.0 + ae, x7 - q[j, 0, b7],
                                           y7 - q[j, 1, b7], sx7, sy7, tx7, ty7)
     _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
     _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
@@ -683,10 +683,10 @@ def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ey = ny[e]
             ae = a[e]
             sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                ex, ey, ae, 1.0 + ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
                 u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
             sx1, sy1, tx1, ty1, pw1 = _acc_damped(
-                ex, ey, ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
+                ex, ey, ae, 1.0 + ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
                 u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
         part[c, _P_POW, b] += 0.5 * pw0
         part[c, _P_POW, b1] += 0.5 * pw1
@@ -696,12 +696,53 @@ def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, x0 - q[j, 0, b],
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, 1.0 + ae, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, x1 - q[j, 0, b1],
+            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, 1.0 + ae, x1 - q[j, 0, b1],
                                           y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
     _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
     _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
+
+
+SLOTS = 6
+"""``_row_slots1`` walks the first SLOTS contacts of a row in a loop of fixed length."""
+
+
+@njit(inline="always", fastmath=False)
+def _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, vpn, w, nt):
+    """An undamped one-vector row (nb = 1, eta = 0) of a lean step: ``_row_lane1`` with the
+    first ``SLOTS`` contacts in a loop of fixed length and the rest, if any, after it.
+
+    The contact count of a row varies (3 to 8 in a jammed packing), so a loop over the
+    row's own contacts ends with a mispredicted branch nearly every row; one vector is
+    too little work per row to hide it. Here slots past the row's end repeat its last
+    contact with the weights a and 1 + a multiplied by 0, which adds exact zeros: the
+    result is the same number as ``_row_lane1``'s (tested bitwise). Measured at N = 2^16-
+    2^21 (BENCHMARKS.md): 15-25 % faster. Damped rows have twice the arithmetic per
+    contact, and there the extra slots cost more than the branch: they keep
+    ``_row_lane1``."""
+    x0 = q[i, 0, 0]
+    y0 = q[i, 1, 0]
+    sx0 = 0.0
+    sy0 = 0.0
+    tx0 = 0.0
+    ty0 = 0.0
+    lo = np.uint64(offsets[i])
+    hi = np.uint64(offsets[i + 1])
+    if hi > lo:
+        for k in range(SLOTS):
+            e = min(lo + np.uint64(k), hi - np.uint64(1))
+            m = 1.0 if lo + np.uint64(k) < hi else 0.0
+            j = np.uint32(neighbors[e])
+            ae = a[e]
+            sx0, sy0, tx0, ty0 = _acc(nx[e], ny[e], ae * m, (1.0 + ae) * m, x0 - q[j, 0, 0],
+                                      y0 - q[j, 1, 0], sx0, sy0, tx0, ty0)
+    for e in range(min(hi, lo + np.uint64(SLOTS)), hi):
+        j = np.uint32(neighbors[e])
+        ae = a[e]
+        sx0, sy0, tx0, ty0 = _acc(nx[e], ny[e], ae, 1.0 + ae, x0 - q[j, 0, 0],
+                                  y0 - q[j, 1, 0], sx0, sy0, tx0, ty0)
+    _finish_lane(i, 0, h, False, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w, nt)
 
 
 @njit(inline="always", fastmath=False)
@@ -736,7 +777,8 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     damped = eta != 0.0
     rl = 2 * nb  # doubles per state row
     ahead = max(1, PREFETCH_BYTES // (8 * rl))  # rows
-    if nb == 1 and n >= NT_MIN_ROWS:
+    if nb == 1:
+        nt = n >= NT_MIN_ROWS
         for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
             ip = i + ahead
             if ip < n and ip % 4 == 0:  # a cache line holds 4 rows
@@ -744,9 +786,13 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
                 prefetch(w, 2 * ip, 1)
                 if damped:
                     prefetch(vp, 2 * ip, 0)
-            _row_lane1(i, 0, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
-                       part, c, True)
-        store_fence()
+            if damped:
+                _row_lane1(i, 0, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
+                           part, c, nt)
+            else:
+                _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, vpn, w, nt)
+        if nt:
+            store_fence()
     elif nb % 8 == 0:
         for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
             _prefetch_row(i + ahead, n, rl, damped, q, qn, vp, vpn, w)
