@@ -418,8 +418,7 @@ def _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w, nt=False):
 
 
 @njit(inline="always", fastmath=False)
-def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c,
-               nt=False):
+def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
     """Lane b of row i of a lean step, in scalars (see ``_lean_chunk``)."""
     damped = eta != 0.0
     x0 = q[i, 0, b]
@@ -451,7 +450,7 @@ def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ae = a[e]
             sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, 1.0 + ae, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w, nt)
+    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
 
 
 @njit(inline="always", fastmath=False)
@@ -709,7 +708,7 @@ SLOTS = 6
 
 
 @njit(inline="always", fastmath=False)
-def _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, vpn, w, nt):
+def _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, w, nt):
     """An undamped one-vector row (nb = 1, eta = 0) of a lean step: ``_row_lane1`` with the
     first ``SLOTS`` contacts in a loop of fixed length and the rest, if any, after it.
 
@@ -720,7 +719,8 @@ def _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, vpn, w, nt):
     result is the same number as ``_row_lane1``'s (tested bitwise). Measured at N = 2^16-
     2^21 (BENCHMARKS.md): 15-25 % faster. Damped rows have twice the arithmetic per
     contact, and there the extra slots cost more than the branch: they keep
-    ``_row_lane1``."""
+    ``_row_lane1``. (Unlike ``_row_damped1`` it indexes the [n, 2, 1] arrays: on flat ones
+    it was measured 4-6 % slower.)"""
     x0 = q[i, 0, 0]
     y0 = q[i, 1, 0]
     sx0 = 0.0
@@ -742,15 +742,67 @@ def _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, vpn, w, nt):
         ae = a[e]
         sx0, sy0, tx0, ty0 = _acc(nx[e], ny[e], ae, 1.0 + ae, x0 - q[j, 0, 0],
                                   y0 - q[j, 1, 0], sx0, sy0, tx0, ty0)
-    _finish_lane(i, 0, h, False, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w, nt)
+    _finish_lane(i, 0, h, False, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, qn, w, nt)
+
+
+@njit(inline="always", fastmath=False)
+def _row_damped1(i, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c, nt):
+    """A damped one-vector row (nb = 1): ``_row_lane1`` on the flat state arrays
+    (``_flat``), where row j is at 2 j: the gathers need no multiply by a row stride that
+    the compiler cannot know."""
+    x0 = q[2 * i]
+    y0 = q[2 * i + 1]
+    u0 = vp[2 * i]
+    v0 = vp[2 * i + 1]
+    sx0 = 0.0
+    sy0 = 0.0
+    tx0 = 0.0
+    ty0 = 0.0
+    pw0 = 0.0
+    for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
+        j = np.uint32(neighbors[e])
+        ae = a[e]
+        sx0, sy0, tx0, ty0, pw0 = _acc_damped(
+            nx[e], ny[e], ae, 1.0 + ae, eta, x0 - q[2 * j], y0 - q[2 * j + 1],
+            u0 - vp[2 * j], v0 - vp[2 * j + 1], sx0, sy0, tx0, ty0, pw0)
+    part[c, _P_POW, 0] += 0.5 * pw0
+    _finish_flat1(i, h, True, x0, y0, tx0 - sx0, ty0 - sy0, qn, vpn, w, nt)
+
+
+@njit(inline="always", fastmath=False)
+def _finish_flat1(i, h, damped, qx, qy, fx, fy, qn, vpn, w, nt):
+    """``_finish_lane`` for one vector on flat state arrays (row i at 2 i)."""
+    hh = 0.5 * h
+    wx = fma(h, fx, w[2 * i])
+    wy = fma(h, fy, w[2 * i + 1])
+    w[2 * i] = wx
+    w[2 * i + 1] = wy
+    if nt:
+        store_nt2(qn, 2 * i, fma(h, wx, qx), fma(h, wy, qy))
+        if damped:
+            store_nt2(vpn, 2 * i, fma(hh, fx, wx), fma(hh, fy, wy))
+    else:
+        qn[2 * i] = fma(h, wx, qx)
+        qn[2 * i + 1] = fma(h, wy, qy)
+        if damped:
+            vpn[2 * i] = fma(hh, fx, wx)
+            vpn[2 * i + 1] = fma(hh, fy, wy)
+
+
+@njit(inline="always")
+def _flat(x):
+    """The flat (C-order) view of a C-contiguous state array [n, 2, nb]."""
+    return x.reshape(x.size)
 
 
 @njit(inline="always", fastmath=False)
 def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
     """A step of ``_vv_chunk`` without record or snapshot, with the state of a row in
-    scalars: a block whose size is a multiple of eight in SIMD groups of eight
-    (``_row_lane8``), any other in groups of four (``_row_lane4``), then a pair
-    (``_row_lane2``), then one (``_row_lane1``).
+    scalars: one vector by ``_row_slots1`` (undamped) or ``_row_damped1``, with
+    non-temporal stores of q_next and vp_next from ``NT_MIN_ROWS`` rows on; a block whose
+    size is a multiple of eight in SIMD groups of eight (``_row_lane8``), any other in
+    groups of four (``_row_lane4``), then a pair (``_row_lane2``), then one
+    (``_row_lane1``).
 
     The same arithmetic in the same order per vector as ``_vv_chunk`` (so bitwise the same
     result, tested). The loop over the block of ``_vv_chunk`` loads and stores its per-row
@@ -779,6 +831,11 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     ahead = max(1, PREFETCH_BYTES // (8 * rl))  # rows
     if nb == 1:
         nt = n >= NT_MIN_ROWS
+        q1 = _flat(q)
+        qn1 = _flat(qn)
+        vp1 = _flat(vp)
+        vpn1 = _flat(vpn)
+        w1 = _flat(w)
         for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
             ip = i + ahead
             if ip < n and ip % 4 == 0:  # a cache line holds 4 rows
@@ -787,10 +844,10 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
                 if damped:
                     prefetch(vp, 2 * ip, 0)
             if damped:
-                _row_lane1(i, 0, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w,
-                           part, c, nt)
+                _row_damped1(i, offsets, neighbors, nx, ny, a, eta, h, q1, qn1, vp1, vpn1,
+                             w1, part, c, nt)
             else:
-                _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, vpn, w, nt)
+                _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, w, nt)
         if nt:
             store_fence()
     elif nb % 8 == 0:
