@@ -13,7 +13,8 @@ Conventions (units d0 = m = k_n = 1, so the mass drops out and force = accelerat
   [2m] int32, unit normals ``nx``, ``ny`` [2m] and scaled overlaps ``a = xi/r`` [2m]. The
   2x2 block of a contact is K = n n^T - a t t^T (paper eqs. A3-A6), the damping block
   eta n n^T (eqs. A8-A11); (D q)_i = sum_j K_ij (q_i - q_j), (B v)_i = eta sum_j
-  n_ij [n_ij . (v_i - v_j)] (eqs. A15-A16).
+  n_ij [n_ij . (v_i - v_j)] (eqs. A15-A16). The integrator's kernels evaluate K dq as
+  (1 + a) n (n.dq) - a dq with fused multiply-adds (``_acc``, ``intrinsics.fma``).
 - Particles are processed in fixed chunks of ``CHUNK`` rows, and every sum over particles is
   a sum of per-chunk partial sums taken in chunk order, so all results are bitwise
   independent of the number of threads and of how steps are grouped into calls.
