@@ -254,3 +254,17 @@ def test_stream_kernels():
 def test_unknown_backend_is_an_input_error():
     with pytest.raises(InputError, match="available backends are numba"):
         get_backend("cuda-magic")
+
+
+def test_non_temporal_stores_only_on_aligned_arrays():
+    """``store_nt2`` (movntpd) faults on data not 16-byte aligned: the lean step checks."""
+    from numba import njit
+
+    @njit(cache=False)
+    def aligned(x):
+        return kernels._aligned16(x)
+
+    buf = np.zeros(2 * 64 + 1)
+    assert aligned(buf) and aligned(np.zeros((5, 2, 1)))
+    assert not aligned(buf[1:])
+    assert aligned(buf[2:])

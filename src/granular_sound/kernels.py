@@ -46,7 +46,9 @@ dropped."""
 
 NT_MIN_ROWS = 1 << 19
 """From this many particles on, a one-vector lean step writes q_next and vp_next with
-non-temporal stores (no write-allocate: 32 of ~270 bytes per particle less traffic)."""
+non-temporal stores (no write-allocate: 32 of ~270 bytes per particle less traffic), if
+their data are 16-byte aligned. Below it the state stays in cache from step to step, and
+stores that bypass it would slow the next step down."""
 
 # Fields of one record (kernel output ``records[r, field, b]``).
 REC_UL_RE, REC_UL_IM, REC_UT_RE, REC_UT_IM, REC_KE, REC_PE, REC_F2, REC_W = range(8)
@@ -791,6 +793,13 @@ def _finish_flat1(i, h, damped, qx, qy, fx, fy, qn, vpn, w, nt):
 
 
 @njit(inline="always")
+def _aligned16(x):
+    """Whether x's data start on a 16-byte boundary, as ``store_nt2`` needs (numpy's own
+    arrays always do; a view that starts at an odd element does not)."""
+    return x.ctypes.data % 16 == 0
+
+
+@njit(inline="always")
 def _flat(x):
     """The flat (C-order) view of a C-contiguous state array [n, 2, nb]."""
     return x.reshape(x.size)
@@ -831,7 +840,7 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     rl = 2 * nb  # doubles per state row
     ahead = max(1, PREFETCH_BYTES // (8 * rl))  # rows
     if nb == 1:
-        nt = n >= NT_MIN_ROWS
+        nt = n >= NT_MIN_ROWS and _aligned16(qn) and (not damped or _aligned16(vpn))
         q1 = _flat(q)
         qn1 = _flat(qn)
         vp1 = _flat(vp)
