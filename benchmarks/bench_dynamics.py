@@ -3,6 +3,7 @@
     python benchmarks/bench_dynamics.py                  # N = 2^14, 2^16, 2^18
     python benchmarks/bench_dynamics.py --sizes 14 16    # choose log2 N
     python benchmarks/bench_dynamics.py --full           # adds N = 2^21 (the paper's size)
+    python benchmarks/bench_dynamics.py --sizes 18 --crystal   # 6 contacts in every row
 
 Packings: one jammed packing of ``--base-n`` disks (FIRE, phi = 0.9) tiled periodically
 t_x by t_y times and put in Morton order. A tiled packing is in exact mechanical
@@ -39,6 +40,7 @@ import numpy as np
 from granular_sound import kernels
 from granular_sound.backends import NumbaBackend
 from granular_sound.box import Box
+from granular_sound.crystal import triangular_crystal
 from granular_sound.dynamics import Integrator, estimate_bounds
 from granular_sound.io import load_configuration, save_packing
 from granular_sound.operators import build_operator
@@ -59,6 +61,15 @@ def tiled(base: Packing, tx: int, ty: int) -> Packing:
     order = morton_order(pos, box)
     meta = dict(base.metadata, tiles=f"{tx}x{ty}", seed=int(base.metadata.get("seed", -1)))
     return Packing(box.wrap(pos[order]), diam[order], box, meta)
+
+
+def crystal_packing(log2n: int) -> Packing:
+    """The compressed triangular crystal of PHYSICS.md with 2^log2n disks, in Morton order."""
+    nx = 1 << ((log2n + 1) // 2)
+    ny = 1 << (log2n // 2)
+    p = triangular_crystal(nx, ny)
+    order = morton_order(p.positions, p.box)
+    return Packing(p.positions[order], p.diameters[order], p.box, p.metadata)
 
 
 def get_packing(log2n: int, base_n: int, cache: Path) -> Packing:
@@ -177,6 +188,9 @@ def main(argv=None) -> int:
     ap.add_argument("--t-max", type=float, default=2e4, help="paper-size study t_max (t0)")
     ap.add_argument("--paper-modes", type=int, default=8 * 2 * 2 * 11,
                     help="mode count of the study: k x pol x dir x eps (default 8x2x2x11)")
+    ap.add_argument("--crystal", action="store_true",
+                    help="time a compressed triangular crystal of 2^log2n disks (Morton "
+                         "order; 6 contacts in every row) instead of the jammed packing")
     args = ap.parse_args(argv)
     if args.repeats < 1 or args.min_time <= 0:
         ap.error(f"--repeats {args.repeats} / --min-time {args.min_time}: need an integer "
@@ -187,14 +201,19 @@ def main(argv=None) -> int:
     tri, cop = triad_bandwidth(args.stream_elements)
     print(f"# DRAM floor ({args.stream_elements * 8 / 2**20:.0f} MiB arrays): triad "
           f"{tri:.1f} GB/s, copy {cop:.1f} GB/s")
-    print("| N | nb | eps | threads | us/step | ns/(particle*mode) | MB/step | GB/s "
-          "| /triad DRAM | /triad same size |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| N | nb | eps | threads | us/step | ns/(particle*mode) | ns/(contact*mode) | "
+          "MB/step | GB/s | /triad DRAM | /triad same size |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     per_step_21 = {}
     for log2n in sizes:
-        packing = get_packing(log2n, args.base_n, args.cache)
+        packing = (crystal_packing(log2n) if args.crystal
+                   else get_packing(log2n, args.base_n, args.cache))
         state = analyse(packing)
         op = build_operator(packing, state)
+        rows = np.bincount(np.diff(op.offsets))
+        print(f"# 2^{log2n}{' crystal' if args.crystal else ''}: "
+              f"{op.neighbors.size / op.n:.2f} contacts per row; rows with "
+              + ", ".join(f"{z}: {c / op.n:.1%}" for z, c in enumerate(rows) if c))
         for eps in args.eps:
             for nb in args.blocks:
                 nbytes = step_bytes(op, nb, eps > 0)
@@ -206,7 +225,8 @@ def main(argv=None) -> int:
                     best = min(best, t)
                     bw = nbytes / t / 1e9
                     print(f"| 2^{log2n} | {nb} | {eps:g} | {threads if parallel else 1} | "
-                          f"{t * 1e6:.1f} | {t / (op.n * nb) * 1e9:.2f} | {nbytes / 1e6:.2f} | "
+                          f"{t * 1e6:.1f} | {t / (op.n * nb) * 1e9:.2f} | "
+                          f"{t / (op.neighbors.size * nb) * 1e9:.3f} | {nbytes / 1e6:.2f} | "
                           f"{bw:.1f} | {bw / tri:.2f} | {bw / same:.2f} |", flush=True)
                 if log2n == max(sizes):
                     per_step_21[(eps, nb)] = (best, op.n)
@@ -215,6 +235,8 @@ def main(argv=None) -> int:
         print(f"# 2^{log2n} force_block layouts, us per call: (n, a) per contact "
               f"nb=1 {tn * 1e6:.1f}, nb=8 {tn8 * 1e6:.1f}; stored K nb=1 {tk * 1e6:.1f}, "
               f"nb=8 {tk8 * 1e6:.1f}")
+    if args.crystal:
+        return 0
     # projection to the paper-size study
     big = max(sizes)
     packing = get_packing(big, args.base_n, args.cache)

@@ -65,8 +65,9 @@ def main(argv=None) -> int:
     print(f"# {numba.get_num_threads()} numba threads, triad {bw:.1f} GB/s, "
           f"{time.strftime('%Y-%m-%d %H:%M')}")
     print("| N | pairs/disk | padding | force pass 1 thread (ms) | force pass all (ms) | "
-          "iteration 1 thread (ms) | iteration all (ms) | floor (ms) | iteration / floor |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "iteration 1 thread (ms) | iteration all (ms) | floor (ms) | iteration / floor | "
+          "list build all (ms) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for log2n in a.sizes:
         pk = get_packing(log2n, a.base_n, a.cache)
         n = len(pk.diameters)
@@ -88,14 +89,15 @@ def main(argv=None) -> int:
             if eng.builds != builds:
                 print(f"# N = {n}: the list was rebuilt while timing; iteration times "
                       "include builds", file=sys.stderr)
+        build = _best(eng.rebuild, 1, a.repeats)  # list + groups, as FIRE rebuilds them
         # force pass: read x, v, x_ref, d, the groups' bases, write F; the list itself;
         # update pass: read v, F, x, write v, x
         nbytes = n * (16 * 3 + 8 + 2 + 16) + ell.nbytes + n * (16 * 3 + 16 * 2)
         floor = nbytes / (bw * 1e9)
         print(f"| {n} | {len(eng.nbr) / n:.2f} | {ell.size / len(eng.nbr) - 1:.0%} | "
-              f"{row['f0'] * 1e3:.2f} | {row['f1'] * 1e3:.2f} | {row['i0'] * 1e3:.2f} | "
-              f"{row['i1'] * 1e3:.2f} | {floor * 1e3:.2f} | {row['i1'] / floor:.1f} |",
-              flush=True)
+              f"{row['f0'] * 1e3:.3g} | {row['f1'] * 1e3:.3g} | {row['i0'] * 1e3:.3g} | "
+              f"{row['i1'] * 1e3:.3g} | {floor * 1e3:.3g} | {row['i1'] / floor:.1f} | "
+              f"{build * 1e3:.3g} |", flush=True)
     return 0
 
 

@@ -145,34 +145,46 @@ def test_fused_steps_match_textbook_scheme(system, eta):
     np.testing.assert_allclose(recs[-1, kernels.REC_W], w, rtol=1e-12, atol=1e-30)
 
 
-@pytest.mark.parametrize("nb", [1, 3, 4, 6, 8, 15, 16])
-@pytest.mark.parametrize("eta", [0.0, 0.3])
-def test_lean_steps_bitwise_equal_to_recording_steps(packing1024, nb, eta):
-    """Steps without a record (the row-in-registers kernel ``_lean_chunk``) must give
-    bitwise the state and dissipated energy of steps that record (the block kernel
-    ``_vv_chunk``, which also computes energies and Fourier sums). nb = 1 and 3 take
-    single lanes only, nb = 4 one SIMD group of four (``_row_lane4``, compiled with the
-    SLP vectoriser), nb = 6 a group of four and a pair (``_row_lane2``), nb = 15 three
-    groups of four, a pair and a lane; nb = 8 and 16 take groups of eight
-    (``_row_lane8``)."""
-    packing, state = packing1024  # made here, so this runs without the reference data
-    op = build_operator(packing, state)
+def _assert_lean_equals_recording(packing, op, modes, eta, steps, then=0):
+    """Run the same modes twice: every step a record step (the block kernel ``_vv_chunk``)
+    and no record step (the lean kernels), ``steps`` steps and, if ``then``, ``then`` more
+    ending in one record. State, dissipated energy and record must be bitwise equal."""
     from granular_sound.dynamics import Integrator
-    from granular_sound.waves import initial_velocities, mode_block, mode_product
+    from granular_sound.waves import initial_velocities, mode_block
 
-    modes = mode_product([1, 2, 3, 4], ["L", "T"], ["x", "y"])[:nb]
     k, e = mode_block(packing.box, modes)
     r0 = packing.positions[op.active]
     out = []
     for every in (1, 10_000):
         integ = Integrator(op, r0, eta, 0.05, k)
         st, _ = integ.start(initial_velocities(r0, k, e))
-        integ.advance(st, 37, every)
-        recs, _, _ = integ.advance(st, 10_000 - 37, 10_000)  # one record, at step 10000
-        out.append((st.q.copy(), st.w.copy(), st.vp.copy(), st.diss.copy(), recs))
+        integ.advance(st, steps, every)
+        recs = integ.advance(st, then, steps + then)[0] if then else None
+        # at eta = 0 vp is never written: it holds whatever np.empty gave
+        vp = st.vp.copy() if eta > 0 else None
+        out.append((st.q.copy(), st.w.copy(), vp, st.diss.copy(), recs))
     for x, y in zip(out[0], out[1], strict=True):
         np.testing.assert_array_equal(x, y)
     assert np.abs(out[0][0]).max() > 0 and (eta == 0) == (out[0][3][0] == 0)
+    return st
+
+
+@pytest.mark.parametrize("nb", [1, 3, 4, 6, 8, 15, 16])
+@pytest.mark.parametrize("eta", [0.0, 0.3])
+def test_lean_steps_bitwise_equal_to_recording_steps(packing1024, nb, eta):
+    """Steps without a record (the row-in-registers kernel ``_lean_chunk``) must give
+    bitwise the state and dissipated energy of steps that record (the block kernel
+    ``_vv_chunk``, which also computes energies and Fourier sums). nb = 1 takes
+    ``_row_slots1`` (undamped) or ``_row_damped1``, nb = 3 single lanes only, nb = 4 one
+    SIMD group of four (``_row_lane4``, compiled with the SLP vectoriser), nb = 6 a group
+    of four and a pair (``_row_lane2``), nb = 15 three groups of four, a pair and a lane;
+    nb = 8 and 16 take groups of eight (``_row_lane8``)."""
+    packing, state = packing1024  # made here, so this runs without the reference data
+    from granular_sound.waves import mode_product
+
+    modes = mode_product([1, 2, 3, 4], ["L", "T"], ["x", "y"])[:nb]
+    _assert_lean_equals_recording(packing, build_operator(packing, state), modes, eta,
+                                  37, then=10_000 - 37)
 
 
 @pytest.mark.parametrize("eta", [0.0, 0.2])
@@ -180,31 +192,19 @@ def test_non_temporal_one_vector_steps_bitwise_equal(eta):
     """From ``kernels.NT_MIN_ROWS`` particles on, a lean step of one vector writes q_next
     and vp_next with non-temporal stores (``intrinsics.store_nt2``); it must give bitwise
     the state of recording steps, like the cached path below that size. A 512 x 1024
-    crystal (2^19 disks, in a disordered order so that rows gather far away)."""
+    crystal (2^19 disks, in a disordered order so that rows gather far away), an odd
+    number of steps (the state ends in the spare buffers)."""
     from granular_sound.crystal import triangular_crystal
-    from granular_sound.dynamics import Integrator
-    from granular_sound.waves import initial_velocities, mode_block, mode_product
+    from granular_sound.waves import mode_product
 
     packing = triangular_crystal(512, 1024, spacing=0.95)
-    assert packing.n >= kernels.NT_MIN_ROWS
     perm = np.random.default_rng(3).permutation(packing.n)
     packing = type(packing)(packing.positions[perm], packing.diameters[perm], packing.box,
                             packing.metadata)
     op = build_operator(packing)
-    modes = mode_product([3], ["T"], ["x"])
-    k, e = mode_block(packing.box, modes)
-    r0 = packing.positions[op.active]
-    out = []
-    for every in (1, 10_000):
-        integ = Integrator(op, r0, eta, 0.05, k)
-        st, _ = integ.start(initial_velocities(r0, k, e))
-        integ.advance(st, 5, every)  # odd: the state ends in the spare buffers
-        # (at eta = 0 vp is never written: it holds whatever np.empty gave)
-        vp = st.vp.copy() if eta > 0 else None
-        out.append((st.q.copy(), st.w.copy(), vp, st.diss.copy()))
-    for x, y in zip(out[0], out[1], strict=True):
-        np.testing.assert_array_equal(x, y)
-    assert np.abs(out[0][0]).max() > 0 and (eta == 0) == (out[0][3][0] == 0)
+    assert op.n >= kernels.NT_MIN_ROWS
+    st = _assert_lean_equals_recording(packing, op, mode_product([3], ["T"], ["x"]), eta, 5)
+    assert st.q.ctypes.data % 16 == 0  # so the non-temporal path was the one taken
 
 
 def test_serial_and_parallel_bitwise_equal(system):

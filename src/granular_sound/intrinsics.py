@@ -1,4 +1,4 @@
-"""LLVM intrinsics for numba kernels: ``prefetch(arr, flat_index, rw)``, ``fma(x, y, z)``.
+"""LLVM intrinsics for numba kernels: prefetch, fused multiply-add, non-temporal stores.
 
 **Prefetch.** A streaming kernel that reads a few arrays row by row
 (``kernels._lean_chunk``: the state rows q, w, vp of a block; ``fire_forces.force_chunk``:
@@ -14,7 +14,14 @@ fusedMultiplyAdd, LLVM's ``llvm.fma.f64``, one ``vfmadd`` instruction on any x86
 and on every ARM64; a correctly rounded libm call elsewhere). numba compiles without
 fastmath, so LLVM never fuses a product and a sum by itself: writing the fusion out keeps
 the result the same bits on every machine while halving the arithmetic of the contact
-loops (``kernels._acc``), and the SLP vectoriser packs it like any other operation.
+loops (``kernels._acc``; 17 -> 10 operations per contact undamped, 27 -> 16 damped), and
+the SLP vectoriser packs it like any other operation.
+
+**Non-temporal stores.** ``store_nt2(arr, flat_index, x, y)`` writes two float64 with one
+16-byte ``movntpd``, which sends the line to memory without reading it first (no
+write-allocate); ``store_fence()`` orders such stores before anything another thread does
+after it. The one-vector step at N >= 2^19 writes q_next and vp_next this way
+(``kernels._finish_flat1``).
 """
 
 from __future__ import annotations
@@ -70,13 +77,12 @@ def fma(typingctx, x, y, z):
     return types.float64(x, y, z), codegen
 
 
-
 @intrinsic
 def store_nt2(typingctx, arr, index, x, y):
     """arr.flat[index], arr.flat[index + 1] = x, y (float64) as one 16-byte non-temporal
     store (``movntpd``): the line is written to memory without being read first (no
-    write-allocate) and is not kept in cache. ``index`` must be even and the array's data
-    16-byte aligned (numpy's always is)."""
+    write-allocate) and is not kept in cache. The address (data + 8 index bytes) must be
+    16-byte aligned, or the store faults: callers check (``kernels._aligned16``)."""
     if not isinstance(arr, types.Array) or arr.dtype != types.float64:
         return None
     if not isinstance(index, types.Integer):
@@ -98,7 +104,6 @@ def store_nt2(typingctx, arr, index, x, y):
         return context.get_dummy_value()
 
     return types.void(arr, index, x, y), codegen
-
 
 
 @intrinsic

@@ -47,8 +47,8 @@ dropped."""
 NT_MIN_ROWS = 1 << 19
 """From this many particles on, a one-vector lean step writes q_next and vp_next with
 non-temporal stores (no write-allocate: 32 of ~270 bytes per particle less traffic), if
-their data are 16-byte aligned. Below it the state stays in cache from step to step, and
-stores that bypass it would slow the next step down."""
+their data are 16-byte aligned. Measured at 2^21 only (BENCHMARKS.md); smaller states may
+stay in cache from step to step, where stores that bypass it could only hurt."""
 
 # Fields of one record (kernel output ``records[r, field, b]``).
 REC_UL_RE, REC_UL_IM, REC_UT_RE, REC_UT_IM, REC_KE, REC_PE, REC_F2, REC_W = range(8)
@@ -237,8 +237,9 @@ def _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, sx, sy, tx, ty):
         ex = nx[e]
         ey = ny[e]
         ae = a[e]
+        ce = 1.0 + ae
         for b in range(nb):
-            sx[b], sy[b], tx[b], ty[b] = _acc(ex, ey, ae, 1.0 + ae, q[i, 0, b] - q[j, 0, b],
+            sx[b], sy[b], tx[b], ty[b] = _acc(ex, ey, ae, ce, q[i, 0, b] - q[j, 0, b],
                                               q[i, 1, b] - q[j, 1, b],
                                               sx[b], sy[b], tx[b], ty[b])
 
@@ -253,9 +254,10 @@ def _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, t
         ex = nx[e]
         ey = ny[e]
         ae = a[e]
+        ce = 1.0 + ae
         for b in range(nb):
             sx[b], sy[b], tx[b], ty[b], pw[b] = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b],
+                ex, ey, ae, ce, eta, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b],
                 vp[i, 0, b] - vp[j, 0, b], vp[i, 1, b] - vp[j, 1, b],
                 sx[b], sy[b], tx[b], ty[b], pw[b])
 
@@ -400,24 +402,18 @@ def _acc_damped(ex, ey, ae, ce, eta, dqx, dqy, dvx, dvy, sx, sy, tx, ty, pw):
 
 
 @njit(inline="always", fastmath=False)
-def _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w, nt=False):
-    """The velocity-Verlet update of lane b of row i from its force (fx, fy). With ``nt``
-    (one vector only, nb = 1) q_next and vp_next are written by non-temporal stores."""
+def _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w):
+    """The velocity-Verlet update of lane b of row i from its force (fx, fy)."""
     hh = 0.5 * h
     wx = fma(h, fx, w[i, 0, b])
     wy = fma(h, fy, w[i, 1, b])
     w[i, 0, b] = wx
     w[i, 1, b] = wy
-    if nt:
-        store_nt2(qn, 2 * i, fma(h, wx, qx), fma(h, wy, qy))
-        if damped:
-            store_nt2(vpn, 2 * i, fma(hh, fx, wx), fma(hh, fy, wy))
-    else:
-        qn[i, 0, b] = fma(h, wx, qx)
-        qn[i, 1, b] = fma(h, wy, qy)
-        if damped:
-            vpn[i, 0, b] = fma(hh, fx, wx)
-            vpn[i, 1, b] = fma(hh, fy, wy)
+    qn[i, 0, b] = fma(h, wx, qx)
+    qn[i, 1, b] = fma(h, wy, qy)
+    if damped:
+        vpn[i, 0, b] = fma(hh, fx, wx)
+        vpn[i, 1, b] = fma(hh, fy, wy)
 
 
 @njit(inline="always", fastmath=False)
@@ -441,8 +437,9 @@ def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
+            ce = 1.0 + ae
             sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
                 u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
         part[c, _P_POW, b] += 0.5 * pw0
     else:
@@ -451,7 +448,8 @@ def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, 1.0 + ae, x0 - q[j, 0, b],
+            ce = 1.0 + ae
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, ce, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
     _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
 
@@ -497,17 +495,18 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
+            ce = 1.0 + ae
             sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
                 u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
             sx1, sy1, tx1, ty1, pw1 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
+                ex, ey, ae, ce, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
                 u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
             sx2, sy2, tx2, ty2, pw2 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
+                ex, ey, ae, ce, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
                 u2 - vp[j, 0, b2], v2 - vp[j, 1, b2], sx2, sy2, tx2, ty2, pw2)
             sx3, sy3, tx3, ty3, pw3 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
+                ex, ey, ae, ce, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
                 u3 - vp[j, 0, b3], v3 - vp[j, 1, b3], sx3, sy3, tx3, ty3, pw3)
         part[c, _P_POW, b] += 0.5 * pw0
         part[c, _P_POW, b1] += 0.5 * pw1
@@ -519,13 +518,14 @@ def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, 1.0 + ae, x0 - q[j, 0, b],
+            ce = 1.0 + ae
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, ce, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, 1.0 + ae, x1 - q[j, 0, b1],
+            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, ce, x1 - q[j, 0, b1],
                                           y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
-            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, 1.0 + ae, x2 - q[j, 0, b2],
+            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, ce, x2 - q[j, 0, b2],
                                           y2 - q[j, 1, b2], sx2, sy2, tx2, ty2)
-            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, 1.0 + ae, x3 - q[j, 0, b3],
+            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, ce, x3 - q[j, 0, b3],
                                           y3 - q[j, 1, b3], sx3, sy3, tx3, ty3)
     _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
     _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
@@ -592,29 +592,30 @@ def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
+            ce = 1.0 + ae
             sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
                 u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
             sx1, sy1, tx1, ty1, pw1 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
+                ex, ey, ae, ce, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
                 u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
             sx2, sy2, tx2, ty2, pw2 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
+                ex, ey, ae, ce, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
                 u2 - vp[j, 0, b2], v2 - vp[j, 1, b2], sx2, sy2, tx2, ty2, pw2)
             sx3, sy3, tx3, ty3, pw3 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
+                ex, ey, ae, ce, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
                 u3 - vp[j, 0, b3], v3 - vp[j, 1, b3], sx3, sy3, tx3, ty3, pw3)
             sx4, sy4, tx4, ty4, pw4 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x4 - q[j, 0, b4], y4 - q[j, 1, b4],
+                ex, ey, ae, ce, eta, x4 - q[j, 0, b4], y4 - q[j, 1, b4],
                 u4 - vp[j, 0, b4], v4 - vp[j, 1, b4], sx4, sy4, tx4, ty4, pw4)
             sx5, sy5, tx5, ty5, pw5 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x5 - q[j, 0, b5], y5 - q[j, 1, b5],
+                ex, ey, ae, ce, eta, x5 - q[j, 0, b5], y5 - q[j, 1, b5],
                 u5 - vp[j, 0, b5], v5 - vp[j, 1, b5], sx5, sy5, tx5, ty5, pw5)
             sx6, sy6, tx6, ty6, pw6 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x6 - q[j, 0, b6], y6 - q[j, 1, b6],
+                ex, ey, ae, ce, eta, x6 - q[j, 0, b6], y6 - q[j, 1, b6],
                 u6 - vp[j, 0, b6], v6 - vp[j, 1, b6], sx6, sy6, tx6, ty6, pw6)
             sx7, sy7, tx7, ty7, pw7 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x7 - q[j, 0, b7], y7 - q[j, 1, b7],
+                ex, ey, ae, ce, eta, x7 - q[j, 0, b7], y7 - q[j, 1, b7],
                 u7 - vp[j, 0, b7], v7 - vp[j, 1, b7], sx7, sy7, tx7, ty7, pw7)
         part[c, _P_POW, b] += 0.5 * pw0
         part[c, _P_POW, b1] += 0.5 * pw1
@@ -630,21 +631,22 @@ def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, 1.0 + ae, x0 - q[j, 0, b],
+            ce = 1.0 + ae
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, ce, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, 1.0 + ae, x1 - q[j, 0, b1],
+            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, ce, x1 - q[j, 0, b1],
                                           y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
-            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, 1.0 + ae, x2 - q[j, 0, b2],
+            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, ce, x2 - q[j, 0, b2],
                                           y2 - q[j, 1, b2], sx2, sy2, tx2, ty2)
-            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, 1.0 + ae, x3 - q[j, 0, b3],
+            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, ce, x3 - q[j, 0, b3],
                                           y3 - q[j, 1, b3], sx3, sy3, tx3, ty3)
-            sx4, sy4, tx4, ty4 = _acc(ex, ey, ae, 1.0 + ae, x4 - q[j, 0, b4],
+            sx4, sy4, tx4, ty4 = _acc(ex, ey, ae, ce, x4 - q[j, 0, b4],
                                           y4 - q[j, 1, b4], sx4, sy4, tx4, ty4)
-            sx5, sy5, tx5, ty5 = _acc(ex, ey, ae, 1.0 + ae, x5 - q[j, 0, b5],
+            sx5, sy5, tx5, ty5 = _acc(ex, ey, ae, ce, x5 - q[j, 0, b5],
                                           y5 - q[j, 1, b5], sx5, sy5, tx5, ty5)
-            sx6, sy6, tx6, ty6 = _acc(ex, ey, ae, 1.0 + ae, x6 - q[j, 0, b6],
+            sx6, sy6, tx6, ty6 = _acc(ex, ey, ae, ce, x6 - q[j, 0, b6],
                                           y6 - q[j, 1, b6], sx6, sy6, tx6, ty6)
-            sx7, sy7, tx7, ty7 = _acc(ex, ey, ae, 1.0 + ae, x7 - q[j, 0, b7],
+            sx7, sy7, tx7, ty7 = _acc(ex, ey, ae, ce, x7 - q[j, 0, b7],
                                           y7 - q[j, 1, b7], sx7, sy7, tx7, ty7)
     _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
     _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
@@ -684,11 +686,12 @@ def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
+            ce = 1.0 + ae
             sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
+                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
                 u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
             sx1, sy1, tx1, ty1, pw1 = _acc_damped(
-                ex, ey, ae, 1.0 + ae, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
+                ex, ey, ae, ce, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
                 u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
         part[c, _P_POW, b] += 0.5 * pw0
         part[c, _P_POW, b1] += 0.5 * pw1
@@ -698,9 +701,10 @@ def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, p
             ex = nx[e]
             ey = ny[e]
             ae = a[e]
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, 1.0 + ae, x0 - q[j, 0, b],
+            ce = 1.0 + ae
+            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, ce, x0 - q[j, 0, b],
                                           y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, 1.0 + ae, x1 - q[j, 0, b1],
+            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, ce, x1 - q[j, 0, b1],
                                           y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
     _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
     _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
@@ -722,8 +726,8 @@ def _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, w, nt):
     result is the same number as ``_row_lane1``'s (tested bitwise). Measured at N = 2^16-
     2^21 (BENCHMARKS.md): 15-25 % faster. Damped rows have twice the arithmetic per
     contact, and there the extra slots cost more than the branch: they keep
-    ``_row_lane1``. (Unlike ``_row_damped1`` it indexes the [n, 2, 1] arrays: on flat ones
-    it was measured 4-6 % slower.)"""
+    ``_row_lane1``. q is the [n, 2, 1] array (gathered from flat q the loop was measured
+    4-6 % slower); q_next and w come flat (``_flat``), written by ``_finish_flat1``."""
     x0 = q[i, 0, 0]
     y0 = q[i, 1, 0]
     sx0 = 0.0
@@ -743,9 +747,10 @@ def _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, w, nt):
     for e in range(min(hi, lo + np.uint64(SLOTS)), hi):
         j = np.uint32(neighbors[e])
         ae = a[e]
-        sx0, sy0, tx0, ty0 = _acc(nx[e], ny[e], ae, 1.0 + ae, x0 - q[j, 0, 0],
+        ce = 1.0 + ae
+        sx0, sy0, tx0, ty0 = _acc(nx[e], ny[e], ae, ce, x0 - q[j, 0, 0],
                                   y0 - q[j, 1, 0], sx0, sy0, tx0, ty0)
-    _finish_lane(i, 0, h, False, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, qn, w, nt)
+    _finish_flat1(i, h, False, x0, y0, tx0 - sx0, ty0 - sy0, qn, qn, w, nt)
 
 
 @njit(inline="always", fastmath=False)
@@ -765,8 +770,9 @@ def _row_damped1(i, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, pa
     for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
         j = np.uint32(neighbors[e])
         ae = a[e]
+        ce = 1.0 + ae
         sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-            nx[e], ny[e], ae, 1.0 + ae, eta, x0 - q[2 * j], y0 - q[2 * j + 1],
+            nx[e], ny[e], ae, ce, eta, x0 - q[2 * j], y0 - q[2 * j + 1],
             u0 - vp[2 * j], v0 - vp[2 * j + 1], sx0, sy0, tx0, ty0, pw0)
     part[c, _P_POW, 0] += 0.5 * pw0
     _finish_flat1(i, h, True, x0, y0, tx0 - sx0, ty0 - sy0, qn, vpn, w, nt)
@@ -857,7 +863,7 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
                 _row_damped1(i, offsets, neighbors, nx, ny, a, eta, h, q1, qn1, vp1, vpn1,
                              w1, part, c, nt)
             else:
-                _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, w, nt)
+                _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn1, w1, nt)
         if nt:
             store_fence()
     elif nb % 8 == 0:
