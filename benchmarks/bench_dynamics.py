@@ -196,6 +196,8 @@ def main(argv=None) -> int:
         ap.error(f"--repeats {args.repeats} / --min-time {args.min_time}: need an integer "
                  ">= 1 and a positive number of seconds")
     sizes = sorted(set(args.sizes + ([21] if args.full else [])))
+    if any(s < 10 or s > 26 for s in sizes):
+        ap.error(f"--sizes {sizes}: accepted are 10..26 (log2 N)")
     threads = numba.get_num_threads()
     print(f"# numba threads: {threads}; load average {os.getloadavg()[0]:.2f}")
     tri, cop = triad_bandwidth(args.stream_elements)
