@@ -207,6 +207,88 @@ def test_non_temporal_one_vector_steps_bitwise_equal(eta):
     assert st.q.ctypes.data % 16 == 0  # so the non-temporal path was the one taken
 
 
+def _tiled_morton(packing, tx, ty):
+    """``packing`` repeated tx x ty times (an exact equilibrium), in Morton order."""
+    from granular_sound.box import Box
+    from granular_sound.ordering import morton_order
+
+    b = packing.box
+    shifts = np.array([[i * b.lx, j * b.ly] for j in range(ty) for i in range(tx)])
+    pos = (packing.positions[None] + shifts[:, None]).reshape(-1, 2)
+    box = Box(tx * b.lx, ty * b.ly)
+    order = morton_order(pos, box)
+    return type(packing)(box.wrap(pos[order]), np.tile(packing.diameters, tx * ty)[order],
+                         box, packing.metadata)
+
+
+def _raw_steps(data, eta, h, q, vp, w, steps, sample_every, half):
+    """``steps`` steps of one vector through kernels.vv_steps, with the half contact list
+    (``half`` True) or the full one; returns (q, vp, w, diss, records)."""
+    n = data.n
+    q, vp, w = q.copy(), vp.copy(), w.copy()
+    qs, vps = np.empty_like(q), np.empty_like(vp)
+    hl = kernels.half_list(data.offsets, data.neighbors, data.nx, data.ny, data.a)
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0), np.zeros(0),
+            np.zeros(0))
+    diss, pp = np.zeros(1), np.zeros(1)
+    kx, ky = np.array([0.02]), np.array([0.01])
+    ph = np.zeros((n, 1)), np.ones((n, 1))
+    first = 1
+    records = np.zeros((steps // sample_every, kernels.N_REC_FIELDS, 1))
+    part = np.empty((kernels.n_chunks(n), kernels.N_PART_FIELDS, 1))
+    kernels.vv_steps(data.offsets, data.neighbors, data.nx, data.ny, data.a, eta, h, 0,
+                     steps, sample_every, first, ph[0], ph[1], kx, ky, False, q, qs, vp, vps,
+                     w, diss, pp, records, part, -1, np.zeros((1, 2, 1)), np.zeros((1, 2, 1)),
+                     True, hl if half else none, kernels.half_buffer(), np.empty(2 * n))
+    if steps % 2:
+        q, vp = qs, vps
+    return q, vp, w, diss, records
+
+
+def test_half_list_keeps_each_block_pair_once(packing1024):
+    """``half_list``: a contact inside a block of HALF_BLOCK rows once (in the row of the
+    smaller index), one between blocks in both rows, data unchanged."""
+    packing, state = packing1024
+    op = build_operator(_tiled_morton(packing, 2, 2), reorder=False)
+    hoff, hnbr, hnx, hny, ha = kernels.half_list(op.offsets, op.neighbors, op.nx, op.ny, op.a)
+    rows = np.repeat(np.arange(op.n), np.diff(op.offsets))
+    hrows = np.repeat(np.arange(op.n), np.diff(hoff))
+    full = {(i, j): (x, y, a)
+            for i, j, x, y, a in zip(rows, op.neighbors, op.nx, op.ny, op.a, strict=True)}
+    kept = list(zip(hrows, hnbr, strict=True))
+    assert len(set(kept)) == len(kept)
+    for (i, j), x, y, a in zip(kept, hnx, hny, ha, strict=True):
+        assert full[(i, j)] == (x, y, a)
+    bi, bj = hrows // kernels.HALF_BLOCK, hnbr // kernels.HALF_BLOCK
+    assert np.all((bi != bj) | (hnbr > hrows))
+    cross = sum(1 for i, j in full if i // kernels.HALF_BLOCK != j // kernels.HALF_BLOCK)
+    assert 0 < cross < 0.2 * len(full)  # 4 blocks, so some contacts cross
+    assert len(kept) == (len(full) + cross) // 2
+
+
+@pytest.mark.parametrize("every", [10_000, 3])
+def test_half_list_steps_equal_full_list_steps(packing1024, every):
+    """A one-vector damped step takes its forces from the half list, Newton's third law
+    through a per-block buffer; on a packing of four blocks (some contacts cross them) it
+    must give the state, the dissipated energy and the records of the full-list kernels to
+    round-off (the contacts of a row are summed in another order), lean steps and record
+    steps alike."""
+    packing, state = packing1024
+    big = _tiled_morton(packing, 2, 2)
+    op = build_operator(big, reorder=False)
+    assert op.n > 3 * kernels.HALF_BLOCK
+    data = NumbaBackend().prepare(op, big.positions[op.active])
+    rng = np.random.default_rng(5)
+    q, vp, w = (1e-3 * rng.standard_normal((op.n, 2, 1)) for _ in range(3))
+    a = _raw_steps(data, 0.4, 0.05, q, vp, w, 9, every, True)
+    b = _raw_steps(data, 0.4, 0.05, q, vp, w, 9, every, False)
+    scale = [np.abs(x).max() if x.size else 1.0 for x in b]
+    for x, y, s in zip(a, b, scale, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-11, atol=1e-13 * s)
+    assert not np.array_equal(a[0], b[0])  # really another summation: not the same bits
+    assert a[3][0] > 0
+
+
 def test_serial_and_parallel_bitwise_equal(system):
     packing, state = system
     op = build_operator(packing, state)

@@ -41,6 +41,7 @@ class OperatorData:
     a: object
     r0: object
     n: int
+    half: object = None  # kernels.half_list, built by the numba backend on first need
 
 
 @dataclass
@@ -61,6 +62,10 @@ class StepState:
     pow_prev: object
     q_spare: object = None
     vp_spare: object = None
+
+
+_NO_HALF = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int32), np.zeros(0), np.zeros(0),
+            np.zeros(0))
 
 
 class NumbaBackend:
@@ -147,12 +152,19 @@ class NumbaBackend:
         snap_v = np.zeros_like(state.q) if want_snap else np.zeros((1, 2, nb))
         kx = np.ascontiguousarray(k[:, 0], dtype=np.float64)
         ky = np.ascontiguousarray(k[:, 1], dtype=np.float64)
+        if eta != 0 and nb == 1:  # one damped vector: the half contact list
+            if data.half is None:
+                data.half = kernels.half_list(data.offsets, data.neighbors, data.nx, data.ny,
+                                              data.a)
+            half, hbuf, hforce = data.half, kernels.half_buffer(), np.empty(2 * data.n)
+        else:
+            half, hbuf, hforce = _NO_HALF, np.empty((1, 1)), np.empty(0)
         kernels.vv_steps(data.offsets, data.neighbors, data.nx, data.ny, data.a, float(eta),
                          float(dt), int(state.step), int(n_steps), s, int(first), phases[0],
                          phases[1], kx, ky, bool(fixed), state.q, state.q_spare, state.vp,
                          state.vp_spare, state.w, state.diss, state.pow_prev, records, part,
                          int(snap_step) if want_snap else -1, snap_q, snap_v,
-                         self.parallel(data.n))
+                         self.parallel(data.n), half, hbuf, hforce)
         if n_steps % 2:
             state.q, state.q_spare = state.q_spare, state.q
             state.vp, state.vp_spare = state.vp_spare, state.vp

@@ -15,6 +15,11 @@ Conventions (units d0 = m = k_n = 1, so the mass drops out and force = accelerat
   eta n n^T (eqs. A8-A11); (D q)_i = sum_j K_ij (q_i - q_j), (B v)_i = eta sum_j
   n_ij [n_ij . (v_i - v_j)] (eqs. A15-A16). The integrator's kernels evaluate K dq as
   (1 + a) n (n.dq) - a dq with fused multiply-adds (``_acc``, ``intrinsics.fma``).
+- One damped vector (nb = 1, eta > 0) takes its forces from a half contact list
+  (``half_list``, ``_half_block``): a contact between two rows of one block of
+  ``HALF_BLOCK`` rows is evaluated once and acts on both (Newton's third law), which reads
+  half the contact data. Its sums run in another order, so it agrees with the full-list
+  kernels (and with that vector in a block) to round-off, not bitwise.
 - Particles are processed in fixed chunks of ``CHUNK`` rows, and every sum over particles is
   a sum of per-chunk partial sums taken in chunk order, so all results are bitwise
   independent of the number of threads and of how steps are grouped into calls.
@@ -24,6 +29,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -49,6 +55,12 @@ NT_MIN_ROWS = 1 << 19
 non-temporal stores (no write-allocate: 32 of ~270 bytes per particle less traffic), if
 their data are 16-byte aligned. Measured at 2^21 only (BENCHMARKS.md); smaller states may
 stay in cache from step to step, where stores that bypass it could only hurt."""
+
+HALF_BLOCK = 1024
+"""Rows per block of the half contact list of one-vector damped steps (``half_list``,
+``_half_block``); a multiple of ``CHUNK``. In a Morton-ordered packing a block of 1024 is a
+compact patch, and ~95 % of its contacts join two of its own rows (2.58 stored contacts
+per row against 4.87 in the full list, measured on the benchmark packing)."""
 
 # Fields of one record (kernel output ``records[r, field, b]``).
 REC_UL_RE, REC_UL_IM, REC_UT_RE, REC_UT_IM, REC_KE, REC_PE, REC_F2, REC_W = range(8)
@@ -310,14 +322,19 @@ def phase_table(r0, kx, ky, ph_c, ph_s):
 
 @njit(inline="always", fastmath=False)
 def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed, q, qn, vp,
-              vpn, w, part, rec, snap, snap_q, snap_v):
+              vpn, w, part, rec, snap, snap_q, snap_v, pre, fpre):
+    """One step of the rows of chunk c with records and snapshot (see ``_vv_steps``).
+
+    ``pre``: the forces come from ``fpre`` [2 n] and the chunk's dissipation power is
+    already in ``part[c, _P_POW]`` (a one-vector damped step, from ``_half_block``)."""
     n = q.shape[0]
     nb = q.shape[2]
     damped = eta != 0.0
     hh = 0.5 * h
     for f in range(N_PART_FIELDS):
-        for b in range(nb):
-            part[c, f, b] = 0.0
+        if f != _P_POW or not pre:
+            for b in range(nb):
+                part[c, f, b] = 0.0
     sx = np.empty(nb)
     sy = np.empty(nb)
     tx = np.empty(nb)
@@ -332,15 +349,21 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
             ty[b] = 0.0
             pw[b] = 0.0
             pe[b] = 0.0
-        if damped:
+        if pre:
+            pass
+        elif damped:
             _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw)
         else:
             _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, sx, sy, tx, ty)
         if rec:
             _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe)
         for b in range(nb):
-            ax = tx[b] - sx[b]
-            ay = ty[b] - sy[b]
+            if pre:
+                ax = fpre[2 * i]
+                ay = fpre[2 * i + 1]
+            else:
+                ax = tx[b] - sx[b]
+                ay = ty[b] - sy[b]
             wx = w[i, 0, b]
             wy = w[i, 1, b]
             vx = fma(hh, ax, wx)
@@ -356,7 +379,8 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
             if damped:
                 vpn[i, 0, b] = fma(hh, ax, wx)
                 vpn[i, 1, b] = fma(hh, ay, wy)
-                part[c, _P_POW, b] += 0.5 * pw[b]  # each contact is seen from both sides
+                if not pre:
+                    part[c, _P_POW, b] += 0.5 * pw[b]  # each contact is seen from both sides
             if rec:
                 part[c, _P_KE, b] += 0.5 * (vx * vx + vy * vy)
                 part[c, _P_PE, b] += 0.25 * pe[b]
@@ -814,7 +838,8 @@ def _flat(x):
 @njit(inline="always", fastmath=False)
 def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
     """A step of ``_vv_chunk`` without record or snapshot, with the state of a row in
-    scalars: one vector by ``_row_slots1`` (undamped) or ``_row_damped1``, with
+    scalars: one vector by ``_row_slots1`` (undamped) or ``_row_damped1`` (damped, when
+    ``_vv_steps`` is given no half list: ``_half_block`` does those steps otherwise), with
     non-temporal stores of q_next and vp_next from ``NT_MIN_ROWS`` rows on; a block whose
     size is a multiple of eight in SIMD groups of eight (``_row_lane8``), any other in
     groups of four (``_row_lane4``), then a pair (``_row_lane2``), then one
@@ -902,10 +927,104 @@ def _prefetch_row(ip, n, rl, damped, q, qn, vp, vpn, w):
                 prefetch(vpn, o, 1)
 
 
+def half_list(offsets, neighbors, nx, ny, a):
+    """The contact list of one-vector damped steps (``_half_block``), from the full CSR list.
+
+    Rows are cut into blocks of ``HALF_BLOCK``. A contact between two rows of one block is
+    kept once, in the row of the smaller index; one between two blocks stays in both rows.
+    Returns (offsets [n + 1] int64, neighbors int32, nx, ny, a), the kept contacts in the
+    order of the full list.
+    """
+    n = len(offsets) - 1
+    rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(offsets))
+    cols = np.asarray(neighbors, dtype=np.int64)
+    keep = (rows // HALF_BLOCK != cols // HALF_BLOCK) | (cols > rows)
+    hoff = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows[keep], minlength=n), out=hoff[1:])
+    return (hoff, np.ascontiguousarray(neighbors[keep], dtype=np.int32),
+            np.ascontiguousarray(nx[keep]), np.ascontiguousarray(ny[keep]),
+            np.ascontiguousarray(a[keep]))
+
+
+def half_buffer() -> np.ndarray:
+    """Work space of ``_half_block``: one row of 2 HALF_BLOCK + 2 doubles per numba thread."""
+    return np.empty((numba.config.NUMBA_NUM_THREADS, 2 * HALF_BLOCK + 2))
+
+
+@njit(inline="always", fastmath=False)
+def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, buf, fout,
+                finish, nt):
+    """Forces of Eq. (1) on the rows of block ``hb`` of a one-vector damped step, from the
+    half list (``half_list``); all state arrays flat (row i at 2 i).
+
+    A kept contact of rows i < j of the block is evaluated once: its force g on row i is
+    added to i and subtracted from j (Newton's third law; K and B are even in n, and dq,
+    dv, n all change sign from the other side), through a per-thread buffer ``buf`` of the
+    block's rows that row j picks up when its turn comes. A contact to another block adds to
+    row i only (slot m of the buffer takes the other half and is never read). With g = a dq
+    - s n and s = (1 + a) n.dq + eta n.dv this is the force of ``_acc_damped``, summed in
+    another order. The dissipation power eta (n.dv)^2 of a contact counts once (half from
+    each row for a contact between blocks) into ``part[c, _P_POW, 0]`` of its row's chunk.
+
+    ``finish``: do the velocity-Verlet update of the rows (``_finish_flat1``, non-temporal
+    stores if ``nt``); else write the forces to ``fout`` [2 n] for ``_vv_chunk``. Half the
+    contact data of ``_row_damped1`` and ~40 % fewer instructions per row (BENCHMARKS.md).
+    """
+    n = q.shape[0] // 2
+    bt = buf[numba.get_thread_id()]  # this thread's row
+    i0 = hb * HALF_BLOCK
+    i1 = min(n, i0 + HALF_BLOCK)
+    m = i1 - i0
+    mu = np.uint64(m)
+    for k in range(2 * m + 2):
+        bt[k] = 0.0
+    for c in range(i0 // CHUNK, (i1 + CHUNK - 1) // CHUNK):
+        part[c, _P_POW, 0] = 0.0
+    ahead = PREFETCH_BYTES // 16
+    for i in range(i0, i1):
+        ip = i + ahead
+        if finish and ip < n and ip % 4 == 0:  # a cache line holds 4 rows
+            prefetch(q, 2 * ip, 0)
+            prefetch(w, 2 * ip, 1)
+            prefetch(vp, 2 * ip, 0)
+        li = np.uint64(i - i0)
+        x0 = q[2 * i]
+        y0 = q[2 * i + 1]
+        u0 = vp[2 * i]
+        v0 = vp[2 * i + 1]
+        fx = bt[2 * li]
+        fy = bt[2 * li + 1]
+        pw = 0.0
+        for e in range(np.uint64(hoff[i]), np.uint64(hoff[i + 1])):
+            j = np.uint32(hnbr[e])
+            ex = hnx[e]
+            ey = hny[e]
+            ae = ha[e]
+            dqx = x0 - q[2 * j]
+            dqy = y0 - q[2 * j + 1]
+            dvn = fma(u0 - vp[2 * j], ex, (v0 - vp[2 * j + 1]) * ey)
+            edv = eta * dvn
+            sn = fma(1.0 + ae, fma(dqx, ex, dqy * ey), edv)
+            gx = fma(ae, dqx, -(sn * ex))
+            gy = fma(ae, dqy, -(sn * ey))
+            fx += gx
+            fy += gy
+            sl = min(np.uint64(np.int64(j) - i0), mu)  # slot m: a row of another block
+            bt[2 * sl] -= gx
+            bt[2 * sl + 1] -= gy
+            pw = fma((1.0 if sl < mu else 0.5) * edv, dvn, pw)
+        part[i // CHUNK, _P_POW, 0] += pw
+        if finish:
+            _finish_flat1(i, h, True, x0, y0, fx, fy, qn, vpn, w, nt)
+        else:
+            fout[2 * i] = fx
+            fout[2 * i + 1] = fy
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_every, rec_offset,
              ph_c, ph_s, kx, ky, fixed, qa, qb, pa, pb, w, diss, pow_prev, records, part,
-             snap_step, snap_q, snap_v, parallel):
+             snap_step, snap_q, snap_v, parallel, half, hbuf, hforce):
     """Advance Eq. (1), m q'' = -D q - B q', by ``n_steps`` steps of size ``h`` (t0).
 
     The scheme is velocity Verlet with the damping force evaluated at the predicted
@@ -933,12 +1052,20 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
     are copied to (snap_q, snap_v). ``part`` [n_chunks, 8, nb] is work space. ``parallel``
     chooses a parallel loop over the chunks (see :func:`use_parallel`); the results are
     bitwise the same either way.
+
+    ``half`` = (offsets, neighbors, nx, ny, a) of :func:`half_list`, or arrays of length 0:
+    if given, one-vector damped steps (nb = 1, eta > 0) take their forces from it
+    (``_half_block``, with ``hbuf`` from :func:`half_buffer` and ``hforce`` [2 n] the
+    forces of record steps); lean and record steps stay bitwise alike.
     """
     n = qa.shape[0]
     nb = qa.shape[2]
     nchunk = (n + CHUNK - 1) // CHUNK
     damped = eta != 0.0
     hh = 0.5 * h
+    hoff, hnbr, hnx, hny, ha = half
+    use_half = damped and nb == 1 and hoff.shape[0] == n + 1
+    nhb = (n + HALF_BLOCK - 1) // HALF_BLOCK
     for s in range(n_steps):
         p = step0 + s + 1
         if s % 2 == 0:
@@ -948,20 +1075,41 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
         rec = p % sample_every == 0
         snap = p == snap_step
         lean = not (rec or snap)  # the row-in-registers kernel
-        if parallel and lean:
+        if use_half:
+            nt = (lean and n >= NT_MIN_ROWS and _aligned16(qn) and _aligned16(vpn))
+            q1 = _flat(q)
+            qn1 = _flat(qn)
+            vp1 = _flat(vp)
+            vpn1 = _flat(vpn)
+            w1 = _flat(w)
+            if parallel:
+                for hb in prange(nhb):
+                    _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
+                                part, hbuf, hforce, lean, nt)
+            else:
+                for hb in range(nhb):
+                    _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
+                                part, hbuf, hforce, lean, nt)
+            if nt:
+                store_fence()
+        if use_half and lean:
+            pass
+        elif parallel and lean:
             for c in prange(nchunk):
                 _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part)
         elif parallel:
             for c in prange(nchunk):
                 _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed,
-                          q, qn, vp, vpn, w, part, rec, snap, snap_q, snap_v)
+                          q, qn, vp, vpn, w, part, rec, snap, snap_q, snap_v, use_half,
+                          hforce)
         elif lean:
             for c in range(nchunk):
                 _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part)
         else:
             for c in range(nchunk):
                 _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixed,
-                          q, qn, vp, vpn, w, part, rec, snap, snap_q, snap_v)
+                          q, qn, vp, vpn, w, part, rec, snap, snap_q, snap_v, use_half,
+                          hforce)
         if damped:
             for b in range(nb):
                 pw = 0.0
