@@ -113,12 +113,12 @@ def triad_bandwidth(n_elem: int, repeats: int = 5) -> tuple[float, float]:
 
 
 def step_bytes(op, nb: int, damped: bool) -> int:
-    """Bytes one fused step must move: contact data + state reads and writes. A damped
-    step of one vector reads the half contact list (``kernels.half_list``) instead of the
-    full one."""
+    """Bytes one fused step must move: contact data + state reads and writes. A step of
+    one vector reads the half contact list (``kernels.half_list``) instead of the full
+    one."""
     state_arrays = 6 if damped else 4  # (q, w[, vp]) read; (q_next, w[, vp_next]) written
     contacts = op.nbytes
-    if damped and nb == 1:
+    if nb == 1:
         contacts = sum(x.nbytes for x in kernels.half_list(op.offsets, op.neighbors, op.nx,
                                                            op.ny, op.a))
     return contacts + state_arrays * op.n * 2 * nb * 8

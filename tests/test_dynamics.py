@@ -198,9 +198,9 @@ def test_energy_balance_at_eps_positive(packing256):
 # ----------------------------------------------------------------- blocks and linearity
 @pytest.mark.parametrize("eps", [0.0, 0.2])
 def test_block_run_equals_single_mode_runs(packing256, eps):
-    """The columns of a block never mix: undamped, a block is even bitwise the same as
-    single runs; damped, a single vector takes the half contact list (kernels._half_block,
-    the contacts of a row summed in another order), so the two agree to round-off."""
+    """The columns of a block never mix. A single vector takes the half contact list
+    (kernels._half_block: the contacts of a row summed in another order), so a block and
+    single runs agree to round-off, damped or not."""
     p, st = packing256
     modes = [(1, "L", "x"), (2, "T", "x"), (1, "T", "y"), (3, "L", "y")]
     block = simulate(p, st, eps, modes, t_max=20.0, dt=0.05, sample_every=4, progress=False)
@@ -210,10 +210,7 @@ def test_block_run_equals_single_mode_runs(packing256, eps):
         for name in ("u_l_real", "u_l_imag", "u_t_real", "u_t_imag", "kinetic_energy",
                      "potential_energy", "dissipated_energy"):
             x, y = block[name].values[m], one[name].values[0]
-            if eps == 0:
-                np.testing.assert_array_equal(x, y)
-            else:
-                np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-12 * np.abs(y).max())
+            np.testing.assert_allclose(x, y, rtol=1e-10, atol=1e-12 * max(np.abs(y).max(), 1e-300))
 
 
 def test_linearity_no_leakage_between_columns(packing256):

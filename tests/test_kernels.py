@@ -267,12 +267,13 @@ def test_half_list_keeps_each_block_pair_once(packing1024):
 
 
 @pytest.mark.parametrize("every", [10_000, 3])
-def test_half_list_steps_equal_full_list_steps(packing1024, every):
-    """A one-vector damped step takes its forces from the half list, Newton's third law
-    through a per-block buffer; on a packing of four blocks (some contacts cross them) it
-    must give the state, the dissipated energy and the records of the full-list kernels to
-    round-off (the contacts of a row are summed in another order), lean steps and record
-    steps alike."""
+@pytest.mark.parametrize("eta", [0.0, 0.4])
+def test_half_list_steps_equal_full_list_steps(packing1024, every, eta):
+    """A one-vector step takes its forces from the half list, Newton's third law through a
+    per-block buffer; on a packing of four blocks (some contacts cross them) it must give
+    the state, the dissipated energy and the records of the full-list kernels
+    (``_row_slots1``, ``_row_damped1``, ``_vv_chunk``) to round-off (the contacts of a row
+    are summed in another order), lean steps and record steps alike."""
     packing, state = packing1024
     big = _tiled_morton(packing, 2, 2)
     op = build_operator(big, reorder=False)
@@ -280,13 +281,15 @@ def test_half_list_steps_equal_full_list_steps(packing1024, every):
     data = NumbaBackend().prepare(op, big.positions[op.active])
     rng = np.random.default_rng(5)
     q, vp, w = (1e-3 * rng.standard_normal((op.n, 2, 1)) for _ in range(3))
-    a = _raw_steps(data, 0.4, 0.05, q, vp, w, 9, every, True)
-    b = _raw_steps(data, 0.4, 0.05, q, vp, w, 9, every, False)
+    a = _raw_steps(data, eta, 0.05, q, vp, w, 9, every, True)
+    b = _raw_steps(data, eta, 0.05, q, vp, w, 9, every, False)
+    if eta == 0:  # vp is neither read nor written
+        a, b = (a[0], a[2], a[3], a[4]), (b[0], b[2], b[3], b[4])
     scale = [np.abs(x).max() if x.size else 1.0 for x in b]
     for x, y, s in zip(a, b, scale, strict=True):
-        np.testing.assert_allclose(x, y, rtol=1e-11, atol=1e-13 * s)
+        np.testing.assert_allclose(x, y, rtol=1e-11, atol=1e-13 * max(s, 1e-300))
     assert not np.array_equal(a[0], b[0])  # really another summation: not the same bits
-    assert a[3][0] > 0
+    assert (a[-2][0] > 0) == (eta > 0)
 
 
 def test_serial_and_parallel_bitwise_equal(system):

@@ -152,7 +152,7 @@ class NumbaBackend:
         snap_v = np.zeros_like(state.q) if want_snap else np.zeros((1, 2, nb))
         kx = np.ascontiguousarray(k[:, 0], dtype=np.float64)
         ky = np.ascontiguousarray(k[:, 1], dtype=np.float64)
-        if eta != 0 and nb == 1:  # one damped vector: the half contact list
+        if nb == 1:  # one vector: the half contact list
             if data.half is None:
                 data.half = kernels.half_list(data.offsets, data.neighbors, data.nx, data.ny,
                                               data.a)

@@ -15,11 +15,12 @@ Conventions (units d0 = m = k_n = 1, so the mass drops out and force = accelerat
   eta n n^T (eqs. A8-A11); (D q)_i = sum_j K_ij (q_i - q_j), (B v)_i = eta sum_j
   n_ij [n_ij . (v_i - v_j)] (eqs. A15-A16). The integrator's kernels evaluate K dq as
   (1 + a) n (n.dq) - a dq with fused multiply-adds (``_acc``, ``intrinsics.fma``).
-- One damped vector (nb = 1, eta > 0) takes its forces from a half contact list
-  (``half_list``, ``_half_block``): a contact between two rows of one block of
-  ``HALF_BLOCK`` rows is evaluated once and acts on both (Newton's third law), which reads
-  half the contact data. Its sums run in another order, so it agrees with the full-list
-  kernels (and with that vector in a block) to round-off, not bitwise.
+- One vector (nb = 1) takes its forces from a half contact list (``half_list``,
+  ``_half_block``) when the caller passes one, as the numba backend does: a contact
+  between two rows of one block of ``HALF_BLOCK`` rows is evaluated once and acts on both
+  (Newton's third law), which reads half the contact data. Its sums run in another order,
+  so it agrees with the full-list kernels (and with that vector in a block) to round-off,
+  not bitwise. Without a half list one vector takes the full-list rows below.
 - Particles are processed in fixed chunks of ``CHUNK`` rows, and every sum over particles is
   a sum of per-chunk partial sums taken in chunk order, so all results are bitwise
   independent of the number of threads and of how steps are grouped into calls.
@@ -57,7 +58,7 @@ their data are 16-byte aligned. Measured at 2^21 only (BENCHMARKS.md); smaller s
 stay in cache from step to step, where stores that bypass it could only hurt."""
 
 HALF_BLOCK = 1024
-"""Rows per block of the half contact list of one-vector damped steps (``half_list``,
+"""Rows per block of the half contact list of one-vector steps (``half_list``,
 ``_half_block``); a multiple of ``CHUNK``. In a Morton-ordered packing a block of 1024 is a
 compact patch, and ~95 % of its contacts join two of its own rows (2.58 stored contacts
 per row against 4.87 in the full list, measured on the benchmark packing)."""
@@ -326,7 +327,7 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
     """One step of the rows of chunk c with records and snapshot (see ``_vv_steps``).
 
     ``pre``: the forces come from ``fpre`` [2 n] and the chunk's dissipation power is
-    already in ``part[c, _P_POW]`` (a one-vector damped step, from ``_half_block``)."""
+    already in ``part[c, _P_POW]`` (a one-vector step, from ``_half_block``)."""
     n = q.shape[0]
     nb = q.shape[2]
     damped = eta != 0.0
@@ -838,8 +839,8 @@ def _flat(x):
 @njit(inline="always", fastmath=False)
 def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part):
     """A step of ``_vv_chunk`` without record or snapshot, with the state of a row in
-    scalars: one vector by ``_row_slots1`` (undamped) or ``_row_damped1`` (damped, when
-    ``_vv_steps`` is given no half list: ``_half_block`` does those steps otherwise), with
+    scalars: one vector, when ``_vv_steps`` is given no half list (``_half_block`` does
+    those steps otherwise), by ``_row_slots1`` (undamped) or ``_row_damped1``, with
     non-temporal stores of q_next and vp_next from ``NT_MIN_ROWS`` rows on; a block whose
     size is a multiple of eight in SIMD groups of eight (``_row_lane8``), any other in
     groups of four (``_row_lane4``), then a pair (``_row_lane2``), then one
@@ -928,7 +929,7 @@ def _prefetch_row(ip, n, rl, damped, q, qn, vp, vpn, w):
 
 
 def half_list(offsets, neighbors, nx, ny, a):
-    """The contact list of one-vector damped steps (``_half_block``), from the full CSR list.
+    """The contact list of one-vector steps (``_half_block``), from the full CSR list.
 
     Rows are cut into blocks of ``HALF_BLOCK``. A contact between two rows of one block is
     kept once, in the row of the smaller index; one between two blocks stays in both rows.
@@ -953,9 +954,11 @@ def half_buffer() -> np.ndarray:
 
 @njit(inline="always", fastmath=False)
 def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, buf, fout,
-                finish, nt):
-    """Forces of Eq. (1) on the rows of block ``hb`` of a one-vector damped step, from the
-    half list (``half_list``); all state arrays flat (row i at 2 i).
+                finish, nt, damped):
+    """Forces of Eq. (1) on the rows of block ``hb`` of a one-vector step, from the half
+    list (``half_list``); all state arrays flat (row i at 2 i). ``damped`` is a literal at
+    each call site, so the undamped copy compiles without the damping (vp is not touched).
+
 
     A kept contact of rows i < j of the block is evaluated once: its force g on row i is
     added to i and subtracted from j (Newton's third law; K and B are even in n, and dq,
@@ -964,7 +967,8 @@ def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, b
     row i only (slot m of the buffer takes the other half and is never read). With g = a dq
     - s n and s = (1 + a) n.dq + eta n.dv this is the force of ``_acc_damped``, summed in
     another order. The dissipation power eta (n.dv)^2 of a contact counts once (half from
-    each row for a contact between blocks) into ``part[c, _P_POW, 0]`` of its row's chunk.
+    each row for a contact between blocks) into ``part[c, _P_POW, 0]`` of its row's chunk
+    (0 undamped).
 
     ``finish``: do the velocity-Verlet update of the rows (``_finish_flat1``, non-temporal
     stores if ``nt``); else write the forces to ``fout`` [2 n] for ``_vv_chunk``. Half the
@@ -986,12 +990,13 @@ def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, b
         if finish and ip < n and ip % 4 == 0:  # a cache line holds 4 rows
             prefetch(q, 2 * ip, 0)
             prefetch(w, 2 * ip, 1)
-            prefetch(vp, 2 * ip, 0)
+            if damped:
+                prefetch(vp, 2 * ip, 0)
         li = np.uint64(i - i0)
         x0 = q[2 * i]
         y0 = q[2 * i + 1]
-        u0 = vp[2 * i]
-        v0 = vp[2 * i + 1]
+        u0 = vp[2 * i] if damped else 0.0
+        v0 = vp[2 * i + 1] if damped else 0.0
         fx = bt[2 * li]
         fy = bt[2 * li + 1]
         pw = 0.0
@@ -1002,9 +1007,12 @@ def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, b
             ae = ha[e]
             dqx = x0 - q[2 * j]
             dqy = y0 - q[2 * j + 1]
-            dvn = fma(u0 - vp[2 * j], ex, (v0 - vp[2 * j + 1]) * ey)
-            edv = eta * dvn
-            sn = fma(1.0 + ae, fma(dqx, ex, dqy * ey), edv)
+            if damped:
+                dvn = fma(u0 - vp[2 * j], ex, (v0 - vp[2 * j + 1]) * ey)
+                edv = eta * dvn
+                sn = fma(1.0 + ae, fma(dqx, ex, dqy * ey), edv)
+            else:
+                sn = (1.0 + ae) * fma(dqx, ex, dqy * ey)
             gx = fma(ae, dqx, -(sn * ex))
             gy = fma(ae, dqy, -(sn * ey))
             fx += gx
@@ -1012,10 +1020,11 @@ def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, b
             sl = min(np.uint64(np.int64(j) - i0), mu)  # slot m: a row of another block
             bt[2 * sl] -= gx
             bt[2 * sl + 1] -= gy
-            pw = fma((1.0 if sl < mu else 0.5) * edv, dvn, pw)
+            if damped:
+                pw = fma((1.0 if sl < mu else 0.5) * edv, dvn, pw)
         part[i // CHUNK, _P_POW, 0] += pw
         if finish:
-            _finish_flat1(i, h, True, x0, y0, fx, fy, qn, vpn, w, nt)
+            _finish_flat1(i, h, damped, x0, y0, fx, fy, qn, vpn, w, nt)
         else:
             fout[2 * i] = fx
             fout[2 * i + 1] = fy
@@ -1054,7 +1063,7 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
     bitwise the same either way.
 
     ``half`` = (offsets, neighbors, nx, ny, a) of :func:`half_list`, or arrays of length 0:
-    if given, one-vector damped steps (nb = 1, eta > 0) take their forces from it
+    if given, one-vector steps (nb = 1) take their forces from it
     (``_half_block``, with ``hbuf`` from :func:`half_buffer` and ``hforce`` [2 n] the
     forces of record steps); lean and record steps stay bitwise alike.
     """
@@ -1064,7 +1073,7 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
     damped = eta != 0.0
     hh = 0.5 * h
     hoff, hnbr, hnx, hny, ha = half
-    use_half = damped and nb == 1 and hoff.shape[0] == n + 1
+    use_half = nb == 1 and hoff.shape[0] == n + 1
     nhb = (n + HALF_BLOCK - 1) // HALF_BLOCK
     for s in range(n_steps):
         p = step0 + s + 1
@@ -1076,20 +1085,29 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
         snap = p == snap_step
         lean = not (rec or snap)  # the row-in-registers kernel
         if use_half:
-            nt = (lean and n >= NT_MIN_ROWS and _aligned16(qn) and _aligned16(vpn))
+            nt = (lean and n >= NT_MIN_ROWS and _aligned16(qn)
+                  and (not damped or _aligned16(vpn)))
             q1 = _flat(q)
             qn1 = _flat(qn)
             vp1 = _flat(vp)
             vpn1 = _flat(vpn)
             w1 = _flat(w)
-            if parallel:
+            if parallel and damped:
                 for hb in prange(nhb):
                     _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
-                                part, hbuf, hforce, lean, nt)
+                                part, hbuf, hforce, lean, nt, True)
+            elif parallel:
+                for hb in prange(nhb):
+                    _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
+                                part, hbuf, hforce, lean, nt, False)
+            elif damped:
+                for hb in range(nhb):
+                    _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
+                                part, hbuf, hforce, lean, nt, True)
             else:
                 for hb in range(nhb):
                     _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
-                                part, hbuf, hforce, lean, nt)
+                                part, hbuf, hforce, lean, nt, False)
             if nt:
                 store_fence()
         if use_half and lean:
