@@ -959,7 +959,6 @@ def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, b
     list (``half_list``); all state arrays flat (row i at 2 i). ``damped`` is a literal at
     each call site, so the undamped copy compiles without the damping (vp is not touched).
 
-
     A kept contact of rows i < j of the block is evaluated once: its force g on row i is
     added to i and subtracted from j (Newton's third law; K and B are even in n, and dq,
     dv, n all change sign from the other side), through a per-thread buffer ``buf`` of the
@@ -971,8 +970,9 @@ def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, b
     (0 undamped).
 
     ``finish``: do the velocity-Verlet update of the rows (``_finish_flat1``, non-temporal
-    stores if ``nt``); else write the forces to ``fout`` [2 n] for ``_vv_chunk``. Half the
-    contact data of ``_row_damped1`` and ~40 % fewer instructions per row (BENCHMARKS.md).
+    stores if ``nt``); else write the forces to ``fout`` [2 n] for ``_vv_chunk``. Reads
+    about half the contact data of ``_row_damped1`` and runs ~20 % fewer instructions per
+    row (BENCHMARKS.md, eighth session).
     """
     n = q.shape[0] // 2
     bt = buf[numba.get_thread_id()]  # this thread's row
