@@ -39,7 +39,6 @@ import numpy as np
 
 from granular_sound import kernels
 from granular_sound.backends import NumbaBackend
-from granular_sound.box import Box
 from granular_sound.crystal import triangular_crystal
 from granular_sound.dynamics import Integrator, estimate_bounds
 from granular_sound.io import load_configuration, save_packing
@@ -53,14 +52,9 @@ TILES = {14: (4, 4), 16: (8, 8), 18: (16, 16), 20: (32, 32), 21: (32, 64)}
 
 def tiled(base: Packing, tx: int, ty: int) -> Packing:
     """The base packing repeated tx x ty times (exact equilibrium), in Morton order."""
-    lx, ly = base.box.lx, base.box.ly
-    shifts = np.array([[i * lx, j * ly] for j in range(ty) for i in range(tx)])
-    pos = (base.positions[None, :, :] + shifts[:, None, :]).reshape(-1, 2)
-    diam = np.tile(base.diameters, tx * ty)
-    box = Box(tx * lx, ty * ly)
-    order = morton_order(pos, box)
-    meta = dict(base.metadata, tiles=f"{tx}x{ty}", seed=int(base.metadata.get("seed", -1)))
-    return Packing(box.wrap(pos[order]), diam[order], box, meta)
+    p = base.tiled(tx, ty)
+    p.metadata["seed"] = int(base.metadata.get("seed", -1))
+    return p
 
 
 def crystal_packing(log2n: int) -> Packing:
@@ -112,15 +106,12 @@ def triad_bandwidth(n_elem: int, repeats: int = 5) -> tuple[float, float]:
     return 24 * n_elem / best_t / 1e9, 16 * n_elem / best_c / 1e9
 
 
-def step_bytes(op, nb: int, damped: bool) -> int:
+def step_bytes(op, half, nb: int, damped: bool) -> int:
     """Bytes one fused step must move: contact data + state reads and writes. A step of
-    one vector reads the half contact list (``kernels.half_list``) instead of the full
-    one."""
+    one vector reads the half contact list ``half`` (``kernels.half_list``) instead of the
+    full one."""
     state_arrays = 6 if damped else 4  # (q, w[, vp]) read; (q_next, w[, vp_next]) written
-    contacts = op.nbytes
-    if nb == 1:
-        contacts = sum(x.nbytes for x in kernels.half_list(op.offsets, op.neighbors, op.nx,
-                                                           op.ny, op.a))
+    contacts = sum(x.nbytes for x in half) if nb == 1 else op.nbytes
     return contacts + state_arrays * op.n * 2 * nb * 8
 
 
@@ -219,12 +210,14 @@ def main(argv=None) -> int:
         state = analyse(packing)
         op = build_operator(packing, state)
         rows = np.bincount(np.diff(op.offsets))
+        half = kernels.half_list(op.offsets, op.neighbors, op.nx, op.ny, op.a)
         print(f"# 2^{log2n}{' crystal' if args.crystal else ''}: "
               f"{op.neighbors.size / op.n:.2f} contacts per row; rows with "
-              + ", ".join(f"{z}: {c / op.n:.1%}" for z, c in enumerate(rows) if c))
+              + ", ".join(f"{z}: {c / op.n:.1%}" for z, c in enumerate(rows) if c)
+              + f"; half list (one vector): {half[1].size / op.n:.2f} per row")
         for eps in args.eps:
             for nb in args.blocks:
-                nbytes = step_bytes(op, nb, eps > 0)
+                nbytes = step_bytes(op, half, nb, eps > 0)
                 same, _ = triad_bandwidth(max(nbytes // 24, 1 << 12))
                 best = math.inf
                 for parallel in ([False, True] if threads > 1 else [False]):

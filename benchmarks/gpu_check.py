@@ -103,27 +103,12 @@ def random_start(n: int, seed: int):
     return pos[order], diam[order], box
 
 
-def tiled(base, tx: int, ty: int):
-    """The base packing repeated tx x ty times (exact equilibrium), in Morton order."""
-    from granular_sound.box import Box
-    from granular_sound.ordering import morton_order
-    from granular_sound.packing import Packing
-
-    lx, ly = base.box.lx, base.box.ly
-    shifts = np.array([[i * lx, j * ly] for j in range(ty) for i in range(tx)])
-    pos = (base.positions[None, :, :] + shifts[:, None, :]).reshape(-1, 2)
-    diam = np.tile(base.diameters, tx * ty)
-    box = Box(tx * lx, ty * ly)
-    order = morton_order(pos, box)
-    return Packing(box.wrap(pos[order]), diam[order], box, dict(base.metadata))
-
-
 def tiled_to(base, n: int):
     ntile = n // base.n
     if ntile * base.n != n or ntile & (ntile - 1):
         raise SystemExit(f"N = {n} is not a power-of-two multiple of the base {base.n}")
     tx = 1 << (int(math.log2(ntile)) // 2)
-    return tiled(base, tx, ntile // tx)
+    return base.tiled(tx, ntile // tx)  # exact equilibrium, Morton order
 
 
 # ------------------------------------------------------------------------- sections

@@ -207,20 +207,6 @@ def test_non_temporal_one_vector_steps_bitwise_equal(eta):
     assert st.q.ctypes.data % 16 == 0  # so the non-temporal path was the one taken
 
 
-def _tiled_morton(packing, tx, ty):
-    """``packing`` repeated tx x ty times (an exact equilibrium), in Morton order."""
-    from granular_sound.box import Box
-    from granular_sound.ordering import morton_order
-
-    b = packing.box
-    shifts = np.array([[i * b.lx, j * b.ly] for j in range(ty) for i in range(tx)])
-    pos = (packing.positions[None] + shifts[:, None]).reshape(-1, 2)
-    box = Box(tx * b.lx, ty * b.ly)
-    order = morton_order(pos, box)
-    return type(packing)(box.wrap(pos[order]), np.tile(packing.diameters, tx * ty)[order],
-                         box, packing.metadata)
-
-
 def _raw_steps(data, eta, h, q, vp, w, steps, sample_every, half):
     """``steps`` steps of one vector through kernels.vv_steps, with the half contact list
     (``half`` True) or the full one; returns (q, vp, w, diss, records)."""
@@ -228,8 +214,6 @@ def _raw_steps(data, eta, h, q, vp, w, steps, sample_every, half):
     q, vp, w = q.copy(), vp.copy(), w.copy()
     qs, vps = np.empty_like(q), np.empty_like(vp)
     hl = kernels.half_list(data.offsets, data.neighbors, data.nx, data.ny, data.a)
-    none = (np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0), np.zeros(0),
-            np.zeros(0))
     diss, pp = np.zeros(1), np.zeros(1)
     kx, ky = np.array([0.02]), np.array([0.01])
     ph = np.zeros((n, 1)), np.ones((n, 1))
@@ -239,17 +223,33 @@ def _raw_steps(data, eta, h, q, vp, w, steps, sample_every, half):
     kernels.vv_steps(data.offsets, data.neighbors, data.nx, data.ny, data.a, eta, h, 0,
                      steps, sample_every, first, ph[0], ph[1], kx, ky, False, q, qs, vp, vps,
                      w, diss, pp, records, part, -1, np.zeros((1, 2, 1)), np.zeros((1, 2, 1)),
-                     True, hl if half else none, kernels.half_buffer(), np.empty(2 * n))
+                     True, hl if half else kernels.NO_HALF, kernels.half_buffer(), np.empty(2 * n))
     if steps % 2:
         q, vp = qs, vps
     return q, vp, w, diss, records
+
+
+def test_tiled_packing_stays_in_equilibrium(packing1024):
+    """Packing.tiled: tx * ty copies, the same contacts per disk and the same (tiny)
+    largest force, Morton order (neighbours near in index); bad tile counts refused."""
+    from granular_sound.packing import analyse
+
+    packing, state = packing1024
+    big = packing.tiled(2, 3)
+    st = analyse(big)
+    assert big.n == 6 * packing.n and big.box.lx == 2 * packing.box.lx
+    assert big.phi == pytest.approx(packing.phi, rel=1e-12)
+    assert len(st.contacts.i) == 6 * len(state.contacts.i)
+    assert st.max_force < 1e-8 and st.max_force == pytest.approx(state.max_force, rel=1e-3)
+    with pytest.raises(InputError, match="tiles 0 x 2"):
+        packing.tiled(0, 2)
 
 
 def test_half_list_keeps_each_block_pair_once(packing1024):
     """``half_list``: a contact inside a block of HALF_BLOCK rows once (in the row of the
     smaller index), one between blocks in both rows, data unchanged."""
     packing, state = packing1024
-    op = build_operator(_tiled_morton(packing, 2, 2), reorder=False)
+    op = build_operator(packing.tiled(2, 2), reorder=False)
     hoff, hnbr, hnx, hny, ha = kernels.half_list(op.offsets, op.neighbors, op.nx, op.ny, op.a)
     rows = np.repeat(np.arange(op.n), np.diff(op.offsets))
     hrows = np.repeat(np.arange(op.n), np.diff(hoff))
@@ -275,7 +275,7 @@ def test_half_list_steps_equal_full_list_steps(packing1024, every, eta):
     (``_row_slots1``, ``_row_damped1``, ``_vv_chunk``) to round-off (the contacts of a row
     are summed in another order), lean steps and record steps alike."""
     packing, state = packing1024
-    big = _tiled_morton(packing, 2, 2)
+    big = packing.tiled(2, 2)
     op = build_operator(big, reorder=False)
     assert op.n > 3 * kernels.HALF_BLOCK
     data = NumbaBackend().prepare(op, big.positions[op.active])

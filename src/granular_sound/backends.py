@@ -64,10 +64,6 @@ class StepState:
     vp_spare: object = None
 
 
-_NO_HALF = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int32), np.zeros(0), np.zeros(0),
-            np.zeros(0))
-
-
 class NumbaBackend:
     """CPU backend: parallel numba kernels over particles, the block index innermost."""
 
@@ -158,7 +154,7 @@ class NumbaBackend:
                                               data.a)
             half, hbuf, hforce = data.half, kernels.half_buffer(), np.empty(2 * data.n)
         else:
-            half, hbuf, hforce = _NO_HALF, np.empty((1, 1)), np.empty(0)
+            half, hbuf, hforce = kernels.NO_HALF, np.empty((1, 1)), np.empty(0)
         kernels.vv_steps(data.offsets, data.neighbors, data.nx, data.ny, data.a, float(eta),
                          float(dt), int(state.step), int(n_steps), s, int(first), phases[0],
                          phases[1], kx, ky, bool(fixed), state.q, state.q_spare, state.vp,

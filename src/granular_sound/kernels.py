@@ -947,6 +947,11 @@ def half_list(offsets, neighbors, nx, ny, a):
             np.ascontiguousarray(a[keep]))
 
 
+NO_HALF = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int32), np.zeros(0), np.zeros(0),
+           np.zeros(0))
+"""The ``half`` argument of :func:`vv_steps` that passes no half list (full-list kernels)."""
+
+
 def half_buffer() -> np.ndarray:
     """Work space of ``_half_block``: one row of 2 HALF_BLOCK + 2 doubles per numba thread."""
     return np.empty((numba.config.NUMBA_NUM_THREADS, 2 * HALF_BLOCK + 2))

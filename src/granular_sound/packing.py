@@ -66,6 +66,22 @@ class Packing:
     def reordered(self, order: np.ndarray) -> Packing:
         return Packing(self.positions[order], self.diameters[order], self.box, dict(self.metadata))
 
+    def tiled(self, tx: int, ty: int) -> Packing:
+        """The packing repeated tx x ty times in a box tx L_x by ty L_y, in Morton order.
+
+        The copies touch as the periodic images did, so a jammed packing stays in exact
+        mechanical equilibrium with the same local contact network (for benchmarks and
+        tests at sizes FIRE would take long to make; not a new disordered sample)."""
+        if int(tx) < 1 or int(ty) < 1:
+            raise InputError(f"tiles {tx} x {ty}: need integers >= 1")
+        b = self.box
+        shifts = np.array([[i * b.lx, j * b.ly] for j in range(ty) for i in range(tx)])
+        pos = (self.positions[None, :, :] + shifts[:, None, :]).reshape(-1, 2)
+        box = Box(tx * b.lx, ty * b.ly)
+        order = morton_order(pos, box)
+        meta = dict(self.metadata, tiles=f"{tx}x{ty}")
+        return Packing(box.wrap(pos[order]), np.tile(self.diameters, tx * ty)[order], box, meta)
+
 
 @dataclass(frozen=True)
 class PackingState:
