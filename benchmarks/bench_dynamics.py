@@ -36,16 +36,18 @@ from pathlib import Path
 
 import numba
 import numpy as np
+import probes
 
-from granular_sound import kernels
-from granular_sound.backends import NumbaBackend
-from granular_sound.crystal import triangular_crystal
-from granular_sound.dynamics import Integrator, estimate_bounds
-from granular_sound.io import load_configuration, save_packing
-from granular_sound.operators import build_operator
-from granular_sound.ordering import morton_order
-from granular_sound.packing import Packing, analyse, make_packing
-from granular_sound.waves import as_modes, initial_velocities, mode_block
+from granular_sound.dynamics import kernels
+from granular_sound.dynamics.backends import NumbaBackend
+from granular_sound.dynamics.simulation import Integrator, estimate_bounds
+from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_block
+from granular_sound.geometry.ordering import morton_order
+from granular_sound.io.formats import load_configuration, save_packing
+from granular_sound.jamming.crystal import triangular_crystal
+from granular_sound.jamming.packing import Packing, analyse, make_packing
+from granular_sound.operators import products
+from granular_sound.operators.contact_operator import build_operator
 
 TILES = {14: (4, 4), 16: (8, 8), 18: (16, 16), 20: (32, 32), 21: (32, 64)}
 
@@ -58,7 +60,7 @@ def tiled(base: Packing, tx: int, ty: int) -> Packing:
 
 
 def crystal_packing(log2n: int) -> Packing:
-    """The compressed triangular crystal of PHYSICS.md with 2^log2n disks, in Morton order."""
+    """The compressed triangular crystal (docs/PHYSICS.md) with 2^log2n disks, in Morton order."""
     nx = 1 << ((log2n + 1) // 2)
     ny = 1 << (log2n // 2)
     p = triangular_crystal(nx, ny)
@@ -93,15 +95,15 @@ def triad_bandwidth(n_elem: int, repeats: int = 5) -> tuple[float, float]:
     a = np.zeros(n_elem)
     b = np.ones(n_elem)
     c = np.full(n_elem, 2.0)
-    kernels.stream_triad(a, b, c, 3.0)
-    kernels.stream_copy(a, b)
+    probes.stream_triad(a, b, c, 3.0)
+    probes.stream_copy(a, b)
     best_t = best_c = math.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
-        kernels.stream_triad(a, b, c, 3.0)
+        probes.stream_triad(a, b, c, 3.0)
         best_t = min(best_t, time.perf_counter() - t0)
         t0 = time.perf_counter()
-        kernels.stream_copy(a, b)
+        probes.stream_copy(a, b)
         best_c = min(best_c, time.perf_counter() - t0)
     return 24 * n_elem / best_t / 1e9, 16 * n_elem / best_c / 1e9
 
@@ -155,15 +157,15 @@ def time_force_layouts(op, nb: int, repeats: int = 20) -> tuple[float, float]:
     kxy = (1 + a) * ex * ey
     args_n = (op.offsets, op.neighbors, op.nx, op.ny, op.a, 0.1, q, v, out)
     args_k = (op.offsets, op.neighbors, kxx, kxy, kyy, op.nx, op.ny, 0.1, q, v, out)
-    kernels.force_block(*args_n)
-    kernels.force_block_k(*args_k)
+    products.force_block(*args_n)
+    probes.force_block_k(*args_k)
     tn = tk = math.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
-        kernels.force_block(*args_n)
+        products.force_block(*args_n)
         tn = min(tn, time.perf_counter() - t0)
         t0 = time.perf_counter()
-        kernels.force_block_k(*args_k)
+        probes.force_block_k(*args_k)
         tk = min(tk, time.perf_counter() - t0)
     return tn, tk
 

@@ -58,8 +58,8 @@ def main(argv=None) -> int:
     import numba
     from bench_dynamics import get_packing, triad_bandwidth
 
-    from granular_sound import fire
-    from granular_sound.simd import slp_vectorize
+    from granular_sound.accel.flags import slp_vectorize
+    from granular_sound.jamming import fire
 
     bw, _ = triad_bandwidth(2**25)
     print(f"# {numba.get_num_threads()} numba threads, triad {bw:.1f} GB/s, "

@@ -29,15 +29,15 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from granular_sound.box import Box
-from granular_sound.dos import dos
-from granular_sound.elasticity import moduli
-from granular_sound.io import load_configuration, save_packing
-from granular_sound.kernels import force_block
-from granular_sound.matrices import damping_matrix, hessian_matrix, sparse_nbytes
-from granular_sound.operators import build_operator
-from granular_sound.ordering import morton_order
-from granular_sound.packing import Packing, analyse, make_packing
+from granular_sound.geometry.box import Box
+from granular_sound.geometry.ordering import morton_order
+from granular_sound.io.formats import load_configuration, save_packing
+from granular_sound.jamming.packing import Packing, analyse, make_packing
+from granular_sound.operators.contact_operator import build_operator
+from granular_sound.operators.matrices import damping_matrix, hessian_matrix, sparse_nbytes
+from granular_sound.operators.products import force_block
+from granular_sound.statics.dos import dos
+from granular_sound.statics.elasticity import moduli
 
 ROOT = Path(__file__).resolve().parents[1]
 GIB = 2.0**30

@@ -39,9 +39,9 @@ def _warm(params) -> float:
     only run from fire.PARALLEL_MIN_N disks on), and return the seconds it took."""
     import numpy as np
 
-    from granular_sound import fire
-    from granular_sound.neighbors import build_neighbor_list
-    from granular_sound.packing import bidisperse_diameters, box_for, make_packing
+    from granular_sound.jamming import fire
+    from granular_sound.jamming.neighbors import build_neighbor_list
+    from granular_sound.jamming.packing import bidisperse_diameters, box_for, make_packing
 
     t = time.perf_counter()
     make_packing(64, seed=0, fire_params=params)
@@ -57,7 +57,7 @@ def _warm(params) -> float:
 
 def _fire_params(fire: list[str]):
     """FireParams from --fire KEY=VALUE items (each value cast to the field's type)."""
-    from granular_sound.fire import FireParams
+    from granular_sound.jamming.fire import FireParams
 
     kw = {}
     for item in fire:
@@ -73,7 +73,7 @@ def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0
 
     import numba
 
-    from granular_sound.packing import analyse, make_packing
+    from granular_sound.jamming.packing import analyse, make_packing
 
     params = _fire_params(fire)
     jit_s = _warm(params)
@@ -120,9 +120,9 @@ def _child_partial(n: int, seed: int, fire: list[str], iterations: int,
     import numba
     import numpy as np
 
-    from granular_sound.fire import fire_minimize
-    from granular_sound.ordering import morton_order
-    from granular_sound.packing import bidisperse_diameters, box_for
+    from granular_sound.geometry.ordering import morton_order
+    from granular_sound.jamming.fire import fire_minimize
+    from granular_sound.jamming.packing import bidisperse_diameters, box_for
 
     params = _fire_params(fire)
     jit_s = _warm(params)
@@ -190,7 +190,7 @@ def main(argv=None) -> int:
     try:
         _fire_params(a.fire)
     except (ValueError, AttributeError, TypeError) as exc:
-        from granular_sound.fire import FireParams
+        from granular_sound.jamming.fire import FireParams
 
         ap.error(f"--fire {' '.join(a.fire)}: {exc}; accepted are KEY=VALUE with KEY one "
                  f"of {', '.join(FireParams.__dataclass_fields__)}")

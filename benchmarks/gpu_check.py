@@ -49,7 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT / "src") not in sys.path:  # run from a checkout without pip install
     sys.path.insert(0, str(ROOT / "src"))
 
-# v_L, v_T (d0/t0) of the ref1024 packing at phi = 0.9 (shared/data/ref1024/reference.json:
+# v_L, v_T (d0/t0) of the ref1024 packing at phi = 0.9 (tests/data/ref1024/reference.json:
 # the continuum speeds from the static moduli); they set t_max and the record interval.
 V_L_REF = 0.7828
 V_T_REF = 0.3145
@@ -93,8 +93,8 @@ def _plain(x):
 # ------------------------------------------------------------------------- packings
 def random_start(n: int, seed: int):
     """make_packing's start: diameters, box, uniformly random positions in Morton order."""
-    from granular_sound.ordering import morton_order
-    from granular_sound.packing import bidisperse_diameters, box_for
+    from granular_sound.geometry.ordering import morton_order
+    from granular_sound.jamming.packing import bidisperse_diameters, box_for
 
     diam = bidisperse_diameters(n, 1.4, 0.5)
     box = box_for(diam, 0.9)
@@ -116,7 +116,7 @@ def section_device(rep: Report) -> None:
     import jax
 
     import granular_sound
-    from granular_sound.backends_jax import device_description, enable_x64
+    from granular_sound.dynamics.jax_backend import device_description, enable_x64
 
     enable_x64()
     d = jax.devices()[0]
@@ -158,7 +158,7 @@ def section_bandwidth(rep: Report, n_elem: int) -> float:
 
 
 def section_base_packing(rep: Report, n: int, seed: int):
-    from granular_sound.packing import analyse, make_packing
+    from granular_sound.jamming.packing import analyse, make_packing
 
     t = time.perf_counter()
     p = make_packing(n, seed=seed, backend="jax")
@@ -184,8 +184,8 @@ def _rel(a, b, name: str) -> float:
 
 
 def section_equivalence(rep: Report, packing, state, n_steps: int) -> None:
-    from granular_sound.backends_jax import JaxBackend
-    from granular_sound.dynamics import simulate
+    from granular_sound.dynamics.jax_backend import JaxBackend
+    from granular_sound.dynamics.simulation import simulate
 
     modes = [(1, "L", "x"), (1, "T", "x"), (3, "L", "y"), (3, "T", "y")]
     dt, every = 0.05, 10
@@ -232,8 +232,8 @@ def section_equivalence(rep: Report, packing, state, n_steps: int) -> None:
 def time_per_step(backend, op, packing, nb: int, eps: float, min_time: float,
                   sample_every: int = 1 << 40) -> tuple[float, int]:
     """Wall seconds per step of ``Integrator.advance`` (compile excluded) and steps timed."""
-    from granular_sound.dynamics import Integrator
-    from granular_sound.waves import as_modes, initial_velocities, mode_block
+    from granular_sound.dynamics.simulation import Integrator
+    from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_block
 
     modes = as_modes([(1 + (i % 4), "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
     k, e = mode_block(packing.box, modes)
@@ -261,10 +261,10 @@ def time_per_step(backend, op, packing, nb: int, eps: float, min_time: float,
 
 def section_timings(rep: Report, base, sizes: list[int], bandwidth: float, min_time: float,
                     numba_max: int) -> dict:
-    from granular_sound.backends import NumbaBackend
-    from granular_sound.backends_jax import JaxBackend, bytes_per_step
-    from granular_sound.operators import build_operator
-    from granular_sound.packing import analyse
+    from granular_sound.dynamics.backends import NumbaBackend
+    from granular_sound.dynamics.jax_backend import JaxBackend, bytes_per_step
+    from granular_sound.jamming.packing import analyse
+    from granular_sound.operators.contact_operator import build_operator
 
     rows = []
     f64 = JaxBackend()
@@ -327,9 +327,9 @@ def section_timings(rep: Report, base, sizes: list[int], bandwidth: float, min_t
 
 
 def section_projection(rep: Report, rows: list[dict], v_l: float, v_t: float) -> None:
-    from granular_sound.packing import bidisperse_diameters, box_for
-    from granular_sound.study import block_times, study_timestep
-    from granular_sound.study_config import preset
+    from granular_sound.jamming.packing import bidisperse_diameters, box_for
+    from granular_sound.study.config import preset
+    from granular_sound.study.tasks import block_times, study_timestep
 
     cfg = preset("paper").to_dict()
     n = cfg["n"]
@@ -397,9 +397,9 @@ def section_projection(rep: Report, rows: list[dict], v_l: float, v_t: float) ->
 
 
 def section_fire_large(rep: Report, n: int, seed: int, margin: float) -> None:
-    from granular_sound.fire import FireParams
-    from granular_sound.fire_jax import JaxFireEngine
-    from granular_sound.packing import Packing, analyse
+    from granular_sound.jamming.fire import FireParams
+    from granular_sound.jamming.fire_jax import JaxFireEngine
+    from granular_sound.jamming.packing import Packing, analyse
 
     budget = rep.left() - margin
     if budget < 20:
@@ -482,7 +482,7 @@ def main(argv=None) -> int:
     bw = guarded("bandwidth", section_bandwidth, rep, 1 << (22 if q else 27))
     got = guarded("base_packing", section_base_packing, rep, base_n, args.seed)
     if got is None:  # NOTE: fall back to the numba FIRE so the dynamics checks still run
-        from granular_sound.packing import analyse, make_packing
+        from granular_sound.jamming.packing import analyse, make_packing
 
         rep.say("falling back to a numba-made base packing")
         p = make_packing(base_n, seed=args.seed)

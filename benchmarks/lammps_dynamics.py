@@ -88,7 +88,7 @@ def get_packing(log2n: int, base_n: int, cache: Path):
 
 def wave(packing):
     """(k [1, 2], e [1, 2], v0 [n, 2]) of the longitudinal x standing wave, k = 2 pi / L_x."""
-    from granular_sound.waves import as_modes, initial_velocities, mode_block
+    from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_block
 
     k, e = mode_block(packing.box, as_modes([(1, "L", "x")]))
     v0 = initial_velocities(packing.positions, k, e, AMPLITUDE)[:, :, 0]
@@ -202,7 +202,7 @@ def time_ours(packing, eps: float, nb: int, repeats: int, min_time: float,
     sys.path.insert(0, str(HERE))
     from bench_dynamics import time_steps
 
-    from granular_sound.operators import build_operator
+    from granular_sound.operators.contact_operator import build_operator
 
     op = build_operator(packing)
     return min(time_steps(op, packing, nb, eps, min_time, parallel) for _ in range(repeats))
@@ -210,8 +210,8 @@ def time_ours(packing, eps: float, nb: int, repeats: int, min_time: float,
 
 def ours_velocities(packing, eps: float, dt: float, steps: int) -> np.ndarray:
     """v [n, 2] of the linear dynamics after ``steps`` steps, rattlers included."""
-    from granular_sound.dynamics import Integrator
-    from granular_sound.operators import build_operator
+    from granular_sound.dynamics.simulation import Integrator
+    from granular_sound.operators.contact_operator import build_operator
 
     op = build_operator(packing, exclude_rattlers=False)
     assert op.n == packing.n
@@ -245,7 +245,7 @@ def cross_check(prefix: Path, packing, eps: float, dt: float, steps: int, workdi
     # FAR_RADIUS from them show the remaining difference
     from scipy.spatial import cKDTree
 
-    from granular_sound.packing import analyse
+    from granular_sound.jamming.packing import analyse
 
     st = analyse(packing)
     c = st.contacts

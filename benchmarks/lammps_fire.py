@@ -42,8 +42,8 @@ import numpy as np
 
 def initial_configuration(n: int, seed: int, phi: float = 0.9):
     """Positions [n, 2], diameters [n], box: exactly what make_packing hands to FIRE."""
-    from granular_sound.ordering import morton_order
-    from granular_sound.packing import bidisperse_diameters, box_for
+    from granular_sound.geometry.ordering import morton_order
+    from granular_sound.jamming.packing import bidisperse_diameters, box_for
 
     diam = bidisperse_diameters(n, 1.4, 0.5)
     box = box_for(diam, phi, 1.0)
@@ -114,7 +114,7 @@ def parse_log(text: str) -> dict:
 
 def max_force_from_dump(path: Path, box) -> tuple[float, float]:
     """(max |F_i| as LAMMPS wrote it, max |F_i| recomputed by granular_sound)."""
-    from granular_sound.energy import harmonic_forces
+    from granular_sound.jamming.forces import harmonic_forces
 
     lines = path.read_text().splitlines()
     k = next(i for i, x in enumerate(lines) if x.startswith("ITEM: ATOMS"))
@@ -170,7 +170,7 @@ def run_lammps(prefix: Path, mode: str, workdir: Path, inp: Path, timeout: float
 def run_ours(n: int, seed: int, threads: int, dt_max: float, tol: float) -> dict:
     code = f"""
 import json, time
-from granular_sound.fire import FireParams, fire_minimize
+from granular_sound.jamming.fire import FireParams, fire_minimize
 import sys; sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
 from lammps_fire import initial_configuration
 from bench_packing import _warm

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from granular_sound.packing import analyse, make_packing
+from granular_sound.jamming.packing import analyse, make_packing
 
-REF1024 = Path(__file__).resolve().parents[2] / "shared" / "data" / "ref1024"
+REF1024 = Path(__file__).resolve().parent / "data" / "ref1024"
 
 
 @pytest.fixture(scope="session")
@@ -25,6 +25,6 @@ def packing1024():
 
 @pytest.fixture(scope="session")
 def ref1024_dir():
-    if not (REF1024 / "packing.xyz").is_file():
-        pytest.skip(f"reference data not found at {REF1024}")
+    """The regression data of tests/data/ref1024 (an independent code's exact answers)."""
+    assert (REF1024 / "packing.xyz").is_file(), f"regression data missing: {REF1024}"
     return REF1024

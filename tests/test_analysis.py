@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from granular_sound.analysis import analyze_runs, read_run
-from granular_sound.correlations import power_spectrum
+from granular_sound.analysis.correlations import power_spectrum
+from granular_sound.analysis.dataset import analyze_runs, read_run
 from granular_sound.errors import InputError
 
 LBOX = 20.0
@@ -333,7 +333,7 @@ def test_groups_sampled_differently(tmp_path):
 
 
 def test_coarse_common_grid_bin_averages(tmp_path, monkeypatch):
-    import granular_sound.analysis as analysis
+    import granular_sound.analysis.dataset as analysis
 
     paths, _ = _mixed_sampling(tmp_path)
     fine, _ = analyze_runs(paths, model="dho")

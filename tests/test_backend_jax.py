@@ -17,14 +17,14 @@ import pytest
 jax = pytest.importorskip("jax", reason="the jax backend needs JAX: "
                           'pip install "granular-sound[jax]"')
 
-from granular_sound import backends  # noqa: E402
-from granular_sound.backends import available_backends, get_backend  # noqa: E402
-from granular_sound.backends_jax import JaxBackend, padded_table  # noqa: E402
-from granular_sound.crystal import crystal_mode, triangular_crystal  # noqa: E402
-from granular_sound.dynamics import estimate_bounds, simulate  # noqa: E402
+from granular_sound.dynamics import backends  # noqa: E402
+from granular_sound.dynamics.backends import available_backends, get_backend  # noqa: E402
+from granular_sound.dynamics.jax_backend import JaxBackend, padded_table  # noqa: E402
+from granular_sound.dynamics.simulation import estimate_bounds, simulate  # noqa: E402
 from granular_sound.errors import InputError  # noqa: E402
-from granular_sound.operators import build_operator  # noqa: E402
-from granular_sound.packing import analyse, make_packing  # noqa: E402
+from granular_sound.jamming.crystal import crystal_mode, triangular_crystal  # noqa: E402
+from granular_sound.jamming.packing import analyse, make_packing  # noqa: E402
+from granular_sound.operators.contact_operator import build_operator  # noqa: E402
 
 SPACING = 0.95
 XY_MODES = [(1, "L", "x"), (1, "T", "x"), (1, "L", "y"), (1, "T", "y")]
@@ -225,7 +225,7 @@ def test_fire_jax_reaches_tolerance(seed, record_property):
 
 
 def test_fire_backend_is_checked():
-    from granular_sound.fire import fire_minimize
+    from granular_sound.jamming.fire import fire_minimize
 
     with pytest.raises(InputError, match="accepted are numba, jax"):
         fire_minimize(np.zeros((4, 2)), np.ones(4), None, backend="cuda-magic")
@@ -233,9 +233,9 @@ def test_fire_backend_is_checked():
 
 def test_fire_jax_unrolled_and_observed():
     """Several iterations per device-loop trip (the GPU default) and an observer."""
-    from granular_sound.fire_jax import fire_minimize
-    from granular_sound.ordering import morton_order
-    from granular_sound.packing import bidisperse_diameters, box_for
+    from granular_sound.geometry.ordering import morton_order
+    from granular_sound.jamming.fire_jax import fire_minimize
+    from granular_sound.jamming.packing import bidisperse_diameters, box_for
 
     diam = bidisperse_diameters(256, 1.4, 0.5)
     box = box_for(diam, 0.9)

@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from granular_sound.cli import main
+from granular_sound.cli.main import main
 
 
 def run(args, capsys):
@@ -38,7 +38,7 @@ def test_info_reports_unjammed(tmp_path, capsys):
 
 
 def test_export_both_formats(packed, tmp_path, capsys):
-    from granular_sound.io import load_configuration
+    from granular_sound.io.formats import load_configuration
 
     for fmt in ("xyz", "gsd"):
         out = tmp_path / f"p.{fmt}"

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from granular_sound.correlations import (
+from granular_sound.analysis.correlations import (
     ensemble_vaf,
     fourier_transform,
     member_vaf,

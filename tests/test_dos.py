@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from granular_sound.cli import main
-from granular_sound.crystal import crystal_matrices, triangular_crystal
-from granular_sound.dos import dos, jackson_kernel, kpm_density
-from granular_sound.io import write_xyz
+from granular_sound.cli.main import main
+from granular_sound.io.formats import write_xyz
+from granular_sound.jamming.crystal import crystal_matrices, triangular_crystal
+from granular_sound.statics.dos import dos, jackson_kernel, kpm_density
 
 SPACING = 0.95
 

@@ -19,10 +19,8 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from granular_sound.box import Box
-from granular_sound.cli import main as cli_main
-from granular_sound.crystal import crystal_matrices, crystal_mode, triangular_crystal
-from granular_sound.dynamics import (
+from granular_sound.cli.main import main as cli_main
+from granular_sound.dynamics.simulation import (
     Integrator,
     default_timestep,
     estimate_bounds,
@@ -30,11 +28,13 @@ from granular_sound.dynamics import (
     simulate,
     stability_limit,
 )
+from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_block
 from granular_sound.errors import InputError
-from granular_sound.io import write_xyz
-from granular_sound.operators import build_operator
-from granular_sound.packing import Packing, analyse
-from granular_sound.waves import as_modes, initial_velocities, mode_block
+from granular_sound.geometry.box import Box
+from granular_sound.io.formats import write_xyz
+from granular_sound.jamming.crystal import crystal_matrices, crystal_mode, triangular_crystal
+from granular_sound.jamming.packing import Packing, analyse
+from granular_sound.operators.contact_operator import build_operator
 
 SPACING = 0.95
 XY_MODES = [(1, "L", "x"), (1, "T", "x"), (1, "L", "y"), (1, "T", "y")]
@@ -123,7 +123,7 @@ def test_stability_limit_and_default_rule():
 # ----------------------------------------------------------------- ref1024 reference data
 @pytest.fixture(scope="module")
 def ref1024(ref1024_dir):
-    from granular_sound.inputs import load_packing
+    from granular_sound.io.loading import load_packing
 
     packing, state = load_packing(ref1024_dir / "packing.xyz")
     ref = json.loads((ref1024_dir / "reference.json").read_text())
@@ -404,7 +404,7 @@ def test_cli_crystal_command(tmp_path):
     out = tmp_path / "c.h5"
     assert cli_main(["crystal", "--nx", "6", "--ny", "4", "--spacing", "0.9", "--out",
                      str(out)]) == 0
-    from granular_sound.io import load_configuration
+    from granular_sound.io.formats import load_configuration
 
     assert load_configuration(out).n == 24
     assert cli_main(["crystal", "--nx", "6", "--ny", "5", "--out", str(tmp_path / "x.h5")]) == 2

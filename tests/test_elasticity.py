@@ -7,14 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from granular_sound.box import Box
-from granular_sound.cli import main
-from granular_sound.crystal import crystal_mode, neighbour_vectors, triangular_crystal
-from granular_sound.elasticity import displacement_gradient_tensor, moduli
-from granular_sound.energy import harmonic_forces
-from granular_sound.fire import fire_minimize
-from granular_sound.io import load_configuration, write_xyz
-from granular_sound.packing import Packing, analyse, make_packing
+from granular_sound.cli.main import main
+from granular_sound.geometry.box import Box
+from granular_sound.io.formats import load_configuration, write_xyz
+from granular_sound.jamming.crystal import crystal_mode, neighbour_vectors, triangular_crystal
+from granular_sound.jamming.fire import fire_minimize
+from granular_sound.jamming.forces import harmonic_forces
+from granular_sound.jamming.packing import Packing, analyse, make_packing
+from granular_sound.statics.elasticity import displacement_gradient_tensor, moduli
 
 SPACING = 0.95
 
@@ -35,7 +35,7 @@ def disordered():
 
 @pytest.fixture(scope="module")
 def ref1024(ref1024_dir):
-    """The reference packing of ../shared/data/ref1024 (skipped where it is absent)."""
+    """The reference packing of tests/data/ref1024 and its exact answers."""
     ref = json.loads((ref1024_dir / "reference.json").read_text())
     return load_configuration(ref1024_dir / "packing.xyz"), ref
 

@@ -5,13 +5,13 @@ the periodic boundary, in the chunk tails, and in row-by-row groups."""
 import numpy as np
 import pytest
 
-from granular_sound import fire
-from granular_sound.box import Box
-from granular_sound.energy import harmonic_forces_kernel
-from granular_sound.fire_forces import NOWRAP, ROWS, WRAP, force_chunk, group_layout
-from granular_sound.neighbors import build_neighbor_list
-from granular_sound.packing import bidisperse_diameters, box_for
-from granular_sound.simd import slp_vectorize
+from granular_sound.accel.flags import slp_vectorize
+from granular_sound.geometry.box import Box
+from granular_sound.jamming import fire
+from granular_sound.jamming.fire_forces import NOWRAP, ROWS, WRAP, force_chunk, group_layout
+from granular_sound.jamming.forces import harmonic_forces_kernel
+from granular_sound.jamming.neighbors import build_neighbor_list
+from granular_sound.jamming.packing import bidisperse_diameters, box_for
 
 SKIN = 0.3
 

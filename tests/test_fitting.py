@@ -5,8 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from granular_sound.errors import InputError
-from granular_sound.fitting import (
+from granular_sound.analysis.fitting import (
     fit_vaf,
     gamma_over_omega3,
     ioffe_regel,
@@ -15,6 +14,7 @@ from granular_sound.fitting import (
     power_law_exponent,
     vaf_model,
 )
+from granular_sound.errors import InputError
 
 T = np.arange(0.0, 200.0, 0.1)
 
@@ -58,7 +58,7 @@ def test_paper_model_bias_on_dho_grows_with_damping():
         bias.append(abs(res.omega - 1.0))
     assert np.all(np.diff(bias) > 0)
     assert bias[0] < 1e-3
-    assert bias[-1] > 0.05  # O(Gamma/Omega) at the IR limit, as PHYSICS.md warns
+    assert bias[-1] > 0.05  # O(Gamma/Omega) at the IR limit, as docs/PHYSICS.md warns
 
 
 def test_default_window_ends_at_five_percent_envelope():

@@ -10,7 +10,7 @@ import pytest
 from numba import njit
 from numba.core.errors import TypingError
 
-from granular_sound.intrinsics import fma, prefetch, store_fence, store_nt2
+from granular_sound.accel.intrinsics import fma, prefetch, store_fence, store_nt2
 
 
 @njit(cache=False)

@@ -2,20 +2,20 @@ import h5py
 import numpy as np
 import pytest
 
-from granular_sound.box import Box
 from granular_sound.errors import InputError
-from granular_sound.io import (
+from granular_sound.geometry.box import Box
+from granular_sound.io.formats import (
     load_configuration,
     save_packing,
     write_gsd,
     write_xyz,
 )
-from granular_sound.packing import Packing, analyse
+from granular_sound.jamming.packing import Packing, analyse
 
 
 @pytest.fixture(scope="module")
 def rect_packing():
-    from granular_sound.packing import make_packing
+    from granular_sound.jamming.packing import make_packing
 
     return make_packing(150, seed=2, aspect_ratio=1.5)
 

@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from granular_sound import kernels
-from granular_sound.backends import NumbaBackend, get_backend
+from granular_sound.dynamics import kernels
+from granular_sound.dynamics.backends import NumbaBackend, get_backend
 from granular_sound.errors import InputError
-from granular_sound.operators import build_operator
+from granular_sound.operators import products
+from granular_sound.operators.contact_operator import build_operator
+
+# the benchmarks' own kernels (benchmarks/probes.py), checked here so their figures mean something
+_spec = importlib.util.spec_from_file_location(
+    "probes", Path(__file__).resolve().parents[1] / "benchmarks" / "probes.py")
+probes = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(probes)
 
 
 def dense_d_b(packing, state, active):
@@ -36,7 +46,7 @@ def dense_d_b(packing, state, active):
 
 @pytest.fixture(scope="module")
 def system(ref1024_dir):
-    from granular_sound.inputs import load_packing
+    from granular_sound.io.loading import load_packing
 
     packing, state = load_packing(ref1024_dir / "packing.xyz")
     assert state.n_rattlers >= 1  # the reference packing has a rattler to exclude
@@ -53,7 +63,7 @@ def test_force_block_matches_dense(system, exclude):
     q = rng.standard_normal((op.n, 2, nb))
     v = rng.standard_normal((op.n, 2, nb))
     out = np.empty_like(q)
-    kernels.force_block(op.offsets, op.neighbors, op.nx, op.ny, op.a, eta, q, v, out)
+    products.force_block(op.offsets, op.neighbors, op.nx, op.ny, op.a, eta, q, v, out)
     expect = -(d @ q.reshape(2 * op.n, nb)) - eta * (b @ v.reshape(2 * op.n, nb))
     scale = np.abs(expect).max()
     np.testing.assert_allclose(out.reshape(2 * op.n, nb), expect, atol=1e-13 * scale, rtol=0)
@@ -62,8 +72,8 @@ def test_force_block_matches_dense(system, exclude):
     kyy = op.ny**2 - op.a * op.nx**2
     kxy = (1 + op.a) * op.nx * op.ny
     out_k = np.empty_like(q)
-    kernels.force_block_k(op.offsets, op.neighbors, kxx, kxy, kyy, op.nx, op.ny, eta, q, v,
-                          out_k)
+    probes.force_block_k(op.offsets, op.neighbors, kxx, kxy, kyy, op.nx, op.ny, eta, q, v,
+                         out_k)
     np.testing.assert_allclose(out_k, out, atol=1e-13 * scale, rtol=0)
     # the dense reference itself: symmetric, rows sum to zero (translations cost nothing)
     assert np.abs(d - d.T).max() < 1e-14
@@ -76,8 +86,8 @@ def test_apply_d_and_b_shapes(system):
     d, b = dense_d_b(packing, state, op.active)
     rng = np.random.default_rng(2)
     q = rng.standard_normal((op.n, 2))
-    np.testing.assert_allclose(kernels.apply_d(op, q).ravel(), d @ q.ravel(), atol=1e-12)
-    np.testing.assert_allclose(kernels.apply_b(op, q, 0.5).ravel(), 0.5 * b @ q.ravel(),
+    np.testing.assert_allclose(products.apply_d(op, q).ravel(), d @ q.ravel(), atol=1e-12)
+    np.testing.assert_allclose(products.apply_b(op, q, 0.5).ravel(), 0.5 * b @ q.ravel(),
                                atol=1e-12)
 
 
@@ -103,8 +113,8 @@ def test_fused_steps_match_textbook_scheme(system, eta):
     packing, state = system
     op = build_operator(packing, state)
     d, b = dense_d_b(packing, state, op.active)
-    from granular_sound.dynamics import Integrator
-    from granular_sound.waves import initial_velocities, mode_block, mode_product
+    from granular_sound.dynamics.simulation import Integrator
+    from granular_sound.dynamics.waves import initial_velocities, mode_block, mode_product
 
     modes = mode_product([1, 3], ["L", "T"], ["x"])
     k, e = mode_block(packing.box, modes)
@@ -149,8 +159,8 @@ def _assert_lean_equals_recording(packing, op, modes, eta, steps, then=0):
     """Run the same modes twice: every step a record step (the block kernel ``_vv_chunk``)
     and no record step (the lean kernels), ``steps`` steps and, if ``then``, ``then`` more
     ending in one record. State, dissipated energy and record must be bitwise equal."""
-    from granular_sound.dynamics import Integrator
-    from granular_sound.waves import initial_velocities, mode_block
+    from granular_sound.dynamics.simulation import Integrator
+    from granular_sound.dynamics.waves import initial_velocities, mode_block
 
     k, e = mode_block(packing.box, modes)
     r0 = packing.positions[op.active]
@@ -180,7 +190,7 @@ def test_lean_steps_bitwise_equal_to_recording_steps(packing1024, nb, eta):
     of four and a pair (``_row_lane2``), nb = 15 three groups of four, a pair and a lane;
     nb = 8 and 16 take groups of eight (``_row_lane8``)."""
     packing, state = packing1024  # made here, so this runs without the reference data
-    from granular_sound.waves import mode_product
+    from granular_sound.dynamics.waves import mode_product
 
     modes = mode_product([1, 2, 3, 4], ["L", "T"], ["x", "y"])[:nb]
     _assert_lean_equals_recording(packing, build_operator(packing, state), modes, eta,
@@ -194,8 +204,8 @@ def test_non_temporal_one_vector_steps_bitwise_equal(eta):
     the state of recording steps, like the cached path below that size. A 512 x 1024
     crystal (2^19 disks, in a disordered order so that rows gather far away), an odd
     number of steps (the state ends in the spare buffers)."""
-    from granular_sound.crystal import triangular_crystal
-    from granular_sound.waves import mode_product
+    from granular_sound.dynamics.waves import mode_product
+    from granular_sound.jamming.crystal import triangular_crystal
 
     packing = triangular_crystal(512, 1024, spacing=0.95)
     perm = np.random.default_rng(3).permutation(packing.n)
@@ -232,7 +242,7 @@ def _raw_steps(data, eta, h, q, vp, w, steps, sample_every, half):
 def test_tiled_packing_stays_in_equilibrium(packing1024):
     """Packing.tiled: tx * ty copies, the same contacts per disk and the same (tiny)
     largest force, Morton order (neighbours near in index); bad tile counts refused."""
-    from granular_sound.packing import analyse
+    from granular_sound.jamming.packing import analyse
 
     packing, state = packing1024
     big = packing.tiled(2, 3)
@@ -295,8 +305,8 @@ def test_half_list_steps_equal_full_list_steps(packing1024, every, eta):
 def test_serial_and_parallel_bitwise_equal(system):
     packing, state = system
     op = build_operator(packing, state)
-    from granular_sound.dynamics import Integrator
-    from granular_sound.waves import initial_velocities, mode_block, mode_product
+    from granular_sound.dynamics.simulation import Integrator
+    from granular_sound.dynamics.waves import initial_velocities, mode_block, mode_product
 
     modes = mode_product([2], ["L", "T"], ["x", "y"])
     k, e = mode_block(packing.box, modes)
@@ -330,9 +340,9 @@ def test_fourier_block_and_dot_match_numpy():
 
 def test_stream_kernels():
     a = np.zeros(10)
-    kernels.stream_triad(a, np.ones(10), np.full(10, 2.0), 3.0)
+    probes.stream_triad(a, np.ones(10), np.full(10, 2.0), 3.0)
     assert np.all(a == 7.0)
-    kernels.stream_copy(a, np.ones(10))
+    probes.stream_copy(a, np.ones(10))
     assert np.all(a == 1.0)
 
 

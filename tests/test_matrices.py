@@ -6,22 +6,22 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from granular_sound.box import Box
-from granular_sound.cli import main
-from granular_sound.crystal import crystal_matrices, triangular_crystal
-from granular_sound.energy import harmonic_forces, harmonic_forces_kernel
-from granular_sound.io import save_packing, write_xyz
-from granular_sound.kernels import apply_b, apply_d
-from granular_sound.matrices import (
+from granular_sound.cli.main import main
+from granular_sound.geometry.box import Box
+from granular_sound.io.formats import save_packing, write_xyz
+from granular_sound.jamming.crystal import crystal_matrices, triangular_crystal
+from granular_sound.jamming.forces import harmonic_forces, harmonic_forces_kernel
+from granular_sound.jamming.neighbors import neighbor_list
+from granular_sound.jamming.packing import Packing, analyse, make_packing
+from granular_sound.operators.contact_operator import build_operator
+from granular_sound.operators.matrices import (
     build_matrices,
     damping_matrix,
     hessian_matrix,
     load_matrices,
     save_matrices,
 )
-from granular_sound.neighbors import neighbor_list
-from granular_sound.operators import build_operator
-from granular_sound.packing import Packing, analyse, make_packing
+from granular_sound.operators.products import apply_b, apply_d
 
 
 @pytest.fixture(scope="module")

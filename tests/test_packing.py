@@ -1,13 +1,13 @@
 import numpy as np
 import pytest
 
-from granular_sound.box import Box
-from granular_sound.contacts import Contacts, coordination, find_contacts, find_rattlers
-from granular_sound.crystal import triangular_crystal
-from granular_sound.energy import harmonic_energy_naive, harmonic_forces
 from granular_sound.errors import InputError
-from granular_sound.fire import fire_minimize
-from granular_sound.packing import MinimizationFailed, analyse, make_packing
+from granular_sound.geometry.box import Box
+from granular_sound.jamming.contacts import Contacts, coordination, find_contacts, find_rattlers
+from granular_sound.jamming.crystal import triangular_crystal
+from granular_sound.jamming.fire import fire_minimize
+from granular_sound.jamming.forces import harmonic_energy_naive, harmonic_forces
+from granular_sound.jamming.packing import MinimizationFailed, analyse, make_packing
 
 
 def naive_forces(pos, diam, box):
@@ -27,8 +27,8 @@ def test_area_fraction_includes_pi(packing256):
 
 
 def test_paper_box_sizes_follow_erratum():
-    # PHYSICS.md: N = 2048 gives L = 42.86, so 2 * 2 pi / L = 0.293 (the paper's k ~ 0.29)
-    from granular_sound.packing import bidisperse_diameters, box_for
+    # docs/PHYSICS.md: N = 2048 gives L = 42.86, so 2 * 2 pi / L = 0.293 (the paper's k ~ 0.29)
+    from granular_sound.jamming.packing import bidisperse_diameters, box_for
 
     box = box_for(bidisperse_diameters(2048, 1.4, 0.5), 0.9)
     assert box.lx == pytest.approx(42.86, abs=0.01)
@@ -95,7 +95,7 @@ def test_forces_are_minus_energy_gradient():
 def test_cell_list_equals_brute_force(lx, ly, parallel):
     """Boxes of 3, 4 and many cells a side; positions given outside the box (the list must
     not depend on the periodic image they are given in); serial and parallel scans."""
-    from granular_sound.neighbors import build_neighbor_list
+    from granular_sound.jamming.neighbors import build_neighbor_list
 
     rng = np.random.default_rng(2)
     box = Box(lx, ly)
@@ -189,8 +189,8 @@ def test_skin_shrinks_to_fit_a_small_box():
     (side 2.99 < 2 (d_max + skin) = 3.23); the skin shrinks to half the room the minimum
     image leaves, the packing is made and is in force balance. A box too small for any
     skin (a side below 2 d_max) is refused."""
-    from granular_sound.fire import FireParams
-    from granular_sound.neighbors import fitted_skin
+    from granular_sound.jamming.fire import FireParams
+    from granular_sound.jamming.neighbors import fitted_skin
 
     diam = np.array([1.0, 1.4]) / 1.2
     assert fitted_skin(0.45, Box(10.0, 10.0), diam) == 0.45

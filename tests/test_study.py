@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from granular_sound.study import reproduce, run_path, task_list
-from granular_sound.study_config import preset
+from granular_sound.study.config import preset
+from granular_sound.study.layout import run_path
+from granular_sound.study.tasks import reproduce, task_list
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +104,7 @@ def test_other_config_in_same_folder_refused(tiny):
 
 
 def test_block_times_rule():
-    from granular_sound.study import block_times
+    from granular_sound.study.tasks import block_times
 
     cfg = preset("paper").to_dict()
     k = 2 * math.pi / 1371.5

@@ -1,8 +1,8 @@
 import pytest
 
-from granular_sound.cli import main
+from granular_sound.cli.main import main
 from granular_sound.errors import InputError
-from granular_sound.study_config import PRESETS, StudyConfig, preset
+from granular_sound.study.config import PRESETS, StudyConfig, preset
 
 
 @pytest.mark.parametrize("name", list(PRESETS))
@@ -19,7 +19,7 @@ def test_presets_match_the_issue():
     assert preset("paper").k_indices[0] == 1  # k_min = 2 pi / L
     assert min(preset("paper").eps) == 0.0 and max(preset("paper").eps) == 1.0
     # every preset includes the wave index nearest the paper's k ~ 2.93 (Fig. 2)
-    from granular_sound.packing import bidisperse_diameters, box_for
+    from granular_sound.jamming.packing import bidisperse_diameters, box_for
 
     for cfg in PRESETS.values():
         lx = box_for(bidisperse_diameters(cfg.n, 1.4, 0.5), 0.9).lx

@@ -5,10 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from granular_sound.box import Box
-from granular_sound.crystal import triangular_crystal
-from granular_sound.errors import InputError
-from granular_sound.waves import (
+from granular_sound.dynamics.waves import (
     Mode,
     as_modes,
     check_mode,
@@ -21,6 +18,9 @@ from granular_sound.waves import (
     polarisation_vector,
     unit_vectors,
 )
+from granular_sound.errors import InputError
+from granular_sound.geometry.box import Box
+from granular_sound.jamming.crystal import triangular_crystal
 
 
 def test_wave_vectors_and_nyquist_limit():

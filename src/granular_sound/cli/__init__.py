@@ -1,0 +1,1 @@
+"""The command line ``granular-sound`` (typer): a thin layer over the library."""

@@ -1,0 +1,5 @@
+"""``python -m granular_sound.cli``: the same as the ``granular-sound`` command."""
+
+from granular_sound.cli.main import main
+
+main()

@@ -1,0 +1,136 @@
+"""``simulate`` (standing waves, Eq. (1)) and ``crystal`` (the exact test configuration)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from granular_sound.errors import InputError
+from granular_sound.io.atomic import check_writable
+
+
+def _split(text: str, name: str) -> list[str]:
+    items = [t.strip() for t in str(text).split(",") if t.strip()]
+    if not items:
+        raise InputError(f"{name} {text!r}: give at least one value (comma-separated)")
+    return items
+
+
+def _ints(text: str, name: str) -> list[int]:
+    out = []
+    for t in _split(text, name):
+        try:
+            out.append(int(t))
+        except ValueError:
+            raise InputError(f"{name} {t!r}: must be an integer") from None
+    return out
+
+
+def _floats(text: str, name: str) -> list[float]:
+    out = []
+    for t in _split(text, name):
+        try:
+            out.append(float(t))
+        except ValueError:
+            raise InputError(f"{name} {t!r}: must be a number") from None
+    return out
+
+
+def simulate(
+    packing: Annotated[Path, typer.Argument(help="packing: package HDF5, GSD or extended XYZ")],
+    out: Annotated[Path, typer.Option("--out", help="run file (netCDF, docs/FORMATS.md)")],
+    eps: float = typer.Option(..., "--eps", help="inelasticity eps = eta_n/sqrt(m k_n) >= 0"),
+    k_index: str = typer.Option(..., "--k-index", help="k indices n >= 1, k = 2 pi n/L (1,2,..)"),
+    pol: str = typer.Option("L,T", "--pol", help="polarisations: L, T or L,T"),
+    direction: str = typer.Option("x", "--dir", help="axes of k: x, y or x,y"),
+    t_max: float = typer.Option(..., "--t-max", help="duration (t0)"),
+    dt: float = typer.Option(None, "--dt", help="time step (t0); default from omega_max"),
+    sample_every: int = typer.Option(None, "--sample-every", help="steps between records"),
+    amplitude: float = typer.Option(1e-3, "--amplitude", help="|A| (d0/t0)"),
+    fixed_positions: bool = typer.Option(False, "--fixed-positions",
+                                         help="Fourier transform at r_i(0), not r_i(0)+u_i(t)"),
+    resume: bool = typer.Option(False, "--resume", help="continue from OUT.ckpt"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing OUT"),
+    keep_rattlers: bool = typer.Option(False, "--keep-rattlers",
+                                       help="keep rattlers in the dynamics"),
+    no_progress: bool = typer.Option(False, "--no-progress", help="no progress bar"),
+    backend: str = typer.Option("numba", "--backend", help="kernel backend"),
+    snapshot_times: str = typer.Option("", "--snapshot-times",
+                                       help="times (t0) of full velocity snapshots, e.g. 0,50"),
+    checkpoint_interval: float = typer.Option(300.0, "--checkpoint-interval", hidden=True),
+    chunk_steps: int = typer.Option(None, "--chunk-steps", hidden=True),
+) -> None:
+    """Integrate m q'' = -D q - B q' for the standing waves k x pol x dir (one block)."""
+    from granular_sound.dynamics.backends import get_backend
+    from granular_sound.dynamics.simulation import simulate as run_simulation
+    from granular_sound.dynamics.simulation import validate_run_parameters
+    from granular_sound.dynamics.waves import check_mode, mode_product
+    from granular_sound.io.formats import load_configuration
+    from granular_sound.io.loading import load_packing
+
+    modes = mode_product(_ints(k_index, "--k-index"), _split(pol, "--pol"),
+                         _split(direction, "--dir"))
+    snaps = _floats(snapshot_times, "--snapshot-times") if snapshot_times.strip() else []
+    validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snaps)
+    get_backend(backend)
+    if out.exists() and not (overwrite or resume):
+        raise InputError(f"output {str(out)!r} exists: pass --overwrite to replace it or "
+                         "--resume to continue its run")
+    check_writable(out, True)
+    if checkpoint_interval < 0:
+        raise InputError(f"--checkpoint-interval {checkpoint_interval!r}: must be >= 0 (s)")
+    config = load_configuration(packing)
+    for m in modes:  # the wave vectors need only the box: check them before any relaxation
+        check_mode(m, config.box, config.n)
+
+    def echo(msg: str) -> None:
+        typer.echo(msg, err=True)
+
+    pk, state = load_packing(packing, echo=echo)
+    ds = run_simulation(pk, state, eps, modes, t_max, dt=dt, sample_every=sample_every,
+                        amplitude=amplitude, fixed_positions=fixed_positions,
+                        exclude_rattlers=not keep_rattlers, out=out, resume=resume,
+                        overwrite=overwrite, progress=not no_progress, backend=backend,
+                        snapshot_times=snaps, checkpoint_interval=checkpoint_interval,
+                        chunk_steps=chunk_steps, packing_path=str(packing), echo=echo)
+    a = ds.attrs
+    typer.echo(f"wrote {out}: {ds.sizes['mode']} modes, {ds.sizes['time']} records, eps = "
+               f"{a['eps']:g}, dt = {a['dt']:.4g}, {a['n_steps']} steps, N_active = "
+               f"{a['n_active']} ({a['n_rattlers']} rattlers "
+               f"{'excluded' if a['rattlers_excluded'] else 'kept'})")
+
+
+def crystal(
+    out: Annotated[Path, typer.Option("--out", help="output: .xyz/.extxyz or .h5/.hdf5")],
+    nx: int = typer.Option(..., "--nx", help="disks per row (>= 3)"),
+    ny: int = typer.Option(..., "--ny", help="rows (even, >= 4)"),
+    spacing: float = typer.Option(0.95, "--spacing", help="lattice spacing a_l < diameter (d0)"),
+    diameter: float = typer.Option(1.0, "--diameter", help="disk diameter (d0)"),
+    overwrite: bool = typer.Option(True, "--overwrite/--no-overwrite"),
+) -> None:
+    """Write the compressed triangular crystal (an exact test of the dynamics)."""
+    from granular_sound.geometry.box import Box
+    from granular_sound.io.formats import save_packing, write_xyz
+    from granular_sound.jamming.crystal import triangular_crystal
+    from granular_sound.jamming.packing import Packing
+
+    suffix = out.suffix.lower()
+    if suffix not in (".xyz", ".extxyz", ".h5", ".hdf5"):
+        raise InputError(f"--out {str(out)!r}: write the crystal as extended XYZ (.xyz, "
+                         ".extxyz) or HDF5 (.h5, .hdf5)")
+    check_writable(out, overwrite)
+    packing = triangular_crystal(nx, ny, spacing, diameter)
+    # NOTE: the crystal's box lengths are numpy scalars, whose repr() io.write_xyz would
+    # write as "np.float64(...)"; plain floats keep the Lattice= line readable.
+    packing = Packing(packing.positions, packing.diameters,
+                      Box(float(packing.box.lx), float(packing.box.ly)), packing.metadata)
+    (write_xyz if suffix in (".xyz", ".extxyz") else save_packing)(out, packing)
+    typer.echo(f"wrote {out}: triangular crystal {nx} x {ny} = {packing.n} disks, box "
+               f"{packing.box.lx:.6g} x {packing.box.ly:.6g}, phi = {packing.phi:.6f}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command()(simulate)
+    app.command()(crystal)

@@ -1,0 +1,69 @@
+"""The command line: ``granular-sound COMMAND ...`` (typer).
+
+Each command is a thin layer over the library; bad input raises InputError, which is
+printed on one line (no traceback) with exit status 2 before any work starts.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from granular_sound.cli import (
+    analysis_commands,
+    dynamics_commands,
+    matrix_commands,
+    packing_commands,
+    study_commands,
+)
+from granular_sound.errors import InputError
+
+app = typer.Typer(
+    name="granular-sound",
+    help="Sound damping in jammed frictionless granular packings (Saitoh & Mizuno).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+for _commands in (packing_commands, matrix_commands, dynamics_commands, analysis_commands,
+                  study_commands):
+    _commands.register(app)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the app, turning InputError into a one-line message and exit 2."""
+    try:
+        rv = app(args=argv, standalone_mode=False)
+        if isinstance(rv, int) and rv:
+            return _exit(rv)
+    except InputError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        return _exit(2)
+    except typer.Exit as exc:
+        return _exit(exc.exit_code)
+    except (typer.Abort, KeyboardInterrupt):
+        typer.echo("interrupted", err=True)
+        return _exit(130)
+    except Exception as exc:
+        # usage errors of typer's click layer (bad option values, missing options)
+        if hasattr(exc, "format_message") and hasattr(exc, "exit_code"):
+            hint = ""
+            param = getattr(exc, "param", None)
+            if param is not None and getattr(param, "opts", None):
+                hint = f"{'/'.join(param.opts)}: "
+            typer.echo(f"error: {hint}{exc.format_message()}", err=True)
+            return _exit(2)
+        raise
+    return _exit(0)
+
+
+def _exit(code: int) -> int:
+    if __name__ == "__main__" or sys.argv and sys.argv[0].endswith("granular-sound"):
+        sys.exit(code)
+    return code
+
+
+if __name__ == "__main__":
+    main()

@@ -1,1 +1,0 @@
-"""Command-line commands, one module per part of the pipeline; each has ``register(app)``."""

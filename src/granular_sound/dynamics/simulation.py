@@ -1,0 +1,755 @@
+"""Linear dynamics of standing waves: Eq. (1) of the paper, m q'' = -D q - B q'.
+
+Initial conditions (Eq. (3)): q(0) = 0, q_dot_i(0) = A sin(k . r_i(0)), for a *block* of
+modes (k x polarisation x direction) advanced together, the block index innermost in the
+state arrays [n, 2, nb] so one pass over the contact data serves every mode. Recorded
+every ``sample_every`` steps: the Fourier velocities u_L(k, t), u_T(k, t) of Eq. (5) (not
+the trajectory), the kinetic and potential energies and the dissipated energy, into the
+run file of docs/FORMATS.md. Units d0 = m = k_n = 1 (t0 = 1), eps = eta_n.
+
+Integrator
+----------
+Velocity Verlet in which the damping force of the new step uses the predicted velocity
+vp_{n+1} = v_n + dt a_n:
+
+    q_{n+1} = q_n + dt v_n + dt^2/2 a_n
+    a_{n+1} = -D q_{n+1} - B vp_{n+1}
+    v_{n+1} = v_n + dt/2 (a_n + a_{n+1})
+
+with a_0 = -B v_0 (exact, q_0 = 0). At eps = 0 it is velocity Verlet: symplectic, and for
+this linear system it conserves exactly the quadratic "shadow" energy
+E~ = |v|^2/2 + q.D q/2 - dt^2/8 |D q|^2 (recorded as ``shadow_energy``), so the energy
+E = |v|^2/2 + q.D q/2 only oscillates, by O((omega dt)^2), without drift. For eps > 0 the
+predicted velocity differs from v_{n+1} by O(dt^2), so the scheme stays second order with
+one force evaluation per step. It is run in the equivalent half-step form of
+``kernels.vv_steps`` (w_{n+1/2} = v_n + dt/2 a_n), which needs one contact pass per step
+and stores no acceleration. The dissipated energy W(t) = int_0^t vp.B vp dt is accumulated
+by the trapezoid rule at every step, so E(0) - E(t) = W(t) + O(dt^2) (``dissipated_energy``).
+
+Time step
+---------
+omega_max = sqrt(lambda_max(D)) and beta_max = eps lambda_max(B/eta_n) are estimated by
+Lanczos iteration (40 matrix-free products from a fixed random start, deterministic).
+The stability limit dt_lim is the largest dt for which the scalar version of the scheme,
+x'' = -lambda x - beta x', is stable for every (lambda, beta) = s (lambda_max, beta_max),
+0 < s <= 1, and for (lambda_max, 0), (0, beta_max): it is 2/omega_max at eps = 0 and 1/beta
+for a purely damped mode. A dt above dt_lim is refused. The default is
+
+    dt = min(0.1 * 2/omega_max, 0.25 * dt_lim), rounded down to 3 significant digits,
+
+i.e. omega_max dt = 0.2 at small eps: the phase error of a mode of frequency Omega after
+time t is ~ Omega t (Omega dt)^2 / 24 (2e-4 at Omega = 1 after one period; the VAFs of
+ref1024 at dt = 0.083 are within 3e-4 of the exact ones up to t = 150). At eps = 0 the
+energy E = E~ + dt^2/8 |D q|^2 oscillates by at most (omega_max dt)^2/4 = 1e-2 relative
+(measured 2e-4 - 5e-4: the excited low-k energy leaks only slowly to high frequencies) and
+does not drift: E~ is conserved to 3e-14 relative over 1e5 steps (tests/test_dynamics.py).
+A relative energy error of 1e-8 in E itself would need omega_max dt ~ 2e-4, i.e. 1000
+times more steps, and buys nothing for the VAFs. The default
+``sample_every`` puts the Nyquist frequency of the records at twice omega_max:
+sample_every = max(1, floor(pi / (2 omega_max dt))).
+
+Checkpoints and resume
+----------------------
+Every ``checkpoint_interval`` seconds (and on SIGINT/SIGTERM, at the end of the current
+chunk of steps) the full state (q, vp, w, the
+dissipation accumulators, the step), the records so far and a fingerprint of the run
+parameters and the packing identity are written atomically to the checkpoint file
+(default ``OUT.ckpt``), together with a partial run file (``complete = 0``). A resumed run
+continues from the checkpoint and gives bitwise the same records as an uninterrupted run:
+the kernels' reductions have a fixed order, independent of the number of threads and of how
+the steps are grouped into calls.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import numbers
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import xarray as xr
+
+from granular_sound.dynamics import kernels
+from granular_sound.dynamics.backends import StepState, get_backend
+from granular_sound.dynamics.waves import (
+    DEFAULT_AMPLITUDE,
+    Mode,
+    as_modes,
+    check_mode,
+    initial_velocities,
+    mode_block,
+)
+from granular_sound.errors import InputError, IntegrationDiverged
+from granular_sound.io.atomic import atomic_path, check_writable
+from granular_sound.jamming.packing import Packing, PackingState, analyse
+from granular_sound.operators.contact_operator import ContactOperator, build_operator
+from granular_sound.version import __version__
+
+__all__ = [
+    "INTEGRATOR",
+    "SpectralBounds",
+    "Integrator",
+    "estimate_bounds",
+    "lanczos_max",
+    "stability_limit",
+    "default_timestep",
+    "default_sample_every",
+    "validate_run_parameters",
+    "simulate",
+    "open_run",
+    "RUN_FORMAT",
+    "RUN_FORMAT_VERSION",
+]
+
+INTEGRATOR = ("velocity Verlet, damping force at the predicted velocity v_n + dt a_n "
+              "(second order; symplectic at eps = 0)")
+RUN_FORMAT = "granular-sound run"
+RUN_FORMAT_VERSION = 1
+CHECKPOINT_FORMAT = "granular-sound checkpoint"
+SAFETY_UNDAMPED = 0.1  # dt <= 0.1 * 2/omega_max
+SAFETY_DAMPED = 0.25  # dt <= 0.25 * dt_lim
+LANCZOS_ITERATIONS = 40
+
+
+# ------------------------------------------------------------------ spectral bounds, dt
+def lanczos_max(apply: Callable[[np.ndarray], np.ndarray], shape: tuple, dot,
+                iterations: int = LANCZOS_ITERATIONS, seed: int = 0) -> float:
+    """Largest eigenvalue of a symmetric operator by plain Lanczos (a Ritz value <= lambda_max).
+
+    ``apply`` maps an array of ``shape`` to one of the same shape; ``dot`` returns the
+    per-column inner products (deterministic kernels, so the estimate does not depend on
+    the number of threads). No reorthogonalisation: that only duplicates Ritz values, it
+    does not spoil the extreme one.
+    """
+    rng = np.random.default_rng(seed)
+    v = rng.standard_normal(shape)
+    v /= math.sqrt(float(dot(v, v)[0]))
+    v_prev = np.zeros(shape)
+    alphas, betas = [], []
+    beta = 0.0
+    for _ in range(iterations):
+        w = apply(v) - beta * v_prev
+        alpha = float(dot(w, v)[0])
+        w -= alpha * v
+        beta = math.sqrt(max(float(dot(w, w)[0]), 0.0))
+        alphas.append(alpha)
+        if beta <= 1e-14 * max(abs(alpha), 1.0):
+            break
+        betas.append(beta)
+        v_prev, v = v, w / beta
+    m = len(alphas)
+    t = np.diag(alphas) + np.diag(betas[: m - 1], 1) + np.diag(betas[: m - 1], -1)
+    return float(np.linalg.eigvalsh(t)[-1])
+
+
+@dataclass(frozen=True)
+class SpectralBounds:
+    """lambda_max(D) (k_n/m), beta_max = eps lambda_max(B/eta_n) (1/t0), and dt_lim (t0)."""
+
+    lambda_max: float
+    beta_max: float
+    eps: float
+
+    @property
+    def omega_max(self) -> float:
+        return math.sqrt(max(self.lambda_max, 0.0))
+
+    @property
+    def dt_limit(self) -> float:
+        return stability_limit(self.lambda_max, self.beta_max)
+
+    @property
+    def dt_default(self) -> float:
+        return default_timestep(self.lambda_max, self.beta_max)
+
+
+def estimate_bounds(op: ContactOperator, eps: float, backend="numba",
+                    iterations: int = LANCZOS_ITERATIONS) -> SpectralBounds:
+    """Lanczos estimates of lambda_max(D) and eps lambda_max(B/eta_n) (matrix-free)."""
+    be = get_backend(backend)
+    data = be.prepare(op, np.zeros((op.n, 2)))
+    shape = (op.n, 2, 1)
+    zero = be.asarray(np.zeros(shape))
+
+    def dot(x, y):
+        return be.dot(be.asarray(x), be.asarray(y))
+
+    def apply_d(x):
+        return -be.to_host(be.force(data, 0.0, be.asarray(x), zero))
+
+    def apply_b(x):
+        return -be.to_host(be.force(data, 1.0, zero, be.asarray(x)))
+
+    if op.n == 0 or len(op.neighbors) == 0:
+        raise InputError("the packing has no contacts between active particles: no dynamics")
+    lam = lanczos_max(apply_d, shape, dot, iterations)
+    beta = eps * lanczos_max(apply_b, shape, dot, iterations) if eps > 0 else 0.0
+    return SpectralBounds(lam, beta, float(eps))
+
+
+def _amplification(h: float, lam: float, beta: float) -> np.ndarray:
+    """One step of the scheme for x'' = -lam x - beta x', state (x_p, vp_p, w_{p-1/2})."""
+    a = np.array([-lam, -beta, 0.0])
+    w = np.array([0.0, 0.0, 1.0]) + h * a
+    x = np.array([1.0, 0.0, 0.0]) + h * w
+    vp = w + 0.5 * h * a
+    return np.array([x, vp, w])
+
+
+def _stable(h: float, lam: float, beta: float) -> bool:
+    return float(np.abs(np.linalg.eigvals(_amplification(h, lam, beta))).max()) <= 1.0 + 1e-12
+
+
+def _scalar_limit(lam: float, beta: float) -> float:
+    hi = min(2.0 / math.sqrt(lam) if lam > 0 else math.inf, 1.0 / beta if beta > 0 else math.inf)
+    hi = 1.0001 * hi if math.isfinite(hi) else 1e6
+    lo = 0.0
+    while _stable(hi, lam, beta):  # NOTE: the bounds above are exact at the corners
+        lo, hi = hi, 2.0 * hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _stable(mid, lam, beta) else (lo, mid)
+    return lo
+
+
+def stability_limit(lambda_max: float, beta_max: float) -> float:
+    """Largest stable dt (t0) of the scheme for the modes bounded by (lambda_max, beta_max).
+
+    Exactly 2/omega_max at beta_max = 0 and 1/beta_max at lambda_max = 0; in between the
+    minimum over the scalar modes s (lambda_max, beta_max), 0 < s <= 1, and the corners.
+    (D and B do not commute, so for eps > 0 this is an estimate; B is close to eps times
+    the contact part of D, which puts the stiffest modes near that line.)
+    """
+    pairs = [(lambda_max, 0.0), (0.0, beta_max)]
+    if beta_max > 0:
+        pairs += [(s * lambda_max, s * beta_max) for s in np.linspace(0.05, 1.0, 20)]
+    limits = [_scalar_limit(lam, b) for lam, b in pairs if lam > 0 or b > 0]
+    return float(min(limits)) if limits else math.inf
+
+
+def _floor_sig(x: float, digits: int = 3) -> float:
+    e = math.floor(math.log10(x))
+    m = math.floor(x / 10.0 ** (e - digits + 1) * (1 + 1e-12))
+    return float(f"{m}e{e - digits + 1}")
+
+
+def default_timestep(lambda_max: float, beta_max: float) -> float:
+    """min(0.1 * 2/omega_max, 0.25 * dt_lim), rounded down to 3 significant digits (t0)."""
+    cands = [SAFETY_DAMPED * stability_limit(lambda_max, beta_max)]
+    if lambda_max > 0:
+        cands.append(SAFETY_UNDAMPED * 2.0 / math.sqrt(lambda_max))
+    return _floor_sig(min(cands))
+
+
+def default_sample_every(dt: float, omega_max: float) -> int:
+    """Steps between records: Nyquist frequency pi/(sample_every dt) >= 2 omega_max."""
+    return max(1, int(math.floor(math.pi / (2.0 * omega_max * dt) + 1e-9)))
+
+
+# ------------------------------------------------------------------ the integrator
+class Integrator:
+    """Eq. (1) for a block of initial velocities on one contact operator.
+
+    ``start(v0)`` returns the state after step 0 and the record of t = 0; ``advance(state,
+    n_steps, sample_every)`` runs n_steps fused steps on the backend and returns the
+    records of the sampled steps (fields ``kernels.REC_FIELDS``, [n_rec, 8, nb]). k [nb, 2]
+    is the wave vector of each column's Fourier record; r_i = r_i(0) + u_i(t) unless
+    ``fixed_positions``.
+    """
+
+    def __init__(self, op: ContactOperator, positions: np.ndarray, eps: float, dt: float,
+                 k: np.ndarray, fixed_positions: bool = False, backend="numba"):
+        self.backend = get_backend(backend)
+        self.op = op
+        self.eps = float(eps)
+        self.dt = float(dt)
+        self.k = np.ascontiguousarray(np.atleast_2d(k), dtype=np.float64)
+        self.fixed = bool(fixed_positions)
+        self.data = self.backend.prepare(op, np.asarray(positions, dtype=np.float64))
+        self.phases = self.backend.phases(self.data, self.k)
+
+    def record0(self, v0) -> np.ndarray:
+        """The record [8, nb] of t = 0 (q = 0, v = v0)."""
+        be = self.backend
+        v = be.asarray(v0)
+        zero = be.asarray(np.zeros_like(be.to_host(v)))
+        u = be.fourier(self.data.r0, zero, v, self.k, self.fixed)
+        kn = np.linalg.norm(self.k, axis=1)
+        khx, khy = self.k[:, 0] / kn, self.k[:, 1] / kn
+        ul = u[0] * khx + u[1] * khy
+        ut = -u[0] * khy + u[1] * khx
+        rec = np.zeros((kernels.N_REC_FIELDS, self.k.shape[0]))
+        rec[kernels.REC_UL_RE], rec[kernels.REC_UL_IM] = ul.real, ul.imag
+        rec[kernels.REC_UT_RE], rec[kernels.REC_UT_IM] = ut.real, ut.imag
+        rec[kernels.REC_KE] = 0.5 * be.dot(v, v)
+        return rec
+
+    def start(self, v0) -> tuple[StepState, np.ndarray]:
+        be = self.backend
+        h = self.dt
+        v = be.asarray(v0)
+        zero = be.asarray(np.zeros_like(be.to_host(v)))
+        a0 = be.force(self.data, self.eps, zero, v)  # = -B v0 since q0 = 0
+        w = v + 0.5 * h * a0
+        state = be.new_state(0, h * w, v + h * a0, w, np.zeros(v.shape[2]), -be.dot(v, a0))
+        return state, self.record0(v)
+
+    def advance(self, state: StepState, n_steps: int, sample_every: int, snap_step: int = -1):
+        return self.backend.advance(self.data, state, self.eps, self.dt, n_steps, sample_every,
+                                    self.k, self.phases, self.fixed, snap_step)
+
+
+# ------------------------------------------------------------------ validation
+def _finite(name: str, v) -> float:
+    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+        raise InputError(f"{name} = {v!r}: must be a finite number")
+    return float(v)
+
+
+def validate_run_parameters(eps, t_max, dt=None, sample_every=None, amplitude=DEFAULT_AMPLITUDE,
+                            snapshot_times: Sequence[float] = ()) -> None:
+    """InputError for a bad scalar parameter of :func:`simulate` (before any work)."""
+    if _finite("eps", eps) < 0:
+        raise InputError(f"eps = {eps!r}: the inelasticity must be >= 0")
+    if _finite("t_max", t_max) <= 0:
+        raise InputError(f"t_max = {t_max!r}: must be > 0 (t0)")
+    if dt is not None and _finite("dt", dt) <= 0:
+        raise InputError(f"dt = {dt!r}: must be > 0 (t0)")
+    if sample_every is not None and (isinstance(sample_every, bool) or not isinstance(
+            sample_every, numbers.Integral) or sample_every < 1):
+        raise InputError(f"sample_every = {sample_every!r}: must be an integer >= 1 (steps)")
+    if _finite("amplitude", amplitude) <= 0:
+        raise InputError(f"amplitude = {amplitude!r}: must be > 0 (d0/t0)")
+    for t in snapshot_times:
+        if not 0 <= _finite("snapshot time", t) <= t_max:
+            raise InputError(f"snapshot time {t!r}: must lie in [0, t_max = {t_max!r}]")
+
+
+# ------------------------------------------------------------------ run files
+def _fingerprint(params: dict) -> str:
+    return hashlib.sha256(json.dumps(params, sort_keys=True).encode()).hexdigest()
+
+
+def _differences(a: dict, b: dict) -> str:
+    keys = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    return "; ".join(f"{k}: {a.get(k)!r} there, {b.get(k)!r} here" for k in keys[:4])
+
+
+def _run_dataset(records: np.ndarray, n_done: int, ctx: dict, snapshots: list,
+                 complete: bool, steps_done: int) -> xr.Dataset:
+    modes: list[Mode] = ctx["modes"]
+    k = ctx["k"]
+    box = ctx["box"]
+    rec = records[:n_done]  # [time, field, mode]
+    times = np.arange(n_done) * ctx["sample_every"] * ctx["dt"]
+    dims = ("mode", "time")
+
+    def var(f):
+        return (dims, np.ascontiguousarray(rec[:, f, :].T))
+
+    ke = rec[:, kernels.REC_KE, :].T
+    pe = rec[:, kernels.REC_PE, :].T
+    shadow = ke + pe - ctx["dt"] ** 2 / 8.0 * rec[:, kernels.REC_F2, :].T
+    data_vars = {
+        "kx": ("mode", k[:, 0]),
+        "ky": ("mode", k[:, 1]),
+        "k": ("mode", np.linalg.norm(k, axis=1)),
+        "k_index_x": ("mode", np.array([m.k_index if m.direction == "x" else 0 for m in modes],
+                                       dtype=np.int64)),
+        "k_index_y": ("mode", np.array([m.k_index if m.direction == "y" else 0 for m in modes],
+                                       dtype=np.int64)),
+        "pol": ("mode", np.array([m.pol for m in modes], dtype=object)),
+        "direction": ("mode", np.array([m.direction for m in modes], dtype=object)),
+        "u_l_real": var(kernels.REC_UL_RE),
+        "u_l_imag": var(kernels.REC_UL_IM),
+        "u_t_real": var(kernels.REC_UT_RE),
+        "u_t_imag": var(kernels.REC_UT_IM),
+        "kinetic_energy": (dims, ke),
+        "potential_energy": (dims, pe),
+        "dissipated_energy": (dims, np.ascontiguousarray(rec[:, kernels.REC_W, :].T)),
+        "shadow_energy": (dims, shadow),
+    }
+    coords = {"time": ("time", times), "mode": ("mode", np.arange(len(modes), dtype=np.int64))}
+    if snapshots:
+        snaps = sorted(snapshots, key=lambda s: s[0])
+        n_total = ctx["n_total"]
+        active = ctx["active"]
+        r0_all = ctx["positions_all"]
+        nb = len(modes)
+        pos = np.broadcast_to(r0_all[None, None], (len(snaps), nb, n_total, 2)).copy()
+        vel = np.zeros((len(snaps), nb, n_total, 2))
+        for s, (_, q, v) in enumerate(snaps):
+            pos[s][:, active, :] += np.transpose(q, (2, 0, 1))
+            vel[s][:, active, :] = np.transpose(v, (2, 0, 1))
+        coords["snapshot_time"] = ("snapshot", np.array([s[0] for s in snaps]) * ctx["dt"])
+        coords["particle"] = ("particle", np.arange(n_total, dtype=np.int64))
+        coords["xy"] = ("xy", np.array(["x", "y"], dtype=object))
+        data_vars["snapshot_velocities"] = (("snapshot", "mode", "particle", "xy"), vel)
+        data_vars["snapshot_positions"] = (("snapshot", "mode", "particle", "xy"), pos)
+        data_vars["diameter"] = ("particle", ctx["diameters"])
+        inmask = np.zeros(n_total, dtype=np.int8)
+        inmask[active] = 1
+        data_vars["in_dynamics"] = ("particle", inmask)
+    b = ctx["bounds"]
+    attrs = {
+        "format": RUN_FORMAT,
+        "format_version": RUN_FORMAT_VERSION,
+        "version": __version__,
+        "eps": ctx["eps"],
+        "dt": ctx["dt"],
+        "sample_every": ctx["sample_every"],
+        "t_max": ctx["n_steps"] * ctx["dt"],
+        "t_max_requested": ctx["t_max"],
+        "amplitude": ctx["amplitude"],
+        "n": ctx["n_total"],
+        "n_active": len(ctx["active"]),
+        "rattlers_excluded": int(ctx["exclude_rattlers"]),
+        "n_rattlers": ctx["n_rattlers"],
+        "fixed_positions": int(ctx["fixed_positions"]),
+        "lx": box.lx,
+        "ly": box.ly,
+        "packing": ctx["packing_path"],
+        "packing_id": ctx["packing_id"],
+        "packing_seed": ctx["packing_seed"],
+        "integrator": INTEGRATOR,
+        "backend": ctx["backend"],
+        "steps_done": int(steps_done),
+        "n_steps": int(ctx["n_steps"]),
+        "complete": int(complete),
+        "omega_max": b.omega_max,
+        "beta_max": b.beta_max,
+        "dt_limit": b.dt_limit,
+        "dt_default": b.dt_default,
+        "run_fingerprint": ctx["fingerprint"],
+        "mass": 1.0,
+        "k_n": 1.0,
+    }
+    return xr.Dataset(data_vars, coords=coords, attrs=attrs)
+
+
+def _write_run(ds: xr.Dataset, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        ds.to_netcdf(tmp, engine="h5netcdf")
+
+
+def open_run(path: str | os.PathLike) -> xr.Dataset:
+    """A run file (loaded into memory, file closed)."""
+    with xr.open_dataset(path, engine="h5netcdf") as ds:
+        return ds.load()
+
+
+def _save_checkpoint(path: Path, state: StepState, backend, records, n_done, snapshots,
+                     params: dict, fingerprint: str) -> None:
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = CHECKPOINT_FORMAT
+            f.attrs["fingerprint"] = fingerprint
+            f.attrs["params"] = json.dumps(params, sort_keys=True)
+            f.attrs["step"] = int(state.step)
+            f.attrs["n_records"] = int(n_done)
+            for name in ("q", "vp", "w"):
+                f.create_dataset(name, data=backend.to_host(getattr(state, name)))
+            f.create_dataset("diss", data=np.asarray(state.diss))
+            f.create_dataset("pow_prev", data=np.asarray(state.pow_prev))
+            f.create_dataset("records", data=records[:n_done])
+            g = f.create_group("snapshots")
+            for idx, (step, q, v) in enumerate(snapshots):
+                s = g.create_group(str(idx))
+                s.attrs["step"] = int(step)
+                s.create_dataset("q", data=q)
+                s.create_dataset("v", data=v)
+
+
+def _read_checkpoint_params(path: Path) -> tuple[dict, str]:
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != CHECKPOINT_FORMAT:
+                raise InputError(f"{str(path)!r} is not a granular-sound checkpoint")
+            return json.loads(f.attrs["params"]), str(f.attrs["fingerprint"])
+    except OSError as exc:
+        raise InputError(f"checkpoint {str(path)!r} cannot be read: {exc}") from exc
+
+
+def _load_checkpoint(path: Path, backend):
+    with h5py.File(path, "r") as f:
+        state = backend.new_state(int(f.attrs["step"]), np.array(f["q"]), np.array(f["vp"]),
+                                  np.array(f["w"]), np.array(f["diss"]), np.array(f["pow_prev"]))
+        records = np.array(f["records"])
+        snaps = [(int(g.attrs["step"]), np.array(g["q"]), np.array(g["v"]))
+                 for _, g in sorted(f["snapshots"].items(), key=lambda kv: int(kv[0]))]
+    return state, records, snaps
+
+
+# ------------------------------------------------------------------ progress
+class _Progress:
+    def __init__(self, enabled: bool, total: int, label: str):
+        self.bar = None
+        if not enabled:
+            return
+        from rich.console import Console
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        self.bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                            TextColumn("steps"), TimeElapsedColumn(), TextColumn("ETA"),
+                            TimeRemainingColumn(), console=Console(stderr=True))
+        self.bar.start()
+        self.task = self.bar.add_task(label, total=total)
+
+    def update(self, completed: int) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, completed=completed)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+            self.bar = None
+
+
+# ------------------------------------------------------------------ the driver
+def simulate(
+    packing: Packing,
+    state: PackingState | None,
+    eps: float,
+    modes: Iterable,
+    t_max: float,
+    dt: float | None = None,
+    sample_every: int | None = None,
+    amplitude: float = DEFAULT_AMPLITUDE,
+    fixed_positions: bool = False,
+    exclude_rattlers: bool = True,
+    out: str | os.PathLike | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    backend="numba",
+    snapshot_times: Sequence[float] = (),
+    overwrite: bool = False,
+    checkpoint_interval: float = 300.0,
+    chunk_steps: int | None = None,
+    observer: Callable[[dict], None] | None = None,
+    packing_path: str = "",
+    echo: Callable[[str], None] | None = None,
+) -> xr.Dataset:
+    """Integrate Eq. (1) for a block of standing waves (Eq. (3)) and record Eq. (5).
+
+    modes: ``Mode`` objects or (k_index, pol, direction) tuples, advanced as one block.
+    t_max, dt in t0 (dt None: the default rule of the module docstring); records every
+    ``sample_every`` steps (None: Nyquist at 2 omega_max) up to the largest record time
+    <= t_max. amplitude |A| in d0/t0. ``out``: the netCDF run file of docs/FORMATS.md
+    (written atomically; an existing one is refused unless ``overwrite`` or ``resume``).
+    ``checkpoint`` (default ``out + ".ckpt"`` when ``out`` is given) is written every
+    ``checkpoint_interval`` seconds; ``resume`` continues from it (InputError if it belongs
+    to a different run). ``snapshot_times``: full velocity snapshots (t0, rounded to steps).
+    ``observer(info)`` is called after every chunk of steps (info: step, n_steps, time,
+    wall). ``chunk_steps`` fixes the steps per kernel call (results do not depend on it).
+    Returns the run as an ``xarray.Dataset`` (the content of the run file).
+    """
+    say = echo or (lambda _msg: None)
+    validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snapshot_times)
+    be = get_backend(backend)
+    modes = as_modes(modes)
+    for m in modes:
+        check_mode(m, packing.box, packing.n)
+    if chunk_steps is not None and (not isinstance(chunk_steps, numbers.Integral)
+                                    or chunk_steps < 1):
+        raise InputError(f"chunk_steps = {chunk_steps!r}: must be an integer >= 1")
+    out_path = Path(out) if out is not None else None
+    ckpt_path = (Path(checkpoint) if checkpoint is not None else
+                 (out_path.with_name(out_path.name + ".ckpt") if out_path is not None else None))
+    if out_path is not None:
+        if out_path.exists() and not (overwrite or resume):
+            raise InputError(f"output {str(out_path)!r} exists: pass --overwrite to replace it "
+                             "or --resume to continue its run")
+        check_writable(out_path, True)
+    if ckpt_path is not None:
+        check_writable(ckpt_path, True)
+        if ckpt_path.exists() and not (overwrite or resume):
+            raise InputError(f"checkpoint {str(ckpt_path)!r} exists: pass --resume to continue "
+                             "that run or --overwrite to start over")
+    # what a resume continues from: the checkpoint, else a finished run file
+    prior_params, prior_fp, prior_kind = None, None, None
+    if resume and ckpt_path is not None and ckpt_path.exists():
+        prior_params, prior_fp = _read_checkpoint_params(ckpt_path)
+        prior_kind = "checkpoint"
+    elif resume and out_path is not None and out_path.exists():
+        try:
+            with xr.open_dataset(out_path, engine="h5netcdf") as old:
+                if old.attrs.get("format") != RUN_FORMAT:
+                    raise InputError(f"{str(out_path)!r} is not a granular-sound run file")
+                prior_fp = str(old.attrs.get("run_fingerprint", ""))
+                prior_params = json.loads(old.attrs.get("run_parameters", "{}"))
+                prior_kind = "run file" if int(old.attrs.get("complete", 0)) else None
+        except (OSError, ValueError) as exc:
+            raise InputError(f"--resume: {str(out_path)!r} cannot be read: {exc}") from exc
+    if prior_params is not None and prior_kind is not None:
+        # NOTE: an unspecified dt / sample_every takes the stored value, so a resume does
+        # not depend on recomputing the default bit for bit.
+        dt = prior_params.get("dt") if dt is None else dt
+        sample_every = prior_params.get("sample_every") if sample_every is None else sample_every
+
+    st = state if state is not None else analyse(packing)
+    op = build_operator(packing, st, exclude_rattlers=exclude_rattlers)
+    bounds = estimate_bounds(op, eps, be)
+    lim = bounds.dt_limit
+    if dt is None:
+        dt = bounds.dt_default
+    elif dt >= lim:
+        raise InputError(
+            f"dt = {dt!r} is above the stability limit {lim:.5g} t0 of the integrator for this "
+            f"packing (omega_max = {bounds.omega_max:.5g}, 2/omega_max = "
+            f"{2 / bounds.omega_max:.5g}, beta_max = {bounds.beta_max:.4g}); default dt "
+            f"would be {bounds.dt_default:.4g}")
+    dt = float(dt)
+    if sample_every is None:
+        sample_every = default_sample_every(dt, bounds.omega_max)
+    sample_every = int(sample_every)
+    n_records = int(math.floor(t_max / (sample_every * dt) * (1 + 1e-12))) + 1
+    if n_records < 2:
+        raise InputError(f"t_max = {t_max!r} is shorter than one record interval "
+                         f"(sample_every * dt = {sample_every * dt:.4g} t0)")
+    n_steps = (n_records - 1) * sample_every
+    # a time between the last record and t_max is taken at the last step
+    snap_steps = sorted({min(int(round(t / dt)), n_steps) for t in snapshot_times})
+    k, pol_vec = mode_block(packing.box, modes)
+    params = {
+        "packing_id": packing.identity,
+        "eps": float(eps),
+        "dt": dt,
+        "sample_every": sample_every,
+        "n_steps": n_steps,
+        "amplitude": float(amplitude),
+        "modes": [[m.k_index, m.pol, m.direction] for m in modes],
+        "fixed_positions": bool(fixed_positions),
+        "exclude_rattlers": bool(exclude_rattlers),
+        "snapshot_steps": snap_steps,
+        "integrator": INTEGRATOR,
+    }
+    fingerprint = _fingerprint(params)
+    if prior_fp is not None and prior_kind is not None and prior_fp != fingerprint:
+        where = ckpt_path if prior_kind == "checkpoint" else out_path
+        raise InputError(f"{prior_kind} {str(where)!r} is from a different run "
+                         f"({_differences(prior_params, params)}); pass --overwrite to start "
+                         "over")
+    if prior_kind == "run file":
+        say(f"{out_path}: the run is already complete")
+        return open_run(out_path)
+
+    active = op.active
+    r0 = packing.positions[active]
+    integ = Integrator(op, r0, eps, dt, k, fixed_positions, be)
+    nb = len(modes)
+    meta = packing.metadata
+    ctx = {
+        "modes": modes, "k": k, "box": packing.box, "sample_every": sample_every, "dt": dt,
+        "n_steps": n_steps, "t_max": float(t_max), "eps": float(eps),
+        "amplitude": float(amplitude), "n_total": packing.n, "active": active,
+        "exclude_rattlers": exclude_rattlers, "n_rattlers": st.n_rattlers,
+        "fixed_positions": fixed_positions, "packing_path": str(packing_path),
+        "packing_id": packing.identity, "packing_seed": int(meta.get("seed", -1)),
+        "backend": be.name, "bounds": bounds, "fingerprint": fingerprint,
+        "positions_all": packing.positions, "diameters": packing.diameters,
+    }
+    records = np.zeros((n_records, kernels.N_REC_FIELDS, nb))
+    if prior_kind == "checkpoint":
+        sstate, old, snapshots = _load_checkpoint(ckpt_path, be)
+        n_done = len(old)
+        records[:n_done] = old
+        say(f"resuming from {ckpt_path} at step {sstate.step} of {n_steps}")
+    else:
+        v0 = initial_velocities(r0, k, pol_vec, amplitude)
+        sstate, records[0] = integ.start(v0)
+        n_done = 1
+        snapshots = [(0, np.zeros_like(v0), v0.copy())] if 0 in snap_steps else []
+    say(f"eps = {eps:g}, {nb} modes, N_active = {op.n}, dt = {dt:.4g} (limit {lim:.4g}, "
+        f"omega_max = {bounds.omega_max:.4g}), {n_steps} steps, record every {sample_every}")
+
+    def dataset(complete: bool) -> xr.Dataset:
+        ds = _run_dataset(records, n_done, ctx, snapshots, complete, sstate.step)
+        ds.attrs["run_parameters"] = json.dumps(params, sort_keys=True)
+        return ds
+
+    def save_checkpoint() -> None:
+        if ckpt_path is None:
+            return
+        _save_checkpoint(ckpt_path, sstate, be, records, n_done, snapshots, params, fingerprint)
+        if out_path is not None:
+            _write_run(dataset(False), out_path)
+
+    bar = _Progress(progress, n_steps, f"eps={eps:g} nb={nb}")
+    bar.update(sstate.step)
+    last_ckpt = time.perf_counter()
+    per_step = None
+    # NOTE: SIGINT/SIGTERM are deferred to the end of a chunk, so that the checkpoint written
+    # on the way out never holds a state ahead of its records.
+    stop: list[int] = []
+    handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            handlers[sig] = signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    try:
+        while sstate.step < n_steps:
+            todo = n_steps - sstate.step
+            if chunk_steps is not None:
+                n = int(chunk_steps)
+            elif per_step is None:
+                n = 16
+            else:
+                n = int(max(1, min(1.0 / per_step, 1e7)))
+            n = min(n, todo)
+            nxt = [s for s in snap_steps if s > sstate.step]
+            if nxt:
+                n = min(n, nxt[0] - sstate.step)
+            t0 = time.perf_counter()
+            recs, first, snap = integ.advance(sstate, n, sample_every, nxt[0] if nxt else -1)
+            wall = time.perf_counter() - t0
+            per_step = max(wall / n, 1e-9)
+            if len(recs):
+                records[first:first + len(recs)] = recs
+                n_done = first + len(recs)
+            if snap is not None:
+                snapshots.append((sstate.step, be.to_host(snap[0]).copy(),
+                                  be.to_host(snap[1]).copy()))
+            if len(recs) and not np.isfinite(recs[-1, kernels.REC_KE]).all():
+                raise IntegrationDiverged(
+                    f"the integration diverged at step {sstate.step} (dt = {dt:.4g}, "
+                    f"estimated limit {lim:.4g}): use a smaller dt")
+            bar.update(sstate.step)
+            if stop:
+                bar.close()
+                save_checkpoint()
+                if ckpt_path is not None:
+                    say(f"interrupted at step {sstate.step}: checkpoint {ckpt_path} written; "
+                        "rerun with --resume to continue")
+                raise KeyboardInterrupt
+            if time.perf_counter() - last_ckpt >= checkpoint_interval and sstate.step < n_steps:
+                save_checkpoint()
+                last_ckpt = time.perf_counter()
+            if observer is not None:
+                observer({"step": sstate.step, "n_steps": n_steps, "time": sstate.step * dt,
+                          "wall": wall})
+    finally:
+        bar.close()
+        for sig, handler in handlers.items():
+            signal.signal(sig, handler)
+    ds = dataset(True)
+    if out_path is not None:
+        _write_run(ds, out_path)
+    if ckpt_path is not None and ckpt_path.exists():
+        ckpt_path.unlink()
+    return ds

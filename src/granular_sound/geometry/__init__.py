@@ -1,0 +1,1 @@
+"""The periodic box (minimum image, wrapping) and the Morton ordering of disks."""

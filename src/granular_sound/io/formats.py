@@ -1,0 +1,269 @@
+"""Configuration files: the package's HDF5 packing, GSD (HOOMD-blue, OVITO, freud) and
+extended XYZ (ASE, OVITO). Formats are described in docs/FORMATS.md.
+
+Positions live in [0, Lx) x [0, Ly) inside the package. GSD stores positions as float32
+by its specification (centred box [-L/2, L/2)), which perturbs a packing relaxed to
+max |F| < 1e-9 by ~1e-7 d0 and breaks its force balance: use HDF5 or extended XYZ (17
+significant digits, an exact round trip) to exchange packings for the dynamics, and GSD
+for visualisation. Every writer is atomic.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from granular_sound.errors import InputError
+from granular_sound.geometry.box import Box
+from granular_sound.io.atomic import atomic_path
+from granular_sound.jamming.packing import Packing, PackingState, analyse
+from granular_sound.version import __version__
+
+HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+GSD_MAGIC = (0x65DF65DF65DF65DF).to_bytes(8, "little")
+FORMAT_NAME = "granular-sound packing"
+FORMAT_VERSION = 1
+
+
+def detect_format(path: str | os.PathLike) -> str:
+    """'hdf5', 'gsd' or 'xyz' from the file's first bytes; InputError if unreadable."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"configuration file {str(p)!r} does not exist or is not a file")
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(8)
+    except OSError as exc:
+        raise InputError(f"configuration file {str(p)!r} cannot be read: {exc.strerror}") from exc
+    if head.startswith(HDF5_MAGIC):
+        return "hdf5"
+    if head == GSD_MAGIC:
+        return "gsd"
+    if not head:
+        raise InputError(f"configuration file {str(p)!r} is empty")
+    return "xyz"
+
+
+# ----------------------------------------------------------------------------- HDF5
+def save_packing(path: str | os.PathLike, packing: Packing, state: PackingState | None = None):
+    """Write the packing, its contact network, rattler mask and metadata (atomic)."""
+    st = state if state is not None else analyse(packing)
+    meta = dict(packing.metadata)
+    tol = float(meta.get("tolerance", 1e-9))
+    meta.update(
+        format=FORMAT_NAME,
+        format_version=FORMAT_VERSION,
+        version=__version__,
+        n=packing.n,
+        phi=packing.phi,
+        z=st.z,
+        pressure=st.pressure,
+        energy=st.energy,
+        max_force=st.max_force,
+        n_rattlers=st.n_rattlers,
+        jammed=st.jammed(tol),
+        packing_id=packing.identity,
+    )
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset("positions", data=packing.positions)
+            f.create_dataset("diameters", data=packing.diameters)
+            f.create_dataset("box", data=packing.box.lengths)
+            g = f.create_group("contacts")
+            c = st.contacts
+            g.create_dataset("i", data=c.i)
+            g.create_dataset("j", data=c.j)
+            g.create_dataset("normal", data=c.normal)
+            g.create_dataset("distance", data=c.distance)
+            g.create_dataset("overlap", data=c.overlap)
+            f.create_dataset("rattlers", data=st.rattlers)
+            for key, value in meta.items():
+                if value is None:
+                    continue
+                f.attrs[key] = value
+
+
+def _load_hdf5(path: Path) -> Packing:
+    try:
+        with h5py.File(path, "r") as f:
+            if f.attrs.get("format") != FORMAT_NAME:
+                raise InputError(
+                    f"{str(path)!r} is an HDF5 file but not a granular-sound packing "
+                    f"(attribute format = {f.attrs.get('format')!r})"
+                )
+            pos = np.array(f["positions"], dtype=np.float64)
+            diam = np.array(f["diameters"], dtype=np.float64)
+            lx, ly = (float(x) for x in np.array(f["box"]))
+            meta = {k: _plain(v) for k, v in f.attrs.items()}
+    except InputError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise InputError(f"{str(path)!r} is not a readable packing file (truncated or corrupt: "
+                         f"{exc})") from exc
+    return _checked(path, pos, diam, lx, ly, meta)
+
+
+def _plain(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, bytes):
+        return v.decode()
+    return v
+
+
+def _checked(path, pos, diam, lx, ly, meta) -> Packing:
+    if pos.ndim != 2 or pos.shape[1] not in (2, 3) or len(pos) != len(diam) or len(pos) < 2:
+        raise InputError(f"{str(path)!r}: positions of shape {pos.shape} and {len(diam)} "
+                         "diameters: need N >= 2 disks with 2D positions and one diameter each")
+    if not (np.isfinite(pos).all() and np.isfinite(diam).all()):
+        raise InputError(f"{str(path)!r}: positions or diameters contain NaN or infinity")
+    if (diam <= 0).any():
+        raise InputError(f"{str(path)!r}: diameters must be positive (min {diam.min()!r})")
+    box = Box(lx, ly)
+    return Packing(box.wrap(pos[:, :2]), diam, box, meta)
+
+
+# ------------------------------------------------------------------------------ GSD
+def write_gsd(path: str | os.PathLike, packing: Packing) -> None:
+    """One-frame GSD file (HOOMD schema): positions (float32, centred box), diameters,
+    typeid (one type per distinct diameter) and the box."""
+    import gsd.hoomd
+
+    diam = packing.diameters
+    values, typeid = np.unique(diam, return_inverse=True)
+    frame = gsd.hoomd.Frame()
+    frame.particles.N = packing.n
+    frame.particles.position = np.column_stack(
+        [packing.positions - packing.box.lengths / 2, np.zeros(packing.n)]
+    ).astype(np.float32)
+    frame.particles.diameter = diam.astype(np.float32)
+    frame.particles.typeid = typeid.astype(np.uint32)
+    frame.particles.types = [f"d{v:.6g}" for v in values]
+    frame.configuration.box = [packing.box.lx, packing.box.ly, 0.0, 0.0, 0.0, 0.0]
+    frame.configuration.dimensions = 2
+    with atomic_path(path) as tmp:
+        with gsd.hoomd.open(str(tmp), "w") as f:
+            f.append(frame)
+
+
+def _load_gsd(path: Path) -> Packing:
+    import gsd.fl
+    import gsd.hoomd
+
+    try:
+        with gsd.fl.open(str(path), "r") as fl:
+            last = fl.nframes - 1
+            if last < 0:
+                raise InputError(f"GSD file {str(path)!r} has no frames")
+            if not fl.chunk_exists(frame=last, name="particles/diameter") and not (
+                fl.chunk_exists(frame=0, name="particles/diameter")
+            ):
+                raise InputError(
+                    f"GSD file {str(path)!r} has no particles/diameter chunk: the disks' "
+                    "diameters are needed (write them with frame.particles.diameter)"
+                )
+        with gsd.hoomd.open(str(path), "r") as f:
+            frame = f[len(f) - 1]
+            pos = np.array(frame.particles.position, dtype=np.float64)
+            diam = np.array(frame.particles.diameter, dtype=np.float64)
+            box = np.array(frame.configuration.box, dtype=np.float64)
+    except InputError:
+        raise
+    except Exception as exc:  # gsd raises RuntimeError/OSError/KeyError on corrupt files
+        raise InputError(f"GSD file {str(path)!r} is unreadable (truncated or corrupt: "
+                         f"{exc})") from exc
+    if abs(box[3]) > 0:
+        raise InputError(f"GSD file {str(path)!r}: tilted box (xy = {box[3]!r}); only "
+                         "rectangular boxes are supported")
+    pos = pos[:, :2] + box[:2] / 2
+    return _checked(path, pos, diam, float(box[0]), float(box[1]),
+                    {"source_format": "gsd", "source": str(path)})
+
+
+# ------------------------------------------------------------------------ extended XYZ
+def write_xyz(path: str | os.PathLike, packing: Packing) -> None:
+    """Extended XYZ (17 significant digits: an exact float64 round trip)."""
+    lx, ly = float(packing.box.lx), float(packing.box.ly)
+    lines = [
+        str(packing.n),
+        f'Lattice="{lx!r} 0 0 0 {ly!r} 0 0 0 1" Properties=species:S:1:pos:R:3:diameter:R:1 '
+        f'pbc="T T F"',
+    ]
+    values, typeid = np.unique(packing.diameters, return_inverse=True)
+    names = ["S", "L"] if len(values) == 2 else [f"X{k}" for k in range(len(values))]
+    for (x, y), d, t in zip(packing.positions, packing.diameters, typeid, strict=True):
+        lines.append(f"{names[t]} {x:.17g} {y:.17g} 0 {d:.17g}")
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
+
+
+def _parse_comment(line: str) -> dict:
+    out = {}
+    try:
+        tokens = shlex.split(line)
+    except ValueError as exc:
+        raise InputError(f"extended XYZ comment line cannot be parsed: {exc}") from exc
+    for tok in tokens:
+        if "=" in tok:
+            k, v = tok.split("=", 1)
+            out[k.strip().lower()] = v.strip()
+    return out
+
+
+def _load_xyz(path: Path) -> Packing:
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"{str(path)!r} is not a readable extended XYZ file: {exc}") from exc
+    lines = text.splitlines()
+    try:
+        n = int(lines[0].split()[0])
+    except (IndexError, ValueError):
+        raise InputError(f"{str(path)!r}: not HDF5, GSD or extended XYZ (first line must be "
+                         "the number of particles)") from None
+    if len(lines) < n + 2:
+        raise InputError(f"{str(path)!r}: extended XYZ file is truncated ({len(lines) - 2} "
+                         f"particle lines, header says {n})")
+    info = _parse_comment(lines[1])
+    if "lattice" not in info:
+        raise InputError(f"{str(path)!r}: extended XYZ header has no Lattice= (the box)")
+    lat = np.array(info["lattice"].split(), dtype=np.float64).reshape(3, 3)
+    off = lat[:2, :2] - np.diag(np.diag(lat[:2, :2]))
+    if np.abs(off).max() > 0 or np.abs(lat[:2, 2]).max() > 0:
+        raise InputError(f"{str(path)!r}: Lattice= is not a rectangular box aligned with x, y")
+    props = info.get("properties", "species:S:1:pos:R:3").split(":")
+    cols, c = {}, 0
+    for name, _kind, width in zip(props[0::3], props[1::3], props[2::3], strict=True):
+        cols[name.lower()] = (c, int(width))
+        c += int(width)
+    if "pos" not in cols:
+        raise InputError(f"{str(path)!r}: Properties= has no pos column")
+    if "diameter" in cols:
+        dcol, dscale = cols["diameter"][0], 1.0
+    elif "radius" in cols:
+        dcol, dscale = cols["radius"][0], 2.0
+    elif "radii" in cols:
+        dcol, dscale = cols["radii"][0], 2.0
+    else:
+        raise InputError(f"{str(path)!r}: Properties= has no diameter or radius column; the "
+                         "disks' sizes are needed")
+    rows = [ln.split() for ln in lines[2 : 2 + n]]
+    try:
+        p0 = cols["pos"][0]
+        pos = np.array([[float(r[p0]), float(r[p0 + 1])] for r in rows])
+        diam = dscale * np.array([float(r[dcol]) for r in rows])
+    except (IndexError, ValueError) as exc:
+        raise InputError(f"{str(path)!r}: malformed particle line in extended XYZ ({exc})") from exc
+    return _checked(path, pos, diam, float(lat[0, 0]), float(lat[1, 1]),
+                    {"source_format": "xyz", "source": str(path)})
+
+
+def load_configuration(path: str | os.PathLike) -> Packing:
+    """Read a packing from the package's HDF5 file, a GSD file or an extended XYZ file."""
+    p = Path(path)
+    fmt = detect_format(p)
+    return {"hdf5": _load_hdf5, "gsd": _load_gsd, "xyz": _load_xyz}[fmt](p)

@@ -1,0 +1,45 @@
+"""Loading a packing for a computation: read any supported file, check its force balance,
+relax it or refuse it. Shared by every command that takes a packing."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+from granular_sound.errors import InputError
+from granular_sound.io.formats import load_configuration
+from granular_sound.jamming.packing import MinimizationFailed, Packing, PackingState, analyse, relax
+
+
+def load_packing(
+    path: str | os.PathLike,
+    tolerance: float = 1e-9,
+    allow_relax: bool = True,
+    echo: Callable[[str], None] | None = None,
+) -> tuple[Packing, PackingState]:
+    """A packing in mechanical equilibrium (max |F_i|/m < tolerance) and its state.
+
+    A configuration above the tolerance is relaxed by FIRE (``allow_relax``) or refused
+    with an InputError; either way ``echo`` is told its max force.
+    """
+    if tolerance <= 0:
+        raise InputError(f"tolerance = {tolerance!r}: must be > 0")
+    packing = load_configuration(path)
+    state = analyse(packing)
+    if state.max_force >= tolerance:
+        msg = (f"{os.fspath(path)}: max |F|/m = {state.max_force:.3e} is above the tolerance "
+               f"{tolerance:.1e} (not in mechanical equilibrium)")
+        if not allow_relax:
+            raise InputError(msg + "; let the command relax it (--relax) or raise --tolerance")
+        if echo:
+            echo(msg + "; relaxing it with FIRE")
+        try:
+            packing = relax(packing, tolerance)
+        except MinimizationFailed as exc:
+            raise InputError(f"{os.fspath(path)}: {exc}") from exc
+        state = analyse(packing)
+        if echo:
+            echo(f"relaxed: max |F|/m = {state.max_force:.3e}")
+    elif echo:
+        echo(f"{os.fspath(path)}: max |F|/m = {state.max_force:.3e} < {tolerance:.1e}")
+    return packing, state

@@ -1,0 +1,92 @@
+"""The contact network of a packing: pairs, normals, overlaps, rattlers, Z and pressure.
+
+A contact is a pair with overlap xi_ij = (d_i + d_j)/2 - r_ij > 0 (paper Sec. II A).
+Rattlers: disks with fewer than d + 1 = 3 contacts, removed iteratively (docs/PHYSICS.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from granular_sound.geometry.box import Box
+from granular_sound.jamming.neighbors import neighbor_list
+
+
+@dataclass(frozen=True)
+class Contacts:
+    """Contact pairs i < j (int64 [m]), unit normals n_ij = (r_i - r_j)/r_ij ([m, 2],
+    minimum image), distances r_ij [m] and overlaps xi_ij > 0 [m] (d0)."""
+
+    i: np.ndarray
+    j: np.ndarray
+    normal: np.ndarray
+    distance: np.ndarray
+    overlap: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.i)
+
+    def subset(self, keep: np.ndarray) -> Contacts:
+        """The contacts selected by a boolean mask or index array over contacts."""
+        return Contacts(
+            self.i[keep], self.j[keep], self.normal[keep], self.distance[keep], self.overlap[keep]
+        )
+
+    def counts(self, n: int) -> np.ndarray:
+        """Number of contacts of each of ``n`` particles (int64 [n])."""
+        return np.bincount(self.i, minlength=n) + np.bincount(self.j, minlength=n)
+
+
+def find_contacts(positions: np.ndarray, diameters: np.ndarray, box: Box) -> Contacts:
+    """All overlapping pairs, found in O(N) with the cell list (each pair once, i < j)."""
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    diam = np.ascontiguousarray(diameters, dtype=np.float64)
+    offsets, nbr = neighbor_list(pos, diam, box, 0.0)
+    i = np.repeat(np.arange(len(pos), dtype=np.int64), np.diff(offsets))
+    j = nbr
+    half = i < j
+    i, j = i[half], j[half]
+    order = np.lexsort((j, i))
+    i, j = i[order], j[order]
+    dr = box.minimum_image(pos[i] - pos[j])
+    r = np.sqrt(np.einsum("ij,ij->i", dr, dr))
+    xi = 0.5 * (diam[i] + diam[j]) - r
+    keep = xi > 0
+    return Contacts(i[keep], j[keep], dr[keep] / r[keep, None], r[keep], xi[keep])
+
+
+def find_rattlers(n: int, contacts: Contacts, min_contacts: int = 3) -> np.ndarray:
+    """Boolean mask [n]: disks left with fewer than ``min_contacts`` contacts after
+    repeatedly removing such disks and their contacts."""
+    rattler = np.zeros(n, dtype=bool)
+    i, j = contacts.i, contacts.j
+    while True:
+        live = ~(rattler[i] | rattler[j])
+        count = np.bincount(i[live], minlength=n) + np.bincount(j[live], minlength=n)
+        new = (count < min_contacts) & ~rattler
+        if not new.any():
+            return rattler
+        rattler |= new
+
+
+def coordination(contacts: Contacts, rattlers: np.ndarray) -> float:
+    """Mean contact number Z of the non-rattlers (contacts among non-rattlers only)."""
+    live = ~(rattlers[contacts.i] | rattlers[contacts.j])
+    n_live = int((~rattlers).sum())
+    return 2.0 * float(live.sum()) / n_live if n_live else 0.0
+
+
+def pressure(contacts: Contacts, box: Box) -> float:
+    """Virial pressure p = sum_{i<j} f_ij r_ij / (2 A) (k_n/d0 in 2D), f_ij = k_n xi_ij."""
+    return float(np.sum(contacts.overlap * contacts.distance) / (2.0 * box.area))
+
+
+def contact_forces(n: int, contacts: Contacts) -> np.ndarray:
+    """Net contact force on each disk, [n, 2] (k_n d0), from the pair list alone."""
+    f = contacts.overlap[:, None] * contacts.normal
+    out = np.zeros((n, 2))
+    np.add.at(out, contacts.i, f)
+    np.add.at(out, contacts.j, -f)
+    return out

@@ -1,0 +1,178 @@
+"""Study configurations: the presets of ``granular-sound reproduce`` and their TOML form.
+
+A study is the paper's whole numerical experiment: ``samples`` packings of ``n`` disks,
+their moduli, the dynamics of Eq. (1) for every eps x k index x {L, T} x {x, y}, the
+analysis and the figures. Every parameter is validated before any work starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from granular_sound.errors import InputError
+from granular_sound.jamming.mixture import bidisperse_diameters, box_for
+
+
+def _k_indices(n: int, phi: float, count: int, k_max: float = 2.93) -> list[int]:
+    """Log-spaced integer wave indices from 1 to the one nearest k = k_max, plus the index
+    nearest the paper's k ~ 2.93 of Fig. 2."""
+    lx = box_for(bidisperse_diameters(n, 1.4, 0.5), phi).lx
+    top = max(1, int(round(k_max * lx / (2 * math.pi))))
+    fig2 = int(round(2.93 * lx / (2 * math.pi)))
+    idx = np.unique(np.round(np.geomspace(1, top, count)).astype(int))
+    return sorted(set(idx.tolist()) | {fig2})
+
+
+@dataclass
+class StudyConfig:
+    """All parameters of a study (lengths d0, times t0)."""
+
+    preset: str = "custom"
+    n: int = 1024
+    samples: int = 2
+    seed: int = 0
+    phi: float = 0.9
+    size_ratio: float = 1.4
+    fraction_large: float = 0.5
+    tolerance: float = 1e-9
+    eps: list[float] = field(default_factory=lambda: [0.0, 0.2, 1.0])
+    k_indices: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 14])
+    pols: list[str] = field(default_factory=lambda: ["L", "T"])
+    dirs: list[str] = field(default_factory=lambda: ["x", "y"])
+    amplitude: float = 1e-3
+    periods: float = 8.0  # t_max = periods * 2 pi / (v_T k), within [t_min, t_cap]
+    t_min: float = 40.0
+    t_cap: float = 4000.0
+    samples_per_period: int = 40  # of the L mode, sets sample_every
+    fixed_positions: bool = False
+    dt: float = 0.0  # integrator step (t0); 0: the study's rule (see study.study_timestep)
+    backend: str = "numba"  # kernels of FIRE and the dynamics: numba (CPU) or jax (GPU)
+    model: str = "paper"
+    fig1: bool = True  # the N = 2048 snapshot figure (Fig. 1)
+    fig1_n: int = 2048
+    fig1_k_index: int = 2
+    fig1_eps: float = 0.2
+
+    def validate(self) -> StudyConfig:
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise InputError(msg)
+
+        need(self.preset in PRESETS or self.preset == "custom",
+             f"preset = {self.preset!r}: accepted are {', '.join(PRESETS)} or custom")
+        need(isinstance(self.n, int) and not isinstance(self.n, bool) and self.n >= 16,
+             f"n = {self.n!r}: must be an integer >= 16")
+        need(isinstance(self.samples, int) and self.samples >= 1,
+             f"samples = {self.samples!r}: must be an integer >= 1")
+        need(isinstance(self.seed, int), f"seed = {self.seed!r}: must be an integer")
+        need(0 < self.phi < 1, f"phi = {self.phi!r}: must lie in (0, 1)")
+        need(self.size_ratio >= 1, f"size_ratio = {self.size_ratio!r}: must be >= 1")
+        need(0 <= self.fraction_large <= 1, f"fraction_large = {self.fraction_large!r}: [0, 1]")
+        need(self.tolerance > 0, f"tolerance = {self.tolerance!r}: must be > 0")
+        need(len(self.eps) > 0 and all(isinstance(e, (int, float)) and e >= 0 for e in self.eps),
+             f"eps = {self.eps!r}: must be a non-empty list of numbers >= 0")
+        need(len(self.k_indices) > 0
+             and all(isinstance(k, int) and not isinstance(k, bool) and k >= 1
+                     for k in self.k_indices),
+             f"k_indices = {self.k_indices!r}: must be a non-empty list of integers >= 1")
+        lx = box_for(bidisperse_diameters(self.n, self.size_ratio, self.fraction_large),
+                     self.phi).lx
+        nyq = nyquist_index(lx)
+        need(max(self.k_indices) <= nyq,
+             f"k_indices: {max(self.k_indices)} is beyond the Nyquist index {nyq} of a box "
+             f"L = {lx:.4g} (k = 2 pi n / L must stay below pi / d0)")
+        need(set(self.pols) <= {"L", "T"} and self.pols,
+             f"pols = {self.pols!r}: accepted are 'L' and 'T'")
+        need(set(self.dirs) <= {"x", "y"} and self.dirs,
+             f"dirs = {self.dirs!r}: accepted are 'x' and 'y'")
+        need(self.amplitude > 0, f"amplitude = {self.amplitude!r}: must be > 0")
+        need(self.periods > 0 and self.t_min > 0 and self.t_cap >= self.t_min,
+             "periods, t_min must be > 0 and t_cap >= t_min")
+        need(self.samples_per_period >= 8,
+             f"samples_per_period = {self.samples_per_period!r}: must be >= 8")
+        need(self.backend in ("numba", "jax"),
+             f"backend = {self.backend!r}: accepted backends are numba and jax")
+        need(self.dt >= 0, f"dt = {self.dt!r}: must be >= 0 (0: automatic)")
+        need(self.model in ("paper", "dho"), f"model = {self.model!r}: accepted: paper, dho")
+        need(self.fig1_n >= 16, f"fig1_n = {self.fig1_n!r}: must be >= 16")
+        need(self.fig1_eps >= 0, f"fig1_eps = {self.fig1_eps!r}: must be >= 0")
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_toml(self) -> str:
+        import tomli_w
+
+        return tomli_w.dumps(self.to_dict())
+
+    @classmethod
+    def from_dict(cls, d: dict) -> StudyConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - names
+        if unknown:
+            raise InputError(f"unknown study parameter(s) {sorted(unknown)}; accepted: "
+                             f"{', '.join(sorted(names))}")
+        kw = {}
+        kinds = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
+        for f in dataclasses.fields(cls):
+            if f.name in d:
+                v = d[f.name]
+                want = kinds.get(str(f.type))
+                if want is not None and (not isinstance(v, want) or
+                                         (isinstance(v, bool) and bool not in want)):
+                    raise InputError(f"{f.name} = {v!r}: must be of type {f.type}")
+                if str(f.type).startswith("list") and not isinstance(v, list):
+                    raise InputError(f"{f.name} = {v!r}: must be a list")
+                if f.name == "eps":
+                    if not isinstance(v, list):
+                        raise InputError(f"eps = {v!r}: must be a list of numbers")
+                    v = [float(x) if isinstance(x, (int, float)) and not isinstance(x, bool)
+                         else x for x in v]
+                elif f.type in ("float",) and isinstance(v, int) and not isinstance(v, bool):
+                    v = float(v)
+                kw[f.name] = v
+        return cls(**kw).validate()
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> StudyConfig:
+        p = Path(path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except FileNotFoundError:
+            raise InputError(f"config {str(p)!r} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"config {str(p)!r} is not valid TOML: {exc}") from None
+        return cls.from_dict(data)
+
+
+def nyquist_index(length: float) -> int:
+    """Largest wave index n with k = 2 pi n / L <= pi / d0 (half a wave per mean diameter)."""
+    return int(math.floor(length / 2.0))
+
+
+def _preset(name: str, n: int, samples: int, eps: list[float], count: int, **kw) -> StudyConfig:
+    return StudyConfig(preset=name, n=n, samples=samples, eps=eps,
+                       k_indices=_k_indices(n, 0.9, count), **kw)
+
+
+PAPER_EPS = [0.0, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0]
+
+PRESETS: dict[str, StudyConfig] = {}
+PRESETS["tiny"] = _preset("tiny", 1024, 2, [0.0, 0.2, 1.0], 5, periods=6.0, t_cap=600.0,
+                          fig1_n=512)
+PRESETS["small"] = _preset("small", 8192, 3, [0.0, 0.1, 0.2, 0.5, 1.0], 11, periods=6.0)
+PRESETS["medium"] = _preset("medium", 2**18, 2, PAPER_EPS, 18, t_cap=20000.0)
+PRESETS["paper"] = _preset("paper", 2**21, 2, PAPER_EPS, 24, t_cap=40000.0)
+
+
+def preset(name: str) -> StudyConfig:
+    if name not in PRESETS:
+        raise InputError(f"preset {name!r}: accepted presets are {', '.join(PRESETS)}")
+    return dataclasses.replace(PRESETS[name])
