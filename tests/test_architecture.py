@@ -8,6 +8,8 @@ stages below it, never one above; and the graph of module imports has no cycle.
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -37,12 +39,13 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _imports(path: Path) -> set[str]:
+def _imports(path: Path, source: str | None = None) -> set[str]:
     """Absolute names of the granular_sound modules (or packages) imported by a file."""
     mod = _module_name(path)
     package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
     found = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    text = path.read_text() if source is None else source
+    for node in ast.walk(ast.parse(text, str(path))):
         if isinstance(node, ast.Import):
             found |= {a.name for a in node.names if a.name.startswith("granular_sound")}
         elif isinstance(node, ast.ImportFrom):
@@ -92,38 +95,68 @@ def _package_inits_of(name: str) -> set[str]:
     return {".".join(parts[:i]) for i in range(1, len(parts))}
 
 
-def test_no_import_cycle():
-    # Tarjan-free check: depth-first search for a back edge, over modules (not packages)
-    graph = {m: {t for t in ts if t in GRAPH} - _package_inits_of(m) for m, ts in GRAPH.items()}
+def _find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle of a directed graph (as a closed path), or None (depth-first search)."""
     state: dict[str, int] = {}
     stack: list[str] = []
 
     def visit(m):
         state[m] = 1
         stack.append(m)
-        for t in sorted(graph[m]):
+        for t in sorted(graph.get(m, ())):
             if state.get(t) == 1:
-                cycle = stack[stack.index(t):] + [t]
-                raise AssertionError("import cycle: " + " -> ".join(cycle))
-            if t not in state:
-                visit(t)
+                return stack[stack.index(t):] + [t]
+            if t not in state and (found := visit(t)):
+                return found
         stack.pop()
         state[m] = 2
+        return None
 
     for m in sorted(graph):
-        if m not in state:
-            visit(m)
+        if m not in state and (found := visit(m)):
+            return found
+    return None
 
 
-def test_the_checker_sees_a_cycle_and_an_upward_import(tmp_path):
-    # the checker itself: a lower stage importing a higher one is caught
-    p = SRC / "geometry" / "box.py"
-    assert _level("granular_sound.geometry.box") < _level("granular_sound.dynamics.kernels")
-    src = p.read_text() + "\nfrom granular_sound.dynamics import kernels\n"
-    q = tmp_path / "box.py"
-    q.write_text(src)
-    names = set()
-    for node in ast.walk(ast.parse(src)):
-        if isinstance(node, ast.ImportFrom) and node.module:
-            names |= {f"{node.module}.{a.name}" for a in node.names}
-    assert "granular_sound.dynamics.kernels" in names
+def test_no_import_cycle():
+    # a module's own package __init__ runs before it: not a cycle of the code's making
+    graph = {m: {t for t in ts if t in GRAPH} - _package_inits_of(m) for m, ts in GRAPH.items()}
+    cycle = _find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_the_checker_sees_an_upward_import_and_a_cycle():
+    box = SRC / "geometry" / "box.py"
+    source = box.read_text() + (
+        "\nfrom ..dynamics import kernels\nimport granular_sound.study.tasks\n")
+    found = _imports(box, source)
+    assert {"granular_sound.dynamics.kernels", "granular_sound.study.tasks"} <= found
+    assert all(_level(m) > _level("granular_sound.geometry.box") for m in found - GRAPH[
+        "granular_sound.geometry.box"])
+    assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _find_cycle({"a": {"b", "c"}, "b": {"c"}, "c": set()}) is None
+
+
+def test_config_and_api_import_no_kernels():
+    # writing a study's configuration (reproduce --dump-config) and importing the API must
+    # not compile or load any kernel: the names of granular_sound load on first use
+    code = ("import sys, contextlib, io\n"
+            "import granular_sound\n"
+            "from granular_sound.cli.main import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()) as out:\n"
+            "    rc = main(['reproduce', '--preset', 'tiny', '--dump-config'])\n"
+            "assert rc == 0 and 'n = 1024' in out.getvalue(), out.getvalue()\n"
+            "heavy = sorted(m for m in ('numba', 'scipy', 'xarray', 'dask', 'matplotlib')\n"
+            "               if m in sys.modules)\n"
+            "assert not heavy, heavy\n"
+            "assert callable(granular_sound.make_packing) and 'numba' in sys.modules\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_api_names_resolve():
+    import granular_sound
+
+    for name in granular_sound.__all__:
+        assert getattr(granular_sound, name) is not None
+    with pytest.raises(AttributeError, match="no attribute 'nonexistent'"):
+        granular_sound.nonexistent  # noqa: B018

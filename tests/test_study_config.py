@@ -14,7 +14,7 @@ def test_preset_toml_round_trip(name, tmp_path):
     assert back == cfg
 
 
-def test_presets_match_the_issue():
+def test_presets_have_the_documented_sizes():
     assert preset("paper").n == 2**21 and preset("medium").n == 2**18
     assert preset("paper").k_indices[0] == 1  # k_min = 2 pi / L
     assert min(preset("paper").eps) == 0.0 and max(preset("paper").eps) == 1.0
