@@ -1,0 +1,110 @@
+"""Fitted modes mapped from the integrator's discrete dynamics back to Eq. (1).
+
+A run records the dynamics of the time-stepping scheme, not of Eq. (1): a mode of Eq. (1)
+with poles -Gamma +- i Omega appears in the records with the scheme's poles
+-Gamma' +- i Omega', off by O(dt^2) (``dynamics.schemes``). The map is exact for one mode:
+
+- ``"paper"`` fits (Eq. 7): the fitted pole (Omega', Gamma') is mapped by the closed-form
+  inverse ``schemes.continuous_rates``; its covariance by the map's Jacobian.
+- ``"dho"`` fits: the model is refitted over the same window as the scheme's own VAF of the
+  mode (``schemes.scheme_vaf``: the discrete poles, the amplitude and phase they carry and
+  the scheme's transient root), parametrised by the continuous (Omega, Gamma), starting
+  from the mapped pole. On data of one mode this returns Omega and Gamma of Eq. (1) to
+  round-off, at any stable step.
+
+Both need the record times on the step grid (t = p dt with integer p), which holds for
+every run the package writes and for groups of runs that share dt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from granular_sound.analysis.fitting import FitResult
+from granular_sound.dynamics.schemes import continuous_rates, scheme_vaf
+from granular_sound.errors import InputError
+
+__all__ = ["map_fit", "step_numbers"]
+
+
+def step_numbers(t: np.ndarray, dt: float, rtol: float = 1e-6) -> np.ndarray:
+    """Integer step numbers p of record times t = p dt [n]; InputError off the step grid."""
+    if not (math.isfinite(dt) and dt > 0):
+        raise InputError(f"time step dt = {dt!r}: must be a finite number > 0")
+    x = np.asarray(t, dtype=np.float64) / dt
+    p = np.rint(x)
+    if np.any(np.abs(x - p) > rtol * np.maximum(1.0, np.abs(x))):
+        raise InputError(f"record times are not whole multiples of dt = {dt}: the scheme's "
+                         "map needs runs that share one time step")
+    return p.astype(np.int64)
+
+
+def _covariance(fit: FitResult) -> np.ndarray:
+    so, sg = fit.omega_err, fit.gamma_err
+    return np.array([[so * so, fit.corr * so * sg], [fit.corr * so * sg, sg * sg]])
+
+
+def _with_errors(fit: FitResult, omega: float, gamma: float, cov: np.ndarray, **kw):
+    so, sg = math.sqrt(max(cov[0, 0], 0.0)), math.sqrt(max(cov[1, 1], 0.0))
+    corr = float(cov[0, 1] / (so * sg)) if so > 0 and sg > 0 else float("nan")
+    return dataclasses.replace(fit, omega=float(omega), gamma=float(gamma), omega_err=so,
+                               gamma_err=sg, corr=corr, **kw)
+
+
+def _map_pole(fit: FitResult, dt: float) -> FitResult:
+    omega, gamma = continuous_rates(dt, fit.omega, fit.gamma)
+    if not (math.isfinite(omega) and math.isfinite(gamma)):
+        return dataclasses.replace(fit, omega=float("nan"), gamma=float("nan"), ok=False,
+                                   reason="no continuous mode has the fitted poles")
+    # Jacobian of the map by central differences (it is smooth and O(1) near identity)
+    jac = np.empty((2, 2))
+    for col, (do, dg) in enumerate(((1.0, 0.0), (0.0, 1.0))):
+        step = 1e-6 * max(fit.omega, 1e-12)
+        hi = continuous_rates(dt, fit.omega + do * step, fit.gamma + dg * step)
+        lo = continuous_rates(dt, fit.omega - do * step, fit.gamma - dg * step)
+        jac[:, col] = (np.array(hi) - np.array(lo)) / (2 * step)
+    cov = jac @ _covariance(fit) @ jac.T
+    return _with_errors(fit, omega, gamma, cov)
+
+
+def _refit_dho(fit: FitResult, t: np.ndarray, c: np.ndarray, dt: float) -> FitResult:
+    start = _map_pole(fit, dt)
+    if not start.ok:
+        return start
+    sel = (t >= fit.t_min - 1e-9) & (t <= fit.t_max + 1e-9)
+    steps = step_numbers(t[sel], dt)
+    data = np.asarray(c, dtype=np.float64)[sel]
+
+    def resid(p):
+        return scheme_vaf(dt, p[0] * p[0] + p[1] * p[1], 2.0 * p[1], steps) - data
+
+    sol = least_squares(resid, [start.omega, max(start.gamma, 0.0)], method="trf",
+                        bounds=([0.0, 0.0], [math.pi / dt, np.inf]), x_scale="jac",
+                        ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=200)
+    n = len(data)
+    rss = float(np.sum(sol.fun**2))
+    jtj = sol.jac.T @ sol.jac
+    try:
+        cov = np.linalg.inv(jtj) * (rss / max(n - 2, 1))
+    except np.linalg.LinAlgError:
+        cov = np.full((2, 2), np.nan)
+    return _with_errors(fit, sol.x[0], sol.x[1], cov, chi2=rss, rms=math.sqrt(rss / n))
+
+
+def map_fit(fit: FitResult, t, c, dt: float) -> FitResult:
+    """``fit`` (a ``FitResult`` of records t [n], C [n] of a run with step dt) with its
+    Omega, Gamma and their errors mapped from the scheme to Eq. (1) (see the module).
+
+    A fit that is not ``ok`` is returned unchanged; the window and model stay the same.
+    """
+    if not fit.ok:
+        return fit
+    t = np.asarray(t, dtype=np.float64)
+    step_numbers(t, dt)
+    if fit.model == "dho":
+        return _refit_dho(fit, t, c, dt)
+    return _map_pole(fit, dt)
