@@ -25,7 +25,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from granular_sound.analysis.fitting import FitResult
-from granular_sound.dynamics.schemes import continuous_rates, scheme_vaf
+from granular_sound.dynamics.schemes import check_scheme, continuous_rates, scheme_vaf
 from granular_sound.errors import InputError
 
 __all__ = ["map_fit", "step_numbers"]
@@ -55,8 +55,8 @@ def _with_errors(fit: FitResult, omega: float, gamma: float, cov: np.ndarray, **
                                gamma_err=sg, corr=corr, **kw)
 
 
-def _map_pole(fit: FitResult, dt: float) -> FitResult:
-    omega, gamma = continuous_rates(dt, fit.omega, fit.gamma)
+def _map_pole(fit: FitResult, dt: float, scheme: str) -> FitResult:
+    omega, gamma = continuous_rates(dt, fit.omega, fit.gamma, scheme)
     if not (math.isfinite(omega) and math.isfinite(gamma)):
         return dataclasses.replace(fit, omega=float("nan"), gamma=float("nan"), ok=False,
                                    reason="no continuous mode has the fitted poles")
@@ -64,15 +64,16 @@ def _map_pole(fit: FitResult, dt: float) -> FitResult:
     jac = np.empty((2, 2))
     for col, (do, dg) in enumerate(((1.0, 0.0), (0.0, 1.0))):
         step = 1e-6 * max(fit.omega, 1e-12)
-        hi = continuous_rates(dt, fit.omega + do * step, fit.gamma + dg * step)
-        lo = continuous_rates(dt, fit.omega - do * step, fit.gamma - dg * step)
+        hi = continuous_rates(dt, fit.omega + do * step, fit.gamma + dg * step, scheme)
+        lo = continuous_rates(dt, fit.omega - do * step, fit.gamma - dg * step, scheme)
         jac[:, col] = (np.array(hi) - np.array(lo)) / (2 * step)
     cov = jac @ _covariance(fit) @ jac.T
     return _with_errors(fit, omega, gamma, cov)
 
 
-def _refit_dho(fit: FitResult, t: np.ndarray, c: np.ndarray, dt: float) -> FitResult:
-    start = _map_pole(fit, dt)
+def _refit_dho(fit: FitResult, t: np.ndarray, c: np.ndarray, dt: float,
+               scheme: str) -> FitResult:
+    start = _map_pole(fit, dt, scheme)
     if not start.ok:
         return start
     sel = (t >= fit.t_min - 1e-9) & (t <= fit.t_max + 1e-9)
@@ -80,10 +81,10 @@ def _refit_dho(fit: FitResult, t: np.ndarray, c: np.ndarray, dt: float) -> FitRe
     data = np.asarray(c, dtype=np.float64)[sel]
 
     def resid(p):
-        return scheme_vaf(dt, p[0] * p[0] + p[1] * p[1], 2.0 * p[1], steps) - data
+        return scheme_vaf(dt, p[0] * p[0] + p[1] * p[1], 2.0 * p[1], steps, scheme) - data
 
     sol = least_squares(resid, [start.omega, max(start.gamma, 0.0)], method="trf",
-                        bounds=([0.0, 0.0], [math.pi / dt, np.inf]), x_scale="jac",
+                        bounds=([0.0, 0.0], [np.inf, np.inf]), x_scale="jac",
                         ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=200)
     n = len(data)
     rss = float(np.sum(sol.fun**2))
@@ -95,16 +96,18 @@ def _refit_dho(fit: FitResult, t: np.ndarray, c: np.ndarray, dt: float) -> FitRe
     return _with_errors(fit, sol.x[0], sol.x[1], cov, chi2=rss, rms=math.sqrt(rss / n))
 
 
-def map_fit(fit: FitResult, t, c, dt: float) -> FitResult:
-    """``fit`` (a ``FitResult`` of records t [n], C [n] of a run with step dt) with its
-    Omega, Gamma and their errors mapped from the scheme to Eq. (1) (see the module).
+def map_fit(fit: FitResult, t, c, dt: float, scheme: str = "verlet") -> FitResult:
+    """``fit`` (a ``FitResult`` of records t [n], C [n] of a run with step dt and
+    integrator ``scheme``, see ``schemes.SCHEMES``) with its Omega, Gamma and their errors
+    mapped from the scheme to Eq. (1) (see the module).
 
     A fit that is not ``ok`` is returned unchanged; the window and model stay the same.
     """
+    check_scheme(scheme)
     if not fit.ok:
         return fit
     t = np.asarray(t, dtype=np.float64)
     step_numbers(t, dt)
     if fit.model == "dho":
-        return _refit_dho(fit, t, c, dt)
-    return _map_pole(fit, dt)
+        return _refit_dho(fit, t, c, dt, scheme)
+    return _map_pole(fit, dt, scheme)

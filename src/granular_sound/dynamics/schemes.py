@@ -28,6 +28,14 @@ theta = Omega' h) gives lambda and beta in closed form (``continuous_rates``):
 
 so a fitted pole of a run maps back to the continuous one exactly for a single mode; the
 error of the raw pole is O(h^2): at eps = 0, sin(Omega' h / 2) = Omega h / 2.
+
+The implicit trapezoidal rule (Crank-Nicolson, ``dynamics.implicit``) is the Cayley
+transform of the first-order generator A = [[0, 1], [-lambda, -beta]]:
+y_{p+1} = (1 - h A/2)^{-1} (1 + h A/2) y_p. Its poles are mu = (1 + h s/2) / (1 - h s/2)
+for each eigenvalue s = -Gamma +- i Omega of A, so the run is exactly the flow of the
+modified generator A' = (2/h) artanh(h A / 2), and a fitted pole s' maps back by
+s = (2/h) tanh(s' h / 2). The eigenvectors of A are kept, so the scheme's VAF of one mode
+is (s_+ mu_+^p - s_- mu_-^p) / (s_+ - s_-), with the continuous s and the discrete mu.
 """
 
 from __future__ import annotations
@@ -35,6 +43,21 @@ from __future__ import annotations
 import numpy as np
 
 from granular_sound.errors import InputError
+
+SCHEMES = ("verlet", "crank-nicolson")
+"""Names of the time-stepping schemes: velocity Verlet with the damping at the predicted
+velocity (explicit, ``dynamics.kernels``) and the implicit trapezoidal rule."""
+
+
+def check_scheme(scheme: str) -> None:
+    if scheme not in SCHEMES:
+        raise InputError(f"integrator {scheme!r} is not known; accepted: {', '.join(SCHEMES)}")
+
+
+def _generator_poles(lam: float, beta: float) -> np.ndarray:
+    """The eigenvalues s_+, s_- of A = [[0, 1], [-lambda, -beta]] (complex)."""
+    disc = np.sqrt(complex(0.25 * beta * beta - lam))
+    return np.array([-0.5 * beta + disc, -0.5 * beta - disc])
 
 
 def one_step_matrix(h: float, lam: float, beta: float) -> np.ndarray:
@@ -52,12 +75,18 @@ def characteristic_coefficients(h: float, lam: float, beta: float) -> np.ndarray
                      0.5 * beta * h])
 
 
-def discrete_rates(h: float, lam: float, beta: float) -> tuple[float, float]:
+def discrete_rates(h: float, lam: float, beta: float,
+                   scheme: str = "verlet") -> tuple[float, float]:
     """(Omega', Gamma') of the mode as the scheme carries it: mu = exp((-Gamma' + i Omega') h).
 
-    Raises InputError when the scheme has no oscillating pair (an overdamped mode, or h
-    beyond the oscillation range omega h < 2)."""
-    roots = np.roots(characteristic_coefficients(h, lam, beta))
+    Raises InputError when the scheme has no oscillating pair (an overdamped mode, or for
+    Verlet h beyond the oscillation range omega h < 2)."""
+    check_scheme(scheme)
+    if scheme == "crank-nicolson":
+        s = _generator_poles(lam, beta)
+        roots = (1 + 0.5 * h * s) / (1 - 0.5 * h * s)
+    else:
+        roots = np.roots(characteristic_coefficients(h, lam, beta))
     pair = roots[roots.imag > 0]
     if len(pair) != 1:
         raise InputError(f"h = {h}, lambda = {lam}, beta = {beta}: the scheme's one-step map "
@@ -66,11 +95,19 @@ def discrete_rates(h: float, lam: float, beta: float) -> tuple[float, float]:
     return float(np.angle(mu) / h), float(-np.log(np.abs(mu)) / h)
 
 
-def continuous_rates(h, omega_d, gamma_d):
+def continuous_rates(h, omega_d, gamma_d, scheme: str = "verlet"):
     """The continuous (Omega, Gamma) whose scheme poles are (Omega', Gamma') (the module's
-    closed form; arrays broadcast). NaN where the pair belongs to no mode with
+    closed forms; arrays broadcast). NaN where the pair belongs to no mode with
     lambda >= beta^2 / 4 (an overdamped mode has no oscillating pair to map)."""
+    check_scheme(scheme)
     h = np.asarray(h, dtype=float)
+    if scheme == "crank-nicolson":
+        s = (2.0 / h) * np.tanh(0.5 * h * (-np.asarray(gamma_d, dtype=float)
+                                           + 1j * np.asarray(omega_d, dtype=float)))
+        omega, gamma = np.abs(s.imag), -s.real
+        if np.ndim(omega) == 0:
+            return float(omega), float(gamma)
+        return omega, gamma
     r = np.exp(-np.asarray(gamma_d, dtype=float) * h)
     cos_t = np.cos(np.asarray(omega_d, dtype=float) * h)
     beta = (1.0 - r * r) / (h * (2.0 - cos_t / r))
@@ -84,13 +121,22 @@ def continuous_rates(h, omega_d, gamma_d):
     return omega, gamma
 
 
-def scheme_vaf(h: float, lam: float, beta: float, steps) -> np.ndarray:
+def scheme_vaf(h: float, lam: float, beta: float, steps, scheme: str = "verlet") -> np.ndarray:
     """The scheme's normalised VAF v_p / v_0 of one mode at the step numbers ``steps``.
 
-    Starts as the runs do: x_0 = 0, v_0 = vp_0 = 1, a_0 = -beta, so w_{-1/2} = 1 + beta h / 2.
-    Exact (an eigendecomposition of M; no stepping), so it costs the same at any p.
+    Starts as the runs do: x_0 = 0, v_0 = 1 (for Verlet vp_0 = 1, a_0 = -beta, so
+    w_{-1/2} = 1 + beta h / 2). Exact (eigendecompositions; no stepping), so it costs the
+    same at any p.
     """
+    check_scheme(scheme)
     steps = np.asarray(steps)
+    if scheme == "crank-nicolson":
+        s = _generator_poles(lam, beta)
+        if abs(s[0] - s[1]) < 1e-12 * max(1.0, abs(s[0])):
+            raise InputError(f"lambda = {lam}, beta = {beta}: a critically damped mode")
+        mu = (1 + 0.5 * h * s) / (1 - 0.5 * h * s)
+        p = steps.astype(np.int64)
+        return np.real((s[0] * mu[0] ** p - s[1] * mu[1] ** p) / (s[0] - s[1]))
     m = one_step_matrix(h, lam, beta)
     mu, vec = np.linalg.eig(m)
     s0 = np.array([0.0, 1.0, 1.0 + 0.5 * h * beta])

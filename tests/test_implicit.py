@@ -1,0 +1,110 @@
+"""The Crank-Nicolson propagator: exact on one mode, exact energy laws, Verlet's limit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from granular_sound.analysis.fitting import fit_vaf
+from granular_sound.analysis.integrator_map import map_fit
+from granular_sound.dynamics import kernels
+from granular_sound.dynamics.implicit import CrankNicolson
+from granular_sound.dynamics.schemes import scheme_vaf
+from granular_sound.dynamics.simulation import simulate
+from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_block
+from granular_sound.errors import InputError
+from granular_sound.jamming.crystal import crystal_matrices, crystal_mode, triangular_crystal
+from granular_sound.jamming.packing import analyse
+from granular_sound.operators.contact_operator import build_operator
+
+SPACING = 0.95
+
+
+def _block(packing, state, modes, eps, dt, fixed=False):
+    op = build_operator(packing, state)
+    r0 = packing.positions[op.active]
+    k, pol = mode_block(packing.box, as_modes(modes))
+    v0 = initial_velocities(r0, k, pol, 1e-3)
+    return CrankNicolson(op, r0, eps, dt, k, fixed_positions=fixed), v0, k
+
+
+def _vaf(rec, m, part):
+    u = rec[:, part, m] + 1j * rec[:, part + 1, m]
+    return (u * np.conj(u[0])).real / abs(u[0]) ** 2
+
+
+@pytest.fixture(scope="module")
+def crystal():
+    p = triangular_crystal(16, 16, spacing=SPACING)
+    return p, analyse(p)
+
+
+@pytest.mark.parametrize("dt", [0.05, 1.0, 6.0])
+def test_crystal_is_the_scheme_exactly(crystal, dt):
+    p, st = crystal
+    eps = 0.3
+    cn, v0, k = _block(p, st, [(2, "L", "x"), (2, "T", "x")], eps, dt, fixed=True)
+    rec = cn.run(v0, 200, 2)
+    steps = np.arange(0, 201, 2)
+    for m, (pol, part) in enumerate((("L", kernels.REC_UL_RE), ("T", kernels.REC_UT_RE))):
+        dmat, bmat = crystal_matrices(k[m], SPACING)
+        e = k[m] / np.linalg.norm(k[m]) if pol == "L" else np.array([0.0, 1.0])
+        expect = scheme_vaf(dt, e @ dmat @ e, eps * (e @ bmat @ e), steps, "crank-nicolson")
+        np.testing.assert_allclose(_vaf(rec, m, part), expect, rtol=0, atol=1e-11)
+
+
+def test_mapped_fit_of_a_long_step_run_is_exact(crystal):
+    # 12 steps per period of the T mode, 40 x the default explicit step: after the map the
+    # fit is Eq. (1)'s mode of the crystal
+    p, st = crystal
+    eps, dt = 0.2, 2.0
+    cn, v0, k = _block(p, st, [(1, "T", "x")], eps, dt, fixed=True)
+    rec = cn.run(v0, 1500, 1)
+    t = np.arange(1501) * dt
+    c = _vaf(rec, 0, kernels.REC_UT_RE)
+    omega, gamma = crystal_mode(k[0], "T", eps, SPACING)
+    raw = fit_vaf(t, c, model="dho")
+    mapped = map_fit(raw, t, c, dt, "crank-nicolson")
+    assert abs(raw.omega - omega) > 1e-5  # the scheme's own dispersion
+    assert mapped.omega == pytest.approx(omega, abs=1e-9)
+    assert mapped.gamma == pytest.approx(gamma, abs=1e-9)
+
+
+def test_energy_laws_are_exact(packing256):
+    p, st = packing256
+    modes = [(1, "L", "x"), (2, "T", "y")]
+    for eps in (0.0, 0.4):
+        cn, v0, _ = _block(p, st, modes, eps, 0.7)
+        rec = cn.run(v0, 300, 10)
+        e = rec[:, kernels.REC_KE] + rec[:, kernels.REC_PE]
+        balance = e + rec[:, kernels.REC_W] - e[0]
+        assert np.abs(balance).max() < 1e-12 * e[0].max(), eps
+        if eps > 0:
+            assert (e[-1] < 0.5 * e[0]).all()  # it really damps
+
+
+def test_small_steps_approach_verlet(packing256):
+    p, st = packing256
+    eps, modes = 0.2, [(1, "L", "x"), (1, "T", "x")]
+    ref = simulate(p, st, eps, modes, t_max=40.0, dt=0.005, sample_every=400,
+                   progress=False)
+    expect = []
+    for m, part in enumerate(("l", "t")):
+        u = ref[f"u_{part}_real"].values[m] + 1j * ref[f"u_{part}_imag"].values[m]
+        expect.append((u * np.conj(u[0])).real / abs(u[0]) ** 2)
+    errs = []
+    for dt in (0.4, 0.2):
+        cn, v0, _ = _block(p, st, modes, eps, dt)
+        rec = cn.run(v0, int(round(40.0 / dt)), int(round(2.0 / dt)))
+        errs.append(max(np.abs(_vaf(rec, m, part) - expect[m]).max()
+                        for m, part in ((0, kernels.REC_UL_RE), (1, kernels.REC_UT_RE))))
+    assert 3.5 < errs[0] / errs[1] < 4.5, errs  # second order
+    assert errs[1] < 2e-3, errs  # (Omega dt)^2 / 12 over ~2 periods
+
+
+def test_bad_parameters_are_refused(crystal):
+    p, st = crystal
+    with pytest.raises(InputError, match="dt = 0"):
+        _block(p, st, [(1, "L", "x")], 0.1, 0.0)
+    with pytest.raises(InputError, match="eps = -1"):
+        _block(p, st, [(1, "L", "x")], -1.0, 0.1)
