@@ -1,0 +1,82 @@
+"""Crank-Nicolson against velocity Verlet on the longest waves: where the implicit step pays.
+
+    python benchmarks/bench_implicit.py --sizes 14 16 18 --blocks 1 4
+
+For each N (a jammed packing tiled to 2^log2n disks, as bench_dynamics makes them) and
+block size nb, it times in one run: the SuperLU factorisation of S = I + hB/2 + h^2 D/4
+and its peak memory (the factor's bytes), one implicit step, and one explicit fused step.
+It then prices the lowest wave index of a study block (t_max = 8 transverse periods at
+v_T = 0.3, eps = 0.2): Verlet at the study's step (dt = 0.0707) against Crank-Nicolson at
+``--steps-per-period`` steps per period of the longitudinal mode (v_L = 1), factorisation
+included. Only ratios within one run are meaningful on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+from bench_dynamics import get_packing, time_steps
+
+from granular_sound.dynamics.implicit import CrankNicolson
+from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_block
+from granular_sound.jamming.packing import analyse
+from granular_sound.operators.contact_operator import build_operator
+
+V_L, V_T = 1.0, 0.3  # continuum speeds at phi = 0.9 (d0/t0), for the pricing only
+EXPLICIT_DT = 0.0707  # the study's Verlet step at eps <= 0.2 (lambda_max bound 8)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[14, 16], help="log2 N")
+    ap.add_argument("--blocks", type=int, nargs="+", default=[1, 4])
+    ap.add_argument("--eps", type=float, default=0.2)
+    ap.add_argument("--steps-per-period", type=float, default=40.0)
+    ap.add_argument("--base-n", type=int, default=4096)
+    ap.add_argument("--cache", type=Path, default=Path(__file__).parent / ".cache")
+    ap.add_argument("--min-time", type=float, default=2.0, help="seconds per explicit timing")
+    args = ap.parse_args()
+    if any(not 10 <= s <= 22 for s in args.sizes):
+        raise SystemExit(f"--sizes {args.sizes}: accepted are 10 ... 22")
+
+    print("| N | nb | factorisation (s) | factor (MiB) | implicit step (ms) | explicit step (ms) "
+          "| k_min | Verlet steps | CN steps (dt) | Verlet (s) | CN incl. factor (s) | CN gain |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for log2n in args.sizes:
+        packing = get_packing(log2n, args.base_n, args.cache)
+        state = analyse(packing)
+        op = build_operator(packing, state)
+        r0 = packing.positions[op.active]
+        lx = packing.box.lx
+        k_min = 2 * math.pi / lx
+        t_max = 8 * 2 * math.pi / (V_T * k_min)
+        dt_cn = 2 * math.pi / (V_L * k_min) / args.steps_per_period
+        n_verlet = math.ceil(t_max / EXPLICIT_DT)
+        n_cn = math.ceil(t_max / dt_cn)
+        for nb in args.blocks:
+            modes = as_modes([(1, "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
+            k, e = mode_block(packing.box, modes)
+            v0 = initial_velocities(r0, k, e)
+            t0 = time.perf_counter()
+            cn = CrankNicolson(op, r0, args.eps, dt_cn, k)
+            t_fact = time.perf_counter() - t0
+            fact_mib = (cn.lu.L.data.nbytes + cn.lu.U.data.nbytes + cn.lu.L.indices.nbytes
+                        + cn.lu.U.indices.nbytes) / 2**20
+            n_probe = 20
+            t0 = time.perf_counter()
+            cn.run(v0, n_probe, n_probe)
+            t_imp = (time.perf_counter() - t0) / n_probe
+            t_exp = time_steps(op, packing, nb, args.eps, args.min_time, parallel=True)
+            cost_v = n_verlet * t_exp
+            cost_cn = t_fact + n_cn * t_imp
+            print(f"| 2^{log2n} | {nb} | {t_fact:.2f} | {fact_mib:.0f} | {1e3 * t_imp:.2f} | "
+                  f"{1e3 * t_exp:.3f} | {k_min:.4g} | {n_verlet} | {n_cn} ({dt_cn:.3g}) | "
+                  f"{cost_v:.1f} | {cost_cn:.1f} | {cost_v / cost_cn:.1f}x |", flush=True)
+        del op
+
+
+if __name__ == "__main__":
+    main()
