@@ -450,10 +450,90 @@ def test_duplicate_member_refused(good_run, tmp_path):
 
 
 def test_missing_output_folder_refused(good_run, tmp_path):
-    with pytest.raises(InputError, match="output folder .* does not exist"):
+    with pytest.raises(InputError, match="folder .* does not exist"):
         analyze_runs([good_run], out=tmp_path / "no" / "analysis.nc")
 
 
 def test_no_files_refused():
     with pytest.raises(InputError, match="no run files"):
         analyze_runs([])
+
+
+# ---------------------------------------------------------------- tolerances and warnings
+def _grid(dt, sample_every, t_end):
+    return np.arange(0, int(round(t_end / (dt * sample_every))) + 1) * dt * sample_every
+
+
+def test_samples_with_their_own_default_steps_averaged_with_a_warning(tmp_path):
+    """Two samples run with their own default dt (0.0839 and 0.0836, the same record count
+    per t0 within 0.4 %): averaged on one grid, the other resampled, with a warning."""
+    from granular_sound.errors import GranularSoundWarning
+
+    paths = []
+    for pid, dt in (("pa", 0.0839), ("pb", 0.0836)):
+        t = _grid(dt, 7, 150.0)
+        m = make_modes(n_max=2, rng=np.random.default_rng(len(paths)), time=t)
+        paths.append(write_run(tmp_path / f"{pid}.nc", m, packing_id=pid, time=t, dt=dt,
+                               sample_every=7))
+    with pytest.warns(GranularSoundWarning, match="sampled differently .* resampled"):
+        ds, summary = analyze_runs(paths, model="dho")
+    assert summary["warnings"] and "resampled" in ds.attrs["warnings"]
+    assert ds.sizes["k"] == 2 and int(ds["n_samples"].min()) == 2
+    for k in ds["k"].values:
+        for pol in ("L", "T"):
+            c = ds["vaf"].sel(pol=pol, k=k).isel(eps=0)
+            good = np.isfinite(c.values)
+            om, ga = omega_gamma(pol, k)
+            # cubic splines at ~40 records per period: 1e-5 of the VAF
+            np.testing.assert_allclose(c.values[good], dho(c["time"].values[good], om, ga),
+                                       atol=1e-5)
+            assert float(ds["fit_omega"].sel(pol=pol, k=k).isel(eps=0)) == pytest.approx(
+                om, rel=1e-4)
+
+
+def test_identical_grids_are_not_resampled(two_packings):
+    import warnings
+
+    from granular_sound.errors import GranularSoundWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", GranularSoundWarning)
+        ds, summary = analyze_runs(two_packings, model="dho")
+    assert summary["warnings"] == []
+
+
+def test_wave_numbers_within_tolerance_form_one_group_with_a_warning(tmp_path):
+    """A box read back from GSD (float32) moves k by ~1e-8: one group, and a warning."""
+    from granular_sound.errors import GranularSoundWarning
+
+    a = write_run(tmp_path / "a.nc", make_modes(n_max=1), packing_id="pa")
+    modes = make_modes(n_max=1, rng=np.random.default_rng(3))
+    for m in modes:
+        m["kx"], m["ky"] = m["kx"] * (1 + 3e-8), m["ky"] * (1 + 3e-8)
+    b = write_run(tmp_path / "b.nc", modes, packing_id="pb")
+    with pytest.warns(GranularSoundWarning, match="grouped as one k"):
+        ds, _ = analyze_runs([a, b], model="dho")
+    assert ds.sizes["k"] == 1 and int(ds["n_samples"].min()) == 2
+
+
+@pytest.mark.parametrize("attrs, match", [({"eps": float("nan")}, "eps = nan"),
+                                          ({"dt": float("inf")}, "dt = inf"),
+                                          ({"dt": 0.0}, "dt = 0")])
+def test_non_finite_attributes_refused(tmp_path, attrs, match):
+    a = write_run(tmp_path / "a.nc", make_modes(n_max=1), **attrs)
+    with pytest.raises(InputError, match=match):
+        analyze_runs([a])
+
+
+def test_random_bytes_named_as_a_corrupt_run_file(tmp_path):
+    bad = tmp_path / "run.nc"
+    bad.write_bytes(np.random.default_rng(0).bytes(500))
+    with pytest.raises(InputError, match="not a netCDF4 \\(HDF5\\) file"):
+        analyze_runs([bad])
+
+
+def test_output_that_is_an_input_refused(good_run):
+    before = good_run.read_bytes()
+    with pytest.raises(InputError, match="is the input"):
+        analyze_runs([good_run], out=good_run, overwrite=True)
+    assert good_run.read_bytes() == before

@@ -18,7 +18,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "granular_sound"
 
 # lowest first; a stage may import only itself and the stages before it
 STAGES = (
-    ("errors", "version"),
+    ("errors", "version", "resources"),
     ("accel",),
     ("geometry",),
     ("jamming",),

@@ -109,7 +109,7 @@ def test_records_equal_numba(packing256, eps, record_property):
     differs, so not bitwise); snapshots too; grouping of steps into calls is invisible."""
     p, st = packing256
     modes = [(1, "L", "x"), (2, "T", "x"), (1, "T", "y"), (2, "L", "y")]
-    kw = dict(t_max=30.0, dt=0.05, sample_every=7, progress=False, snapshot_times=[5.0])
+    kw = dict(t_max=29.75, dt=0.05, sample_every=7, progress=False, snapshot_times=[5.0])
     ref = simulate(p, st, eps, modes, **kw)
     run = simulate(p, st, eps, modes, backend="jax", **kw)
     diffs = {name: rel_diff(ref, run, name) for name in RECORDS}
@@ -142,7 +142,7 @@ def test_resume_is_bitwise(tmp_path):
     """Checkpoint (device state to host float64 and back) and resume: the same records."""
     p = triangular_crystal(8, 8, spacing=SPACING)
     st = analyse(p)
-    kw = dict(eps=0.2, modes=XY_MODES[:2], t_max=20.0, dt=0.05, sample_every=3,
+    kw = dict(eps=0.2, modes=XY_MODES[:2], t_max=19.95, dt=0.05, sample_every=3,
               progress=False, backend="jax")
     full = simulate(p, st, **kw)
     out = tmp_path / "run.nc"

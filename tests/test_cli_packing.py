@@ -78,7 +78,10 @@ def test_budget_leaves_no_file_and_keeps_old(tmp_path, capsys):
     out.write_bytes(b"precious")
     code, _, err = run(["pack", "--n", "200", "--max-iterations", "20", "--out", out, "--quiet"],
                        capsys)
-    assert code == 1 and "max-iterations" in err
+    assert code == 2 and "--overwrite" in err  # an existing output is refused up front
+    code, _, err = run(["pack", "--n", "200", "--max-iterations", "20", "--out", out, "--quiet",
+                        "--overwrite"], capsys)
+    assert code == 1 and "--max-iterations" in err
     assert out.read_bytes() == b"precious"
 
 

@@ -315,8 +315,8 @@ def test_resume_after_interruption_is_bitwise(crystal, tmp_path):
 
 def test_sigint_writes_a_consistent_checkpoint(small_crystal, tmp_path):
     p, st = small_crystal
-    kw = dict(eps=0.1, modes=[(1, "T", "y")], t_max=50.0, dt=0.05, sample_every=7,
-              progress=False)
+    kw = dict(eps=0.1, modes=[(1, "T", "y")], t_max=49.7, dt=0.05, sample_every=7,
+              progress=False)  # 142 record intervals
     out = tmp_path / "run.nc"
 
     def interrupt(info):
@@ -333,14 +333,19 @@ def test_sigint_writes_a_consistent_checkpoint(small_crystal, tmp_path):
     np.testing.assert_array_equal(resumed.u_t_imag.values, simulate(p, st, **kw).u_t_imag.values)
 
 
-def test_sigkill_and_resume(small_crystal, tmp_path):
+@pytest.mark.parametrize("step", [["--dt", "0.05", "--sample-every", "20"], []],
+                         ids=["given-dt", "default-dt-fitted-to-t_max"])
+def test_sigkill_and_resume(small_crystal, tmp_path, step):
+    """SIGKILL at a random point after the first checkpoint, then --resume: bitwise the
+    records of an uninterrupted run (also with the default dt, fitted to a t_max that is
+    not a whole number of its record intervals)."""
     p, st = small_crystal
     path = tmp_path / "c.xyz"
     write_xyz(path, p)
     out = tmp_path / "run.nc"
+    t_max = "10000" if step else "9999.9"
     args = ["simulate", str(path), "--eps", "0.1", "--k-index", "1", "--pol", "L",
-            "--dir", "x", "--t-max", "10000", "--dt", "0.05", "--sample-every", "20",
-            "--out", str(out), "--no-progress"]
+            "--dir", "x", "--t-max", t_max, *step, "--out", str(out), "--no-progress"]
     env = dict(os.environ, NUMBA_NUM_THREADS="1")
     proc = subprocess.Popen([sys.executable, "-m", "granular_sound.cli", *args,
                              "--checkpoint-interval", "0", "--chunk-steps", "2000"],
@@ -349,16 +354,19 @@ def test_sigkill_and_resume(small_crystal, tmp_path):
     deadline = time.monotonic() + 120
     while not ckpt.exists() and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
+    delay = float(np.random.default_rng().uniform(0.0, 0.3))
+    time.sleep(delay)  # a random point of the run, between or during checkpoints
     if proc.poll() is not None:
         pytest.fail(f"the run ended before it could be killed: {proc.stderr.read().decode()}")
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
-    assert cli_main([*args, "--resume"]) == 0
+    assert cli_main([*args, "--resume"]) == 0, f"killed {delay:.3f} s after the checkpoint"
     resumed = open_run(out)
-    full = simulate(p, st, 0.1, [(1, "L", "x")], t_max=10000.0, dt=0.05, sample_every=20,
-                    progress=False)
-    assert resumed.attrs["complete"] == 1
+    kw = dict(dt=0.05, sample_every=20) if step else {}
+    full = simulate(p, st, 0.1, [(1, "L", "x")], t_max=float(t_max), progress=False, **kw)
+    assert resumed.attrs["complete"] == 1 and resumed.attrs["dt"] == full.attrs["dt"]
+    assert resumed.time.values[-1] == pytest.approx(float(t_max), rel=1e-12)
     np.testing.assert_array_equal(resumed.u_l_real.values, full.u_l_real.values)
     np.testing.assert_array_equal(resumed.kinetic_energy.values, full.kinetic_energy.values)
 
@@ -470,11 +478,12 @@ def test_cli_refuses_existing_output_and_foreign_checkpoint(crystal_file, tmp_pa
         raise _Crash
 
     with pytest.raises(_Crash):
-        simulate(p, st, 0.1, [(2, "L", "x")], t_max=5.0, dt=0.05, out=other,
+        simulate(p, st, 0.1, [(2, "L", "x")], t_max=5.0, dt=0.05, sample_every=10, out=other,
                  checkpoint_interval=0.0, chunk_steps=10, observer=crash, progress=False)
     capsys.readouterr()
     other_args = ["simulate", str(crystal_file), "--k-index", "1", "--pol", "L", "--t-max",
-                  "5", "--dt", "0.05", "--out", str(other), "--no-progress", "--eps", "0.1"]
+                  "5", "--dt", "0.05", "--sample-every", "10", "--out", str(other),
+                  "--no-progress", "--eps", "0.1"]
     assert cli_main([*other_args, "--resume"]) == 2
     err = capsys.readouterr().err
     assert "checkpoint" in err and "different run" in err and "modes" in err

@@ -147,3 +147,58 @@ def test_any_diameters_accepted(tmp_path):
     write_xyz(tmp_path / "poly.xyz", p)
     q = load_configuration(tmp_path / "poly.xyz")
     assert np.array_equal(q.diameters, p.diameters)
+
+
+# -------------------------------------------------- content before extension, plain numbers
+@pytest.mark.parametrize("suffix, claimed", [(".h5", "HDF5"), (".hdf5", "HDF5"),
+                                             (".nc", "netCDF4 \\(HDF5\\)"), (".gsd", "GSD")])
+def test_corrupt_file_named_as_what_it_claims_to_be(tmp_path, suffix, claimed):
+    path = tmp_path / f"bad{suffix}"
+    path.write_bytes(np.random.default_rng(0).bytes(300))
+    with pytest.raises(InputError, match=f"not a readable {claimed} file"):
+        load_configuration(path)
+
+
+def test_format_read_from_content_before_extension(tmp_path, rect_packing):
+    save_packing(tmp_path / "p.h5", rect_packing)
+    write_xyz(tmp_path / "p.xyz", rect_packing)
+    (tmp_path / "hdf5-named.xyz").write_bytes((tmp_path / "p.h5").read_bytes())
+    (tmp_path / "xyz-named.dat").write_bytes((tmp_path / "p.xyz").read_bytes())
+    for name in ("hdf5-named.xyz", "xyz-named.dat"):
+        q = load_configuration(tmp_path / name)
+        assert np.array_equal(q.positions, rect_packing.positions)
+
+
+def test_bad_numbers_are_shown_as_plain_numbers(tmp_path):
+    head = 'Lattice="5 0 0 0 4 0 0 0 1" Properties=species:S:1:pos:R:3:diameter:R:1'
+    (tmp_path / "neg.xyz").write_text(f"2\n{head}\nA 1 1 0 1\nA 3 3 0 -1.17\n")
+    with pytest.raises(InputError, match="diameter of disk 1 is -1.17;") as info:
+        load_configuration(tmp_path / "neg.xyz")
+    assert "np.float64" not in str(info.value)
+    (tmp_path / "nan.xyz").write_text(f"2\n{head}\nA 1 nan 0 1\nA 3 3 0 1\n")
+    with pytest.raises(InputError, match="positions of disk 0 is \\[1.0, nan\\]"):
+        load_configuration(tmp_path / "nan.xyz")
+    lattice = 'Lattice="5 nan 0 0 4 0 0 0 1" Properties=species:S:1:pos:R:3:diameter:R:1'
+    (tmp_path / "tilt.xyz").write_text(f"2\n{lattice}\nA 1 1 0 1\nA 3 3 0 1\n")
+    with pytest.raises(InputError, match="not a rectangular box"):  # NaN is not 0
+        load_configuration(tmp_path / "tilt.xyz")
+
+
+@pytest.mark.parametrize("writer, name", [(save_packing, "p.xyz"), (write_xyz, "p.h5"),
+                                          (write_gsd, "p.xyz")])
+def test_writers_refuse_a_wrong_extension(tmp_path, rect_packing, writer, name):
+    with pytest.raises(InputError, match="files end in"):
+        writer(tmp_path / name, rect_packing)
+    assert not (tmp_path / name).exists()
+
+
+def test_writers_refuse_an_existing_file_without_overwrite(tmp_path, rect_packing):
+    from granular_sound.errors import OutputExists
+
+    path = tmp_path / "p.h5"
+    path.write_bytes(b"old")
+    with pytest.raises(OutputExists):
+        save_packing(path, rect_packing, overwrite=False)
+    assert path.read_bytes() == b"old"
+    save_packing(path, rect_packing)  # the library's writers replace by default
+    assert load_configuration(path).n == rect_packing.n

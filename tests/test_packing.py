@@ -147,7 +147,7 @@ def test_fire_recovers_the_crystal_minimum():
 
 
 def test_budget_exhausted_raises():
-    with pytest.raises(MinimizationFailed, match="max-iterations"):
+    with pytest.raises(MinimizationFailed, match="max_iterations"):
         make_packing(256, seed=1, max_iterations=50)
 
 

@@ -39,6 +39,22 @@ def test_outputs_written(tiny):
     assert "k_L^IR" in report and "Omega_T^IR < Omega_L^IR" in report
 
 
+def test_claims_this_n_cannot_resolve_are_not_resolved(tiny):
+    """The legend reserves "reproduced" / "not reproduced" for what the data decide: a row
+    whose last column says this N or k range cannot resolve the claim is "not resolved"."""
+    _, root, summary = tiny
+    rows = summary["claims"]
+    assert rows
+    for c in rows:
+        if not c["resolvable"].startswith("yes"):
+            assert c["verdict"] == "not resolved", c
+    report = (root / "report.md").read_text()
+    for line in report.splitlines():
+        cells = [x.strip() for x in line.strip("|").split("|")]
+        if len(cells) == 5 and cells[4].startswith(("no", "partly", "k range", "needs")):
+            assert cells[3] == "not resolved", line
+
+
 def test_longitudinal_faster_than_transverse(tiny):
     _, _, s = tiny
     for eps in s["eps"]:

@@ -28,3 +28,31 @@ class MinimizationFailed(ComputationError):
 
 class IntegrationDiverged(ComputationError):
     """The time integration blew up (a time step above the stability limit)."""
+
+
+class OutputExists(InputError):
+    """An output file (or a checkpoint, or a study folder) that is already there.
+
+    ``path`` names it. The library's message says what is there; the command line adds the
+    option that replaces it (``--overwrite``) or continues it (``--resume``) where that applies
+    (``resumable``).
+    """
+
+    def __init__(self, path, message: str | None = None, resumable: bool = False):
+        self.path = str(path)
+        self.resumable = bool(resumable)
+        super().__init__(message or f"output {self.path!r} exists")
+
+
+class NotInEquilibrium(InputError):
+    """A packing above the force tolerance that the caller did not allow to be relaxed."""
+
+
+class OutputError(GranularSoundError, OSError):
+    """An output that could not be written although it was checked writable beforehand
+    (the disk filled up, the folder went away, its permissions changed)."""
+
+
+class GranularSoundWarning(UserWarning):
+    """Something the package did on its own that the user should know about (e.g. runs
+    whose time steps or wave vectors differ slightly, merged into one group)."""

@@ -6,12 +6,22 @@ Pipeline of :func:`analyze_runs` (paper Sec. III):
    readable netCDF, ``format = "granular-sound run"``, ``format_version`` 1, ``complete = 1``,
    no NaN, a uniform time grid from 0. All runs must share the physical setup ``amplitude``,
    ``n``, ``fixed_positions``, ``rattlers_excluded``; the runs averaged in one group must
-   also share ``dt`` and the time grid (different groups, e.g. k blocks, may be sampled
-   differently). Different packings (``packing_id``) are the sample average and are welcome.
+   also share the record interval and the duration within ``DT_RTOL`` (5 %, relative: the
+   default dt of samples of one size differs by ~0.4 % at N = 1024, ~2 % at N = 64;
+   different groups, e.g. k blocks, may be sampled differently). Members of a group whose
+   grids differ (samples run with their own default dt, say 0.0839 and 0.0836) are averaged
+   on the grid of the member that ends first, the others resampled onto it by cubic
+   splines, with a :class:`~granular_sound.errors.GranularSoundWarning`; identical grids
+   are used as they are. Different packings (``packing_id``) are the sample average and
+   are welcome.
    The same mode (packing, eps, pol, k indices) given twice is refused (it would count
    twice). A user fit window must lie inside every group's record.
-2. Group members by (eps, pol, |k|), with |k| merged within a relative 1e-9. A member is one
-   mode of one run: the ``u_l`` part for pol "L", the ``u_t`` part for pol "T".
+2. Group members by (eps, pol, |k|), with |k| merged within a relative ``K_RTOL`` = 1e-6
+   (a box read back from GSD's float32 moves k by ~1e-8; distinct wave numbers of a box
+   differ by at least 1/n_max ~ 1e-3), with a warning when values that are not identical
+   (relative 1e-12) are merged. A member is one mode of one run: the ``u_l`` part for
+   pol "L", the ``u_t`` part for pol "T". Warnings are also kept in the Dataset's attribute
+   ``warnings`` and in the summary's ``warnings`` list.
 3. Per group: ensemble VAF, Eq. (5) (ratio of averages, delta-method standard error, see
    :func:`granular_sound.correlations.ensemble_vaf`); spectrum, Eq. (6), on the group's own
    FFT grid; fit of the mean VAF on the group's own times (Eq. 7 or the exact DHO,
@@ -45,12 +55,12 @@ Units: k in 1/d0, t in t0, omega, Omega, Gamma in 1/t0, v in d0/t0.
 
 from __future__ import annotations
 
+import contextvars
 import math
 import os
-import tempfile
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import xarray as xr
@@ -65,7 +75,9 @@ from granular_sound.analysis.fitting import (
     ir_ratio,
     phase_speed,
 )
-from granular_sound.errors import InputError
+from granular_sound.errors import GranularSoundWarning, InputError
+from granular_sound.io.atomic import atomic_path, check_output
+from granular_sound.resources import analysis_bytes, check_memory
 from granular_sound.version import __version__
 
 __all__ = [
@@ -80,10 +92,13 @@ __all__ = [
     "analyze_runs",
     "summary_from_dataset",
     "write_netcdf_atomic",
+    "K_RTOL",
+    "DT_RTOL",
 ]
 
 RUN_FORMAT = "granular-sound run"
 RUN_FORMAT_VERSIONS = (1,)
+HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"  # netCDF4 is HDF5
 ANALYSIS_FORMAT = "granular-sound analysis"
 #: Attributes of the physical setup that must agree between all runs analysed together.
 MATCHING_ATTRS = ("amplitude", "n", "fixed_positions", "rattlers_excluded")
@@ -91,7 +106,13 @@ MATCHING_ATTRS = ("amplitude", "n", "fixed_positions", "rattlers_excluded")
 GROUP_MATCHING_ATTRS = ("dt",)
 #: Most points of the common omega grid; finer group spectra are bin-averaged onto it.
 MAX_OMEGA_POINTS = 8192
-K_RTOL = 1e-9
+#: Wave numbers within this relative distance form one group (a warning if not identical).
+K_RTOL = 1e-6
+#: Record intervals (and durations) of one group's members may differ by this (relative):
+#: samples simulated with their own default dt, which follows their own omega_max.
+DT_RTOL = 0.05
+#: Differences below this (relative) are rounding, merged without a warning.
+SAME_RTOL = 1e-12
 
 _MODE_VARS = ("kx", "ky", "k", "k_index_x", "k_index_y", "pol", "direction")
 _SERIES_VARS = ("u_l_real", "u_l_imag", "u_t_real", "u_t_imag")
@@ -158,6 +179,16 @@ def read_run(path) -> RunRecord:
     if not os.path.isfile(path):
         raise InputError(f"run file {path} does not exist; accepted: an existing run file")
     try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as exc:
+        raise InputError(f"cannot read run file {path} ({exc.strerror or exc})") from None
+    if head != HDF5_MAGIC:
+        what = "it is empty" if not head else "it lacks the HDF5 signature of netCDF4"
+        raise InputError(f"cannot read run file {path}: not a netCDF4 (HDF5) file ({what}: "
+                         "truncated, corrupt or another format); accepted: a run file "
+                         "written by granular-sound simulate")
+    try:
         with xr.open_dataset(
             path, engine="h5netcdf", decode_times=False, decode_timedelta=False,
             phony_dims="access",  # a plain HDF5 file (e.g. a packing) opens, then is refused
@@ -181,6 +212,15 @@ def read_run(path) -> RunRecord:
     for key in _REQUIRED_ATTRS:
         if key not in attrs:
             raise InputError(f"run file {path} lacks the attribute {key!r}")
+    # NOTE: written so that NaN and infinity fail ("not (x >= 0)")
+    for key, low, strict in (("eps", 0.0, False), ("dt", 0.0, True), ("amplitude", 0.0, True)):
+        try:
+            val = float(attrs[key])
+        except (TypeError, ValueError):
+            val = math.nan
+        if not (math.isfinite(val) and (val > low if strict else val >= low)):
+            raise InputError(f"run file {path} has {key} = {_plain(attrs[key])!r}; accepted: a "
+                             f"finite number {'>' if strict else '>='} {low:g}")
     if ds.sizes.get("mode", 0) < 1 or ds.sizes.get("time", 0) < 2:
         raise InputError(
             f"run file {path} holds {ds.sizes.get('mode', 0)} modes and "
@@ -307,12 +347,18 @@ def _group_label(eps, pols, kc, key) -> str:
     return f"eps = {eps[ie]:g}, pol {pols[ip]}, k = {kc[ik]:.6g}"
 
 
+def _close(a: float, b: float, rtol: float) -> bool:
+    return abs(a - b) <= rtol * max(abs(a), abs(b))
+
+
 def check_groups(runs: list[RunRecord], eps, pols, kc, groups) -> None:
-    """Refuse groups whose members were sampled differently (raises :class:`InputError`).
+    """Refuse groups whose members were sampled too differently (raises
+    :class:`InputError`).
 
     The runs averaged in one (eps, pol, k) group must agree on :data:`GROUP_MATCHING_ATTRS`
-    (``dt``) and on the time coordinate; different groups may be sampled differently (the
-    Dataset's ``time`` is then the union of the grids, NaN where a group has no record).
+    (``dt``), on the record interval and on the duration within ``DT_RTOL`` (relative; the
+    duration also within one record interval); different groups may be sampled differently
+    (the Dataset's ``time`` is then the union of the grids, NaN where a group has no record).
     """
     for key, members in sorted(groups.items()):
         ref = runs[members[0][0]]
@@ -322,19 +368,48 @@ def check_groups(runs: list[RunRecord], eps, pols, kc, groups) -> None:
                 continue
             where = _group_label(eps, pols, kc, key)
             for att in GROUP_MATCHING_ATTRS:
-                if not _same(run.attrs[att], ref.attrs[att]):
+                if not _close(float(run.attrs[att]), float(ref.attrs[att]), DT_RTOL):
                     raise InputError(
                         f"runs differ in {att} within one group ({where}): {att} = "
-                        f"{ref.attrs[att]!r} in {ref.path} but {run.attrs[att]!r} in "
-                        f"{run.path}; accepted: the same {att} for runs averaged together"
+                        f"{_plain(ref.attrs[att])!r} in {ref.path} but "
+                        f"{_plain(run.attrs[att])!r} in {run.path}; accepted: {att} equal "
+                        f"within {DT_RTOL:g} (relative) for runs averaged together"
                     )
-            if not _same_grid(ref.time, run.time):
+            h_ref, h_run = float(ref.time[1] - ref.time[0]), float(run.time[1] - run.time[0])
+            end_ref, end_run = float(ref.time[-1]), float(run.time[-1])
+            if not (_close(h_ref, h_run, DT_RTOL)
+                    and abs(end_ref - end_run) <= DT_RTOL * max(end_ref, end_run)
+                    + max(h_ref, h_run)):
                 raise InputError(
                     f"runs differ in the time grid (time coordinate) within one group "
-                    f"({where}): {ref.path} has {ref.time.size} records to t = "
-                    f"{ref.time[-1]:g}, {run.path} has {run.time.size} to t = "
-                    f"{run.time[-1]:g}; accepted: identical time grids for runs averaged together"
+                    f"({where}): {ref.path} has {ref.time.size} records of {h_ref:.6g} to t = "
+                    f"{end_ref:g}, {run.path} has {run.time.size} of {h_run:.6g} to t = "
+                    f"{end_run:g}; accepted: record intervals and durations equal within "
+                    f"{DT_RTOL:g} (relative) for runs averaged together"
                 )
+
+
+def _group_series(runs: list[RunRecord], members: list[tuple[int, int]]):
+    """(t_g, u [n_members, n_t], resampled run indices): the members of one group on one
+    grid. Identical grids are used as they are; otherwise the grid of the member that ends
+    first, the others truncated onto it when they share its points, else resampled by
+    cubic splines (real and imaginary parts; every grid starts at t = 0)."""
+    grids = [runs[r].time for r, _ in members]
+    ref = min(range(len(members)), key=lambda i: (float(grids[i][-1]), i))
+    t_ref = grids[ref]
+    out, resampled = [], []
+    for (r, m), g in zip(members, grids, strict=True):
+        y = runs[r].member(m)
+        if g.size >= t_ref.size and _same_grid(t_ref, g[: t_ref.size]):
+            out.append(y[: t_ref.size])
+            continue
+        from scipy.interpolate import CubicSpline
+
+        y_re = CubicSpline(g, y.real)(t_ref)
+        y_im = CubicSpline(g, y.imag)(t_ref)
+        out.append(y_re + 1j * y_im)
+        resampled.append(r)
+    return t_ref, np.stack(out), members[ref][0], sorted(set(resampled))
 
 
 def _union_time(grids: list[np.ndarray]) -> np.ndarray:
@@ -399,6 +474,12 @@ def group_members(runs: list[RunRecord], *, k_rtol: float = K_RTOL):
     """
     all_k = np.concatenate([r.k for r in runs])
     k_centres, k_labels = _cluster(all_k, k_rtol)
+    for c in range(k_centres.size):
+        ks = all_k[k_labels == c]
+        if not _close(float(ks.min()), float(ks.max()), SAME_RTOL):
+            _warn(f"wave numbers k = {float(ks.min()):.12g} .. {float(ks.max()):.12g} "
+                  f"(relative difference {(ks.max() - ks.min()) / ks.max():.1e}, within "
+                  f"k_rtol = {k_rtol:g}) are grouped as one k = {float(k_centres[c]):.10g}")
     eps_centres, eps_labels = _cluster(np.array([float(r.attrs["eps"]) for r in runs]), 1e-12)
     pols = sorted({p for r in runs for p in r.pol})
     groups: dict[tuple[int, int, int], list[tuple[int, int]]] = {}
@@ -411,29 +492,23 @@ def group_members(runs: list[RunRecord], *, k_rtol: float = K_RTOL):
     return eps_centres, pols, k_centres, groups
 
 
+_NOTES: contextvars.ContextVar[list[str] | None] = contextvars.ContextVar("notes",
+                                                                         default=None)
+
+
+def _warn(message: str) -> None:
+    """A GranularSoundWarning, also kept for the Dataset of the analysis under way."""
+    warnings.warn(message, GranularSoundWarning, stacklevel=3)
+    notes = _NOTES.get()
+    if notes is not None:
+        notes.append(message)
+
+
 def write_netcdf_atomic(ds: xr.Dataset, out) -> None:
-    """Write ``ds`` to ``out`` with h5netcdf atomically: temporary file in the same folder,
-    then ``os.replace``; on failure the temporary file is removed and ``out`` is untouched."""
-    out = Path(out)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    try:
+    """Write ``ds`` to ``out`` with h5netcdf atomically (:func:`granular_sound.io.atomic.
+    atomic_path`): on failure the temporary file is removed and ``out`` is untouched."""
+    with atomic_path(out) as tmp:
         ds.to_netcdf(tmp, engine="h5netcdf")
-        os.replace(tmp, out)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def _check_out(out) -> None:
-    p = Path(out)
-    if p.is_dir():
-        raise InputError(f"output {out} is a directory; accepted: a file path")
-    if not p.parent.is_dir():
-        raise InputError(
-            f"output folder {p.parent} does not exist; accepted: a path in an existing folder"
-        )
 
 
 def analyze_runs(
@@ -447,13 +522,15 @@ def analyze_runs(
     pad_factor: int = 1,
     window: str = "none",
     stderr_method: str = "delta",
+    overwrite: bool = True,
 ) -> tuple[xr.Dataset, dict]:
     """Analyse run files into one Dataset (see the module docstring) and a JSON summary.
 
     Parameters
     ----------
     paths : run files (str or Path).
-    out : optional netCDF path, written atomically with h5netcdf.
+    out : optional netCDF path (.nc), written atomically with h5netcdf; refused if it is
+        one of the run files, or exists and not ``overwrite``.
     model : "paper" (Eq. 7) or "dho" (exact damped oscillator).
     t_min, t_max : fit window in t0 (default: from 0 to where exp(-Gamma t) falls below
         ``envelope_fraction``, see :mod:`granular_sound.fitting`).
@@ -486,23 +563,50 @@ def analyze_runs(
     if not paths:
         raise InputError("no run files given; accepted: one or more run files")
     if out is not None:
-        _check_out(out)
+        check_output(out, overwrite=overwrite, inputs=paths, kind="analysis")
+    check_memory(analysis_bytes(sum(os.path.getsize(p) / 8 for p in paths if os.path.isfile(p))),
+                 f"the analysis of {len(paths)} run files")
+    notes: list[str] = []
+    token = _NOTES.set(notes)
+    try:
+        ds = _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, window,
+                      stderr_method, notes)
+    finally:
+        _NOTES.reset(token)
+    return ds, summary_from_dataset(ds)
+
+
+def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, window,
+             stderr_method, notes) -> xr.Dataset:
     runs = [read_run(p) for p in paths]
     check_compatible(runs)
     eps, pols, kc, groups = group_members(runs)
     check_groups(runs, eps, pols, kc, groups)
-    for key, members in sorted(groups.items()):
-        t_g = runs[members[0][0]].time
+    series = {key: _group_series(runs, members) for key, members in sorted(groups.items())}
+    merged: dict[tuple, list] = {}
+    for key, (_, _, ref_run, resampled) in series.items():
+        if resampled:
+            merged.setdefault((ref_run, tuple(resampled)), []).append(key)
+    for (ref_run, resampled), keys in merged.items():
+        ref = runs[ref_run]
+        h = [float(runs[r].time[1] - runs[r].time[0]) for r in (ref_run, *resampled)]
+        others = ", ".join(runs[r].path for r in resampled)
+        _warn(f"{len(keys)} group(s) average runs sampled differently (record intervals "
+              f"{min(h):.6g} .. {max(h):.6g} t0, within {DT_RTOL:g}): on the grid of "
+              f"{ref.path} (to t = {float(ref.time[-1]):g}), {others} resampled onto it by "
+              "cubic splines")
+    for key in sorted(groups):
+        t_g = series[key][0]
         try:
             check_window(t_g[0], t_g[-1], t_min, t_max)
         except InputError as exc:
             raise InputError(f"{exc} (group {_group_label(eps, pols, kc, key)})") from None
 
-    # The common time axis: one grid when all runs share it, else the union (NaN padding).
+    # The common time axis: one grid when all groups share it, else the union (NaN padding).
     grids: list[np.ndarray] = []
-    for run in runs:
-        if not any(_same_grid(g, run.time) for g in grids):
-            grids.append(run.time)
+    for t_g, *_ in series.values():
+        if not any(_same_grid(g, t_g) for g in grids):
+            grids.append(t_g)
     time = grids[0] if len(grids) == 1 else _union_time(grids)
     tol_t = 1e-9 * float(np.min(np.diff(time)))
 
@@ -523,9 +627,8 @@ def analyze_runs(
 
     group_spectra = {}
     for key, members in sorted(groups.items()):
-        t_g = runs[members[0][0]].time
+        t_g, u, _, _ = series[key]
         where = np.searchsorted(time, t_g - tol_t)
-        u = np.stack([runs[r].member(m) for r, m in members])
         ens = ensemble_vaf(u, method=stderr_method)
         vaf[key + (where,)] = ens.mean
         vaf_se[key + (where,)] = ens.stderr
@@ -673,6 +776,8 @@ def analyze_runs(
         "nyquist": float(np.nanmax(sp_nyquist)),
         "time_grid": "common" if len(grids) == 1 else f"union of {len(grids)} grids, NaN padded",
         "k_rtol": K_RTOL,
+        "dt_rtol": DT_RTOL,
+        "warnings": "\n".join(notes),
         "n_runs": len(runs),
         "source_files": "\n".join(paths),
     }
@@ -696,7 +801,7 @@ def analyze_runs(
     )
     if out is not None:
         write_netcdf_atomic(ds, out)
-    return ds, summary_from_dataset(ds)
+    return ds
 
 
 def _num(v):
@@ -782,6 +887,7 @@ def summary_from_dataset(ds: xr.Dataset) -> dict:
             "rule": str(ds.attrs.get("fit_window_rule")),
         },
         "files": files.split("\n") if files else [],
+        "warnings": [w for w in str(ds.attrs.get("warnings", "")).split("\n") if w],
         "modes": modes,
         "ir": irs,
     }

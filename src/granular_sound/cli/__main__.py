@@ -2,4 +2,4 @@
 
 from granular_sound.cli.main import main
 
-main()
+raise SystemExit(main())

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from granular_sound.cli.common import check_outputs, warnings_to_stderr
 from granular_sound.errors import InputError
 
 
@@ -19,17 +20,22 @@ def analyze(
     t_max: float = typer.Option(None, "--t-max", help="fit window end (t0); default rule: "
                                 "until exp(-Gamma t) = 0.05"),
     as_json: bool = typer.Option(False, "--json", help="print the JSON summary"),
-    overwrite: bool = typer.Option(True, "--overwrite/--no-overwrite"),
+    overwrite: bool = typer.Option(False, "--overwrite/--no-overwrite",
+                                   help="replace an existing --out (never one of the runs)"),
 ) -> None:
-    """Analyse run files: C_L, C_T (Eq. 5), S(k, omega) (Eq. 6), fits (Eq. 7), IR (Eq. 8)."""
-    from granular_sound.analysis.dataset import analyze_runs
-    from granular_sound.io.atomic import check_writable
+    """Analyse run files: C_L, C_T (Eq. 5), S(k, omega) (Eq. 6), fits (Eq. 7), IR (Eq. 8).
 
-    if out is not None:
-        check_writable(out, overwrite)
+    Runs averaged in one group may differ in their record interval by up to 5 % (samples
+    run with their own default dt): they are resampled onto one grid, with a warning; wave
+    numbers within 1e-6 (relative) are one group, with a warning when not identical."""
+    from granular_sound.analysis.dataset import analyze_runs
+
+    check_outputs([("--out", out, "analysis")], inputs=runs, overwrite=overwrite)
     if model not in ("paper", "dho"):
         raise InputError(f"--model {model!r}: accepted models are paper and dho")
-    _, summary = analyze_runs(runs, out=out, model=model, t_min=t_min, t_max=t_max)
+    with warnings_to_stderr():
+        _, summary = analyze_runs(runs, out=out, model=model, t_min=t_min, t_max=t_max,
+                                  overwrite=True)
     if as_json:
         typer.echo(json.dumps(summary, allow_nan=False))
         return

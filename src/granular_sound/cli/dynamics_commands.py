@@ -7,30 +7,39 @@ from typing import Annotated
 
 import typer
 
+from granular_sound.cli.common import check_outputs
 from granular_sound.errors import InputError
-from granular_sound.io.atomic import check_writable
+
+OVERWRITE_HELP = "replace an existing output (never one of the inputs)"
 
 
-def _split(text: str, name: str) -> list[str]:
+def _unique(values: list, name: str, text: str) -> list:
+    for i, v in enumerate(values):
+        if v in values[:i]:
+            raise InputError(f"{name} {text!r}: {v} is given twice; give each value once")
+    return values
+
+
+def _split(text: str, name: str, unique: bool = True) -> list[str]:
     items = [t.strip() for t in str(text).split(",") if t.strip()]
     if not items:
         raise InputError(f"{name} {text!r}: give at least one value (comma-separated)")
-    return items
+    return _unique(items, name, text) if unique else items
 
 
 def _ints(text: str, name: str) -> list[int]:
     out = []
-    for t in _split(text, name):
+    for t in _split(text, name, unique=False):
         try:
             out.append(int(t))
         except ValueError:
             raise InputError(f"{name} {t!r}: must be an integer") from None
-    return out
+    return _unique(out, name, text)
 
 
 def _floats(text: str, name: str) -> list[float]:
     out = []
-    for t in _split(text, name):
+    for t in _split(text, name, unique=False):
         try:
             out.append(float(t))
         except ValueError:
@@ -45,7 +54,8 @@ def simulate(
     k_index: str = typer.Option(..., "--k-index", help="k indices n >= 1, k = 2 pi n/L (1,2,..)"),
     pol: str = typer.Option("L,T", "--pol", help="polarisations: L, T or L,T"),
     direction: str = typer.Option("x", "--dir", help="axes of k: x, y or x,y"),
-    t_max: float = typer.Option(..., "--t-max", help="duration (t0)"),
+    t_max: float = typer.Option(..., "--t-max", help="duration (t0): a whole number of record "
+                                "intervals (sample_every x dt; a refusal names the nearest)"),
     dt: float = typer.Option(None, "--dt", help="time step (t0); default from omega_max"),
     sample_every: int = typer.Option(None, "--sample-every", help="steps between records"),
     amplitude: float = typer.Option(1e-3, "--amplitude", help="|A| (d0/t0)"),
@@ -75,10 +85,8 @@ def simulate(
     snaps = _floats(snapshot_times, "--snapshot-times") if snapshot_times.strip() else []
     validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snaps)
     get_backend(backend)
-    if out.exists() and not (overwrite or resume):
-        raise InputError(f"output {str(out)!r} exists: pass --overwrite to replace it or "
-                         "--resume to continue its run")
-    check_writable(out, True)
+    check_outputs([("--out", out, "run")], inputs=[packing], overwrite=overwrite or resume,
+                  resumable=True)
     if checkpoint_interval < 0:
         raise InputError(f"--checkpoint-interval {checkpoint_interval!r}: must be >= 0 (s)")
     config = load_configuration(packing)
@@ -89,12 +97,16 @@ def simulate(
         typer.echo(msg, err=True)
 
     pk, state = load_packing(packing, echo=echo)
-    ds = run_simulation(pk, state, eps, modes, t_max, dt=dt, sample_every=sample_every,
-                        amplitude=amplitude, fixed_positions=fixed_positions,
-                        exclude_rattlers=not keep_rattlers, out=out, resume=resume,
-                        overwrite=overwrite, progress=not no_progress, backend=backend,
-                        snapshot_times=snaps, checkpoint_interval=checkpoint_interval,
-                        chunk_steps=chunk_steps, packing_path=str(packing), echo=echo)
+    try:
+        ds = run_simulation(pk, state, eps, modes, t_max, dt=dt, sample_every=sample_every,
+                            amplitude=amplitude, fixed_positions=fixed_positions,
+                            exclude_rattlers=not keep_rattlers, out=out, resume=resume,
+                            overwrite=overwrite, progress=not no_progress, backend=backend,
+                            snapshot_times=snaps, checkpoint_interval=checkpoint_interval,
+                            chunk_steps=chunk_steps, packing_path=str(packing), echo=echo)
+    except KeyboardInterrupt:
+        echo("interrupted: rerun the same command with --resume to continue")
+        raise typer.Exit(130) from None
     a = ds.attrs
     typer.echo(f"wrote {out}: {ds.sizes['mode']} modes, {ds.sizes['time']} records, eps = "
                f"{a['eps']:g}, dt = {a['dt']:.4g}, {a['n_steps']} steps, N_active = "
@@ -108,25 +120,29 @@ def crystal(
     ny: int = typer.Option(..., "--ny", help="rows (even, >= 4)"),
     spacing: float = typer.Option(0.95, "--spacing", help="lattice spacing a_l < diameter (d0)"),
     diameter: float = typer.Option(1.0, "--diameter", help="disk diameter (d0)"),
-    overwrite: bool = typer.Option(True, "--overwrite/--no-overwrite"),
+    overwrite: bool = typer.Option(False, "--overwrite/--no-overwrite", help=OVERWRITE_HELP),
 ) -> None:
     """Write the compressed triangular crystal (an exact test of the dynamics)."""
     from granular_sound.geometry.box import Box
     from granular_sound.io.formats import save_packing, write_xyz
     from granular_sound.jamming.crystal import triangular_crystal
     from granular_sound.jamming.packing import Packing
+    from granular_sound.resources import check_memory, loaded_bytes
 
     suffix = out.suffix.lower()
     if suffix not in (".xyz", ".extxyz", ".h5", ".hdf5"):
         raise InputError(f"--out {str(out)!r}: write the crystal as extended XYZ (.xyz, "
                          ".extxyz) or HDF5 (.h5, .hdf5)")
-    check_writable(out, overwrite)
+    kind = "xyz" if suffix in (".xyz", ".extxyz") else "packing"
+    check_outputs([("--out", out, kind)], overwrite=overwrite)
+    if nx > 0 and ny > 0:
+        check_memory(loaded_bytes(nx * ny), f"a crystal of {nx} x {ny} = {nx * ny} disks")
     packing = triangular_crystal(nx, ny, spacing, diameter)
     # NOTE: the crystal's box lengths are numpy scalars, whose repr() io.write_xyz would
     # write as "np.float64(...)"; plain floats keep the Lattice= line readable.
     packing = Packing(packing.positions, packing.diameters,
                       Box(float(packing.box.lx), float(packing.box.ly)), packing.metadata)
-    (write_xyz if suffix in (".xyz", ".extxyz") else save_packing)(out, packing)
+    (write_xyz if kind == "xyz" else save_packing)(out, packing, overwrite=True)
     typer.echo(f"wrote {out}: triangular crystal {nx} x {ny} = {packing.n} disks, box "
                f"{packing.box.lx:.6g} x {packing.box.ly:.6g}, phi = {packing.phi:.6f}")
 

@@ -1,7 +1,11 @@
 """The command line: ``granular-sound COMMAND ...`` (typer).
 
-Each command is a thin layer over the library; bad input raises InputError, which is
-printed on one line (no traceback) with exit status 2 before any work starts.
+Each command is a thin layer over the library. Every error the package raises on purpose
+(:class:`~granular_sound.errors.GranularSoundError`: bad input, refused outputs, sizes that
+cannot fit in memory, failed computations) is printed on one line ``error: ...`` (no
+traceback) with exit status 2; an existing output gets the option that replaces it, a packing
+out of balance the options that relax it. Ctrl-C exits with 130 after one line saying how
+to resume.
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ from granular_sound.cli import (
     packing_commands,
     study_commands,
 )
-from granular_sound.errors import InputError
+from granular_sound.cli.common import overwrite_hint
+from granular_sound.errors import GranularSoundError, NotInEquilibrium, OutputExists
 
 app = typer.Typer(
     name="granular-sound",
@@ -32,14 +37,29 @@ for _commands in (packing_commands, matrix_commands, dynamics_commands, analysis
     _commands.register(app)
 
 
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the app, turning InputError into a one-line message and exit 2."""
+    """Entry point: run the app; a GranularSoundError becomes one line and exit 2."""
     try:
         rv = app(args=argv, standalone_mode=False)
         if isinstance(rv, int) and rv:
             return _exit(rv)
-    except InputError as exc:
-        typer.echo(f"error: {exc}", err=True)
+    except OutputExists as exc:
+        typer.echo(f"error: {_one_line(exc)}: {overwrite_hint(exc)}", err=True)
+        return _exit(2)
+    except NotInEquilibrium as exc:
+        typer.echo(f"error: {_one_line(exc)}; let the command relax it (--relax) or raise "
+                   "--tolerance", err=True)
+        return _exit(2)
+    except GranularSoundError as exc:
+        typer.echo(f"error: {_one_line(exc)}", err=True)
+        return _exit(2)
+    except MemoryError as exc:
+        typer.echo(f"error: out of memory{': ' + _one_line(exc) if str(exc) else ''} (the "
+                   "estimate before the work was too low: choose a smaller size)", err=True)
         return _exit(2)
     except typer.Exit as exc:
         return _exit(exc.exit_code)
@@ -53,7 +73,7 @@ def main(argv: list[str] | None = None) -> int:
             param = getattr(exc, "param", None)
             if param is not None and getattr(param, "opts", None):
                 hint = f"{'/'.join(param.opts)}: "
-            typer.echo(f"error: {hint}{exc.format_message()}", err=True)
+            typer.echo(f"error: {hint}{_one_line(exc.format_message())}", err=True)
             return _exit(2)
         raise
     return _exit(0)

@@ -10,22 +10,23 @@ from typing import Annotated
 
 import typer
 
+from granular_sound.cli.common import check_outputs
 from granular_sound.errors import InputError
-from granular_sound.io.atomic import check_writable
 
 RELAX_HELP = "relax a packing that is not in force balance with FIRE (default: refuse it)"
 TOLERANCE_HELP = "force balance required: max |F_i|/m below this (d0/t0^2)"
 ETA_HELP = "viscosity eta_n of B (>= 0; B is linear in it: the default 1 gives B / eta_n)"
 KEEP_HELP = "keep rattlers (and their contacts) in D and B"
 FIGURE_HELP = "also draw D(omega) and D(omega)/omega to this .png/.pdf/.svg"
+OVERWRITE_HELP = "replace existing outputs (never one of the inputs)"
 
 
 def load_balanced(path: Path, relax: bool, tolerance: float, echo=None):
     """(packing, state, relaxed): the packing of ``path`` in mechanical equilibrium.
 
-    One above the force tolerance is refused with an InputError that names its max force,
-    unless ``relax``: then FIRE relaxes it (as ``inputs.load_packing`` does) and ``echo``
-    is told the forces before and after.
+    One above the force tolerance is refused with NotInEquilibrium (an InputError) that
+    names its max force, unless ``relax``: then FIRE relaxes it (as
+    ``io.loading.load_packing`` does) and ``echo`` is told the forces before and after.
     """
     from granular_sound.io.loading import load_packing
 
@@ -57,22 +58,21 @@ def matrices_command(
     keep_rattlers: Annotated[bool, typer.Option("--keep-rattlers", help=KEEP_HELP)] = False,
     relax: Annotated[bool, typer.Option("--relax/--no-relax", help=RELAX_HELP)] = False,
     tolerance: Annotated[float, typer.Option("--tolerance", help=TOLERANCE_HELP)] = 1e-9,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help=OVERWRITE_HELP)] = False,
 ) -> None:
     """Assemble the Hessian D and damping matrix B (2n x 2n CSR) and save them to .npz."""
     from granular_sound.operators.matrices import build_matrices, save_matrices
 
     if not math.isfinite(eta) or eta < 0:
         raise InputError(f"--eta {eta!r}: the viscosity must be a finite number >= 0")
-    if out.suffix.lower() != ".npz":
-        raise InputError(f"--out {str(out)!r}: matrices are written as .npz")
-    check_writable(out)
+    check_outputs([("--out", out, "matrices")], inputs=[path], overwrite=overwrite)
     packing, state, relaxed = load_balanced(path, relax, tolerance, _echo_err)
     if not keep_rattlers:
         _check_active(packing, state)
     m = build_matrices(packing, state, eta=eta, exclude_rattlers=not keep_rattlers)
     meta = dict(m.metadata, packing=str(path), relaxed=relaxed, tolerance=tolerance,
                 max_force=state.max_force)
-    save_matrices(out, m.D, m.B, m.active, m.eta, m.n_total, meta)
+    save_matrices(out, m.D, m.B, m.active, m.eta, m.n_total, meta, overwrite=True)
     typer.echo(f"wrote {out}: D and B {m.D.shape[0]} x {m.D.shape[1]}, nnz {m.D.nnz}, "
                f"{m.n} active disks ({state.n_rattlers} rattlers "
                f"{'kept' if keep_rattlers else 'excluded'}), eta_n = {eta:g}")
@@ -113,6 +113,7 @@ def dos_command(
     figure: Annotated[Path | None, typer.Option("--figure", help=FIGURE_HELP)] = None,
     relax: Annotated[bool, typer.Option("--relax/--no-relax", help=RELAX_HELP)] = False,
     tolerance: Annotated[float, typer.Option("--tolerance", help=TOLERANCE_HELP)] = 1e-9,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help=OVERWRITE_HELP)] = False,
 ) -> None:
     """Vibrational density of states D(omega) of the Hessian (exact or KPM)."""
     from granular_sound.statics.dos import check_parameters, dos, write_csv, write_figure
@@ -120,20 +121,18 @@ def dos_command(
     check_parameters(method, moments, vectors, points)
     if bins is not None and bins < 1:
         raise InputError(f"--bins {bins!r}: must be an integer >= 1")
-    check_writable(out)
-    if figure is not None:
-        if figure.suffix.lower() not in (".png", ".pdf", ".svg"):
-            raise InputError(f"--figure {str(figure)!r}: give a .png, .pdf or .svg file")
-        check_writable(figure)
+    check_outputs([("--out", out, "csv"), ("--figure", figure, "figure")], inputs=[path],
+                  overwrite=overwrite)
     packing, state, relaxed = load_balanced(path, relax, tolerance, _echo_err)
     _check_active(packing, state)
     result = dos(packing, state, method=method, moments=moments, vectors=vectors, seed=seed,
                  points=points, bins=bins)
+    if figure is not None:  # NOTE: the figure first: matplotlib is the likelier to fail
+        write_figure(figure, result, overwrite=True)
     write_csv(out, result, {"packing": str(path), "packing_id": packing.identity,
-                            "relaxed": relaxed, "n_rattlers": state.n_rattlers})
+                            "relaxed": relaxed, "n_rattlers": state.n_rattlers}, overwrite=True)
     msg = f"wrote {out} ({result.method}, {result.n_modes} modes"
     if figure is not None:
-        write_figure(figure, result)
         msg += f"; figure {figure}"
     typer.echo(msg + ")")
 

@@ -7,8 +7,10 @@ from pathlib import Path
 
 import typer
 
+from granular_sound.cli.common import check_outputs
 from granular_sound.errors import InputError
-from granular_sound.io.atomic import check_writable
+
+OVERWRITE_HELP = "replace an existing output (never one of the inputs)"
 
 
 def pack(
@@ -21,7 +23,7 @@ def pack(
     aspect_ratio: float = typer.Option(1.0, "--aspect-ratio", help="box Ly / Lx"),
     tolerance: float = typer.Option(1e-9, "--tolerance", help="stop at max |F|/m below this"),
     max_iterations: int = typer.Option(2_000_000, "--max-iterations", help="FIRE budget"),
-    overwrite: bool = typer.Option(True, "--overwrite/--no-overwrite"),
+    overwrite: bool = typer.Option(False, "--overwrite/--no-overwrite", help=OVERWRITE_HELP),
     backend: str = typer.Option("numba", "--backend", help="FIRE kernels: numba (CPU) or jax"),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
@@ -36,9 +38,7 @@ def pack(
 
     validate_packing_parameters(n, phi, size_ratio, fraction_large, aspect_ratio, tolerance,
                                 max_iterations)
-    if out.suffix.lower() not in (".h5", ".hdf5"):
-        raise InputError(f"--out {str(out)!r}: packings are written as HDF5 (.h5 or .hdf5)")
-    check_writable(out, overwrite)
+    check_outputs([("--out", out, "packing")], overwrite=overwrite)
     if backend not in ("numba", "jax"):
         raise InputError(f"--backend {backend!r}: accepted backends are numba and jax")
     if backend == "jax":
@@ -54,10 +54,11 @@ def pack(
         packing = make_packing(n, seed, phi, size_ratio, fraction_large, aspect_ratio, tolerance,
                                max_iterations, observer=observer, backend=backend)
     except MinimizationFailed as exc:
-        typer.echo(f"error: {exc}; nothing written", err=True)
+        msg = str(exc).replace("raise max_iterations", "raise --max-iterations")
+        typer.echo(f"error: {msg}; nothing written", err=True)
         raise typer.Exit(1) from None
     state = analyse(packing)
-    save_packing(out, packing, state)
+    save_packing(out, packing, state, overwrite=True)
     m = packing.metadata
     typer.echo(
         f"wrote {out}: N = {n}, phi = {packing.phi:.6f}, box {packing.box.lx:.6g} x "
@@ -115,16 +116,17 @@ def info(
 def export(
     path: Path = typer.Argument(..., help="packing file"),
     fmt: str = typer.Option(..., "--format", help="gsd or xyz"),
-    out: Path = typer.Option(..., "--out", help="output file"),
+    out: Path = typer.Option(..., "--out", help="output file: .gsd or .xyz/.extxyz"),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ) -> None:
     """Write a packing as GSD (float32 positions) or extended XYZ (exact)."""
     from granular_sound.io.formats import load_configuration, write_gsd, write_xyz
 
     if fmt not in ("gsd", "xyz"):
         raise InputError(f"--format {fmt!r}: accepted formats are gsd and xyz")
-    check_writable(out)
+    check_outputs([("--out", out, fmt)], inputs=[path], overwrite=overwrite)
     packing = load_configuration(path)
-    (write_gsd if fmt == "gsd" else write_xyz)(out, packing)
+    (write_gsd if fmt == "gsd" else write_xyz)(out, packing, overwrite=True)
     typer.echo(f"wrote {out} ({fmt}, N = {packing.n})")
 
 

@@ -48,6 +48,12 @@ times more steps, and buys nothing for the VAFs. The default
 ``sample_every`` puts the Nyquist frequency of the records at twice omega_max:
 sample_every = max(1, floor(pi / (2 omega_max dt))).
 
+A run ends on t_max exactly, on its last record (one uniform grid of records, as the
+analysis needs): the default dt is shortened to t_max / (m sample_every), m the number of
+record intervals rounded up (``fitted_timestep``: less than one interval per t_max
+shorter); a dt given by the caller must make t_max a whole number of record intervals, or
+the run is refused with the nearest accepted t_max (``record_count``).
+
 Checkpoints and resume
 ----------------------
 Every ``checkpoint_interval`` seconds (and on SIGINT/SIGTERM, at the end of the current
@@ -88,10 +94,16 @@ from granular_sound.dynamics.waves import (
     initial_velocities,
     mode_block,
 )
-from granular_sound.errors import InputError, IntegrationDiverged
-from granular_sound.io.atomic import atomic_path, check_writable
+from granular_sound.errors import (
+    ComputationError,
+    InputError,
+    IntegrationDiverged,
+    OutputExists,
+)
+from granular_sound.io.atomic import atomic_path, check_output
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.operators.contact_operator import ContactOperator, build_operator
+from granular_sound.resources import check_memory, run_bytes
 from granular_sound.version import __version__
 
 __all__ = [
@@ -104,6 +116,9 @@ __all__ = [
     "default_timestep",
     "default_sample_every",
     "validate_run_parameters",
+    "record_count",
+    "fitted_timestep",
+    "T_MAX_RTOL",
     "simulate",
     "open_run",
     "RUN_FORMAT",
@@ -147,6 +162,9 @@ def lanczos_max(apply: Callable[[np.ndarray], np.ndarray], shape: tuple, dot,
         betas.append(beta)
         v_prev, v = v, w / beta
     m = len(alphas)
+    if not (np.isfinite(alphas).all() and np.isfinite(betas).all()):
+        raise ComputationError("the operator gives NaN or infinite products (a packing with "
+                               "NaN positions or coincident disks?): no spectral bound")
     t = np.diag(alphas) + np.diag(betas[: m - 1], 1) + np.diag(betas[: m - 1], -1)
     return float(np.linalg.eigvalsh(t)[-1])
 
@@ -255,6 +273,55 @@ def default_sample_every(dt: float, omega_max: float) -> int:
     return max(1, int(math.floor(math.pi / (2.0 * omega_max * dt) + 1e-9)))
 
 
+#: t_max is accepted when within this relative distance of a whole number of record intervals.
+T_MAX_RTOL = 1e-9
+
+
+def record_count(t_max: float, dt: float, sample_every: int) -> int:
+    """Records of a run to ``t_max`` (t = 0 included); InputError unless t_max is a whole
+    number n >= 1 of record intervals sample_every * dt (within T_MAX_RTOL), the message
+    giving the nearest accepted values. The run then ends exactly at t_max (to rounding),
+    on its last record: the records keep one uniform grid, and a resumed run the same
+    steps."""
+    interval = float(sample_every) * float(dt)
+    ratio = float(t_max) / interval
+    k = int(round(ratio)) if math.isfinite(ratio) else 0
+    what = f"sample_every x dt = {int(sample_every)} x {float(dt):.6g} = {interval:.6g} t0"
+    if k < 1:
+        raise InputError(f"t_max = {float(t_max)!r} is shorter than one record interval "
+                         f"({what}): accepted t_max = {float(f'{interval:.12g}')!r} or a "
+                         "multiple of it")
+    if abs(float(t_max) - k * interval) > T_MAX_RTOL * float(t_max):
+        lo = math.floor(ratio)
+        shown = [f"{float(f'{m * interval:.12g}')!r} ({m} intervals)" for m in (lo, lo + 1)
+                 if m >= 1]
+        raise InputError(f"t_max = {float(t_max)!r} is not a whole number of record intervals "
+                         f"({what}): the nearest accepted values are {' and '.join(shown)}; "
+                         "or leave dt to its default, which is fitted to t_max")
+    return k + 1
+
+
+def fitted_timestep(t_max: float, dt_max: float, sample_every: int) -> float:
+    """The largest dt <= dt_max (to rounding) that makes t_max a whole number m of record
+    intervals: dt = t_max / (m sample_every), m = ceil(t_max / (sample_every dt_max)). It
+    is at most one record interval per t_max smaller than dt_max (0.2 % for 500 records),
+    so it keeps the stability margin and the records' Nyquist frequency of dt_max, and it
+    depends only on (t_max, dt_max, sample_every): a rerun or a resume gets the same step.
+    InputError when t_max is shorter than one interval of dt_max."""
+    interval = float(sample_every) * float(dt_max)
+    ratio = float(t_max) / interval
+    k = round(ratio) if math.isfinite(ratio) else 0
+    if k >= 1 and abs(float(t_max) - k * interval) <= T_MAX_RTOL * float(t_max):
+        return float(dt_max)  # already a whole number: the step of the rule, unchanged
+    if not ratio >= 1.0 - T_MAX_RTOL:
+        raise InputError(f"t_max = {float(t_max)!r} is shorter than one record interval of the "
+                         f"default step (sample_every x dt = {int(sample_every)} x "
+                         f"{float(dt_max):.6g} = {interval:.6g} t0): accepted t_max >= "
+                         f"{float(f'{interval:.12g}')!r}")
+    m = max(1, math.ceil(ratio * (1.0 - T_MAX_RTOL)))
+    return float(t_max) / (m * int(sample_every))
+
+
 # ------------------------------------------------------------------ the integrator
 class Integrator:
     """Eq. (1) for a block of initial velocities on one contact operator.
@@ -311,26 +378,28 @@ class Integrator:
 # ------------------------------------------------------------------ validation
 def _finite(name: str, v) -> float:
     if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
-        raise InputError(f"{name} = {v!r}: must be a finite number")
+        shown = v.item() if isinstance(v, np.generic) else v
+        raise InputError(f"{name} = {shown!r}: must be a finite number")
     return float(v)
 
 
 def validate_run_parameters(eps, t_max, dt=None, sample_every=None, amplitude=DEFAULT_AMPLITUDE,
                             snapshot_times: Sequence[float] = ()) -> None:
     """InputError for a bad scalar parameter of :func:`simulate` (before any work)."""
-    if _finite("eps", eps) < 0:
+    if (eps := _finite("eps", eps)) < 0:
         raise InputError(f"eps = {eps!r}: the inelasticity must be >= 0")
-    if _finite("t_max", t_max) <= 0:
+    if (t_max := _finite("t_max", t_max)) <= 0:
         raise InputError(f"t_max = {t_max!r}: must be > 0 (t0)")
-    if dt is not None and _finite("dt", dt) <= 0:
+    if dt is not None and (dt := _finite("dt", dt)) <= 0:
         raise InputError(f"dt = {dt!r}: must be > 0 (t0)")
     if sample_every is not None and (isinstance(sample_every, bool) or not isinstance(
             sample_every, numbers.Integral) or sample_every < 1):
-        raise InputError(f"sample_every = {sample_every!r}: must be an integer >= 1 (steps)")
-    if _finite("amplitude", amplitude) <= 0:
+        shown = sample_every.item() if isinstance(sample_every, np.generic) else sample_every
+        raise InputError(f"sample_every = {shown!r}: must be an integer >= 1 (steps)")
+    if (amplitude := _finite("amplitude", amplitude)) <= 0:
         raise InputError(f"amplitude = {amplitude!r}: must be > 0 (d0/t0)")
     for t in snapshot_times:
-        if not 0 <= _finite("snapshot time", t) <= t_max:
+        if not 0 <= (t := _finite("snapshot time", t)) <= t_max:
             raise InputError(f"snapshot time {t!r}: must lie in [0, t_max = {t_max!r}]")
 
 
@@ -550,9 +619,14 @@ def simulate(
 
     modes: ``Mode`` objects or (k_index, pol, direction) tuples, advanced as one block.
     t_max, dt in t0 (dt None: the default rule of the module docstring); records every
-    ``sample_every`` steps (None: Nyquist at 2 omega_max) up to the largest record time
-    <= t_max. amplitude |A| in d0/t0. ``out``: the netCDF run file of docs/FORMATS.md
-    (written atomically; an existing one is refused unless ``overwrite`` or ``resume``).
+    ``sample_every`` steps (None: Nyquist at 2 omega_max) up to t_max exactly: the default
+    dt is shortened to make t_max a whole number of record intervals
+    (:func:`fitted_timestep`); with a given dt, a t_max that is not one is refused
+    (:func:`record_count`: an InputError gives the nearest accepted values). amplitude
+    |A| in d0/t0. ``out``: the netCDF run file of docs/FORMATS.md (.nc, written
+    atomically; an existing one is refused unless ``overwrite`` or ``resume``, and one that
+    is the packing file ``packing_path`` always).
+    The memory the run needs (records, state, snapshots) is checked before it starts.
     ``checkpoint`` (default ``out + ".ckpt"`` when ``out`` is given) is written every
     ``checkpoint_interval`` seconds; ``resume`` continues from it (InputError if it belongs
     to a different run). ``snapshot_times``: full velocity snapshots (t0, rounded to steps).
@@ -572,16 +646,22 @@ def simulate(
     out_path = Path(out) if out is not None else None
     ckpt_path = (Path(checkpoint) if checkpoint is not None else
                  (out_path.with_name(out_path.name + ".ckpt") if out_path is not None else None))
+    inputs = [packing_path] if packing_path else []
     if out_path is not None:
-        if out_path.exists() and not (overwrite or resume):
-            raise InputError(f"output {str(out_path)!r} exists: pass --overwrite to replace it "
-                             "or --resume to continue its run")
-        check_writable(out_path, True)
+        try:
+            check_output(out_path, overwrite=overwrite or resume, inputs=inputs, kind="run")
+        except OutputExists:
+            raise OutputExists(out_path, f"output {str(out_path)!r} exists", resumable=True) \
+                from None
     if ckpt_path is not None:
-        check_writable(ckpt_path, True)
-        if ckpt_path.exists() and not (overwrite or resume):
-            raise InputError(f"checkpoint {str(ckpt_path)!r} exists: pass --resume to continue "
-                             "that run or --overwrite to start over")
+        try:
+            check_output(ckpt_path, overwrite=overwrite or resume, inputs=inputs,
+                         kind="checkpoint")
+        except OutputExists:
+            raise OutputExists(ckpt_path, f"checkpoint {str(ckpt_path)!r} exists (a run was "
+                               "interrupted)", resumable=True) from None
+        if out_path is not None and ckpt_path.resolve() == out_path.resolve():
+            raise InputError(f"checkpoint {str(ckpt_path)!r} is the run file itself")
     # what a resume continues from: the checkpoint, else a finished run file
     prior_params, prior_fp, prior_kind = None, None, None
     if resume and ckpt_path is not None and ckpt_path.exists():
@@ -596,7 +676,8 @@ def simulate(
                 prior_params = json.loads(old.attrs.get("run_parameters", "{}"))
                 prior_kind = "run file" if int(old.attrs.get("complete", 0)) else None
         except (OSError, ValueError) as exc:
-            raise InputError(f"--resume: {str(out_path)!r} cannot be read: {exc}") from exc
+            raise InputError(f"cannot resume from {str(out_path)!r}: it cannot be read "
+                             f"({exc})") from exc
     if prior_params is not None and prior_kind is not None:
         # NOTE: an unspecified dt / sample_every takes the stored value, so a resume does
         # not depend on recomputing the default bit for bit.
@@ -607,22 +688,27 @@ def simulate(
     op = build_operator(packing, st, exclude_rattlers=exclude_rattlers)
     bounds = estimate_bounds(op, eps, be)
     lim = bounds.dt_limit
+    fit_dt = dt is None
     if dt is None:
         dt = bounds.dt_default
     elif dt >= lim:
         raise InputError(
-            f"dt = {dt!r} is above the stability limit {lim:.5g} t0 of the integrator for this "
-            f"packing (omega_max = {bounds.omega_max:.5g}, 2/omega_max = "
+            f"dt = {float(dt)!r} is above the stability limit {lim:.5g} t0 of the integrator for "
+            f"this packing (omega_max = {bounds.omega_max:.5g}, 2/omega_max = "
             f"{2 / bounds.omega_max:.5g}, beta_max = {bounds.beta_max:.4g}); default dt "
             f"would be {bounds.dt_default:.4g}")
     dt = float(dt)
     if sample_every is None:
         sample_every = default_sample_every(dt, bounds.omega_max)
     sample_every = int(sample_every)
-    n_records = int(math.floor(t_max / (sample_every * dt) * (1 + 1e-12))) + 1
-    if n_records < 2:
-        raise InputError(f"t_max = {t_max!r} is shorter than one record interval "
-                         f"(sample_every * dt = {sample_every * dt:.4g} t0)")
+    interval = sample_every * dt
+    n_snapshots = len(set(snapshot_times))
+    need = run_bytes(packing.n, len(modes), t_max / interval + 1, n_snapshots)
+    check_memory(need, f"a run of {len(modes)} modes on {packing.n} disks to t_max = "
+                 f"{float(t_max):g} ({t_max / interval + 1:.3g} records of {interval:.4g} t0)")
+    if fit_dt:  # the default step, shortened so that the run ends on t_max exactly
+        dt = fitted_timestep(t_max, dt, sample_every)
+    n_records = record_count(t_max, dt, sample_every)
     n_steps = (n_records - 1) * sample_every
     # a time between the last record and t_max is taken at the last step
     snap_steps = sorted({min(int(round(t / dt)), n_steps) for t in snapshot_times})
@@ -643,9 +729,8 @@ def simulate(
     fingerprint = _fingerprint(params)
     if prior_fp is not None and prior_kind is not None and prior_fp != fingerprint:
         where = ckpt_path if prior_kind == "checkpoint" else out_path
-        raise InputError(f"{prior_kind} {str(where)!r} is from a different run "
-                         f"({_differences(prior_params, params)}); pass --overwrite to start "
-                         "over")
+        raise OutputExists(where, f"{prior_kind} {str(where)!r} is from a different run "
+                           f"({_differences(prior_params, params)})")
     if prior_kind == "run file":
         say(f"{out_path}: the run is already complete")
         return open_run(out_path)
@@ -676,8 +761,10 @@ def simulate(
         sstate, records[0] = integ.start(v0)
         n_done = 1
         snapshots = [(0, np.zeros_like(v0), v0.copy())] if 0 in snap_steps else []
-    say(f"eps = {eps:g}, {nb} modes, N_active = {op.n}, dt = {dt:.4g} (limit {lim:.4g}, "
-        f"omega_max = {bounds.omega_max:.4g}), {n_steps} steps, record every {sample_every}")
+    fitted = f", default {bounds.dt_default:.4g} fitted to t_max" if fit_dt else ""
+    say(f"eps = {eps:g}, {nb} modes, N_active = {op.n}, dt = {dt:.5g}{fitted} (limit "
+        f"{lim:.4g}, omega_max = {bounds.omega_max:.4g}), {n_steps} steps, record every "
+        f"{sample_every}, last record at t = {n_steps * dt:.6g}")
 
     def dataset(complete: bool) -> xr.Dataset:
         ds = _run_dataset(records, n_done, ctx, snapshots, complete, sstate.step)
@@ -734,8 +821,8 @@ def simulate(
                 bar.close()
                 save_checkpoint()
                 if ckpt_path is not None:
-                    say(f"interrupted at step {sstate.step}: checkpoint {ckpt_path} written; "
-                        "rerun with --resume to continue")
+                    say(f"interrupted at step {sstate.step} of {n_steps}: checkpoint "
+                        f"{ckpt_path} written")
                 raise KeyboardInterrupt
             if time.perf_counter() - last_ckpt >= checkpoint_interval and sstate.step < n_steps:
                 save_checkpoint()

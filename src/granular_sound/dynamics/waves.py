@@ -43,7 +43,9 @@ class Mode:
     def __post_init__(self) -> None:
         if (isinstance(self.k_index, bool) or not isinstance(self.k_index, numbers.Integral)
                 or self.k_index < 1):
-            raise InputError(f"k index {self.k_index!r}: must be an integer >= 1 "
+            shown = self.k_index.item() if isinstance(self.k_index, np.generic) else \
+                self.k_index
+            raise InputError(f"k index {shown!r}: must be an integer >= 1 "
                              "(k = 2 pi n / L; n = 0 is a uniform translation)")
         if self.pol not in POLARISATIONS:
             raise InputError(f"polarisation {self.pol!r}: accepted values are L and T")
@@ -57,17 +59,31 @@ class Mode:
 
 
 def as_modes(modes: Iterable) -> list[Mode]:
-    """Modes from ``Mode`` objects or (k_index, pol, direction) tuples; InputError if empty."""
+    """Modes from ``Mode`` objects or (k_index, pol, direction) tuples; InputError if empty
+    or if a mode is given twice (its run would hold the same wave twice, which an analysis
+    must refuse as a duplicate member)."""
     out = [m if isinstance(m, Mode) else Mode(*m) for m in modes]
     if not out:
         raise InputError("no modes given: need at least one (k index, polarisation, direction)")
+    seen: set[Mode] = set()
+    for m in out:
+        if m in seen:
+            raise InputError(f"mode (k index {m.k_index}, polarisation {m.pol}, direction "
+                             f"{m.direction}) is given twice: give each mode once")
+        seen.add(m)
     return out
 
 
 def mode_product(k_indices: Sequence[int], pols: Sequence[str], directions: Sequence[str]
                  ) -> list[Mode]:
-    """The block k x pol x dir (k slowest, direction fastest)."""
-    return [Mode(n, p, d) for n in k_indices for p in pols for d in directions]
+    """The block k x pol x dir (k slowest, direction fastest); InputError for a value
+    given twice in one of the lists."""
+    for name, values in (("k index", k_indices), ("polarisation", pols),
+                         ("direction", directions)):
+        twice = sorted({v for v in values if list(values).count(v) > 1}, key=str)
+        if twice:
+            raise InputError(f"{name} {twice[0]!r} is given twice: give each value once")
+    return as_modes([Mode(n, p, d) for n in k_indices for p in pols for d in directions])
 
 
 def max_k_index(box: Box, n_particles: int, direction: str) -> int:

@@ -10,6 +10,7 @@ for visualisation. Every writer is atomic.
 
 from __future__ import annotations
 
+import math
 import os
 import shlex
 from pathlib import Path
@@ -19,7 +20,8 @@ import numpy as np
 
 from granular_sound.errors import InputError
 from granular_sound.geometry.box import Box
-from granular_sound.io.atomic import atomic_path
+from granular_sound.io.atomic import atomic_path, check_output
+from granular_sound.jamming.contacts import check_separation
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.version import __version__
 
@@ -29,28 +31,59 @@ FORMAT_NAME = "granular-sound packing"
 FORMAT_VERSION = 1
 
 
+#: What a file's extension claims it is: its content is checked first, so a corrupt file
+#: is named as what it claims to be rather than as a broken text file.
+CLAIMED = {".h5": "HDF5", ".hdf5": "HDF5", ".nc": "netCDF4 (HDF5)", ".gsd": "GSD"}
+
+
+def _has_hdf5_signature(fh, size: int) -> bool:
+    # the superblock sits at byte 0 or, after a user block, at 512, 1024, 2048, ...
+    offset = 0
+    while offset + len(HDF5_MAGIC) <= size:
+        fh.seek(offset)
+        if fh.read(len(HDF5_MAGIC)) == HDF5_MAGIC:
+            return True
+        offset = 512 if offset == 0 else 2 * offset
+    return False
+
+
 def detect_format(path: str | os.PathLike) -> str:
-    """'hdf5', 'gsd' or 'xyz' from the file's first bytes; InputError if unreadable."""
+    """'hdf5', 'gsd' or 'xyz', from the file's content (HDF5 signature, GSD magic number)
+    before its extension: a file named .h5/.hdf5/.nc/.gsd without the signature of that
+    format is refused as a corrupt file of it; InputError if missing, empty or unreadable."""
     p = Path(path)
     if not p.is_file():
         raise InputError(f"configuration file {str(p)!r} does not exist or is not a file")
     try:
+        size = p.stat().st_size
         with open(p, "rb") as fh:
             head = fh.read(8)
+            hdf5 = _has_hdf5_signature(fh, size)
     except OSError as exc:
         raise InputError(f"configuration file {str(p)!r} cannot be read: {exc.strerror}") from exc
-    if head.startswith(HDF5_MAGIC):
+    if not head:
+        raise InputError(f"configuration file {str(p)!r} is empty")
+    if hdf5:
         return "hdf5"
     if head == GSD_MAGIC:
         return "gsd"
-    if not head:
-        raise InputError(f"configuration file {str(p)!r} is empty")
+    claimed = CLAIMED.get(p.suffix.lower())
+    if head.startswith(b"CDF"):
+        raise InputError(f"{str(p)!r} is a netCDF-3 (classic) file: packings are read from "
+                         "the package's HDF5, GSD or extended XYZ files")
+    if claimed is not None:
+        signature = "GSD magic number" if claimed == "GSD" else "HDF5 signature"
+        raise InputError(f"{str(p)!r} is not a readable {claimed} file: it lacks the "
+                         f"{signature} (truncated, corrupt or another format)")
     return "xyz"
 
 
 # ----------------------------------------------------------------------------- HDF5
-def save_packing(path: str | os.PathLike, packing: Packing, state: PackingState | None = None):
-    """Write the packing, its contact network, rattler mask and metadata (atomic)."""
+def save_packing(path: str | os.PathLike, packing: Packing, state: PackingState | None = None,
+                 *, overwrite: bool = True):
+    """Write the packing, its contact network, rattler mask and metadata (atomic; the
+    write policy of :func:`granular_sound.io.atomic.check_output`, extension .h5/.hdf5)."""
+    check_output(path, overwrite=overwrite, kind="packing")
     st = state if state is not None else analyse(packing)
     meta = dict(packing.metadata)
     tol = float(meta.get("tolerance", 1e-9))
@@ -116,22 +149,40 @@ def _plain(v):
 
 
 def _checked(path, pos, diam, lx, ly, meta) -> Packing:
-    if pos.ndim != 2 or pos.shape[1] not in (2, 3) or len(pos) != len(diam) or len(pos) < 2:
-        raise InputError(f"{str(path)!r}: positions of shape {pos.shape} and {len(diam)} "
-                         "diameters: need N >= 2 disks with 2D positions and one diameter each")
-    if not (np.isfinite(pos).all() and np.isfinite(diam).all()):
-        raise InputError(f"{str(path)!r}: positions or diameters contain NaN or infinity")
-    if (diam <= 0).any():
-        raise InputError(f"{str(path)!r}: diameters must be positive (min {diam.min()!r})")
+    """The packing of a file, refused unless every number is finite, every diameter > 0,
+    the box positive, and no two disks coincide (closer than COINCIDENT_DISTANCE d0)."""
+    if pos.ndim != 2 or pos.shape[1] not in (2, 3) or diam.ndim != 1 or len(pos) != len(diam) \
+            or len(pos) < 2:
+        raise InputError(f"{str(path)!r}: positions of shape {tuple(pos.shape)} and "
+                         f"{len(diam)} diameters: need N >= 2 disks with 2D positions and one "
+                         "diameter each")
+    for name, arr in (("positions", pos), ("diameters", diam)):
+        bad = np.flatnonzero(~np.isfinite(arr).reshape(len(arr), -1).all(axis=1))
+        if bad.size:
+            raise InputError(f"{str(path)!r}: {name} of disk {int(bad[0])} is "
+                             f"{arr[bad[0]].tolist()} ({bad.size} disks with NaN or infinity)")
+    bad = np.flatnonzero(~(diam > 0))
+    if bad.size:
+        raise InputError(f"{str(path)!r}: diameter of disk {int(bad[0])} is "
+                         f"{float(diam[bad[0]])}; diameters must be > 0 ({bad.size} of "
+                         f"{len(diam)} are not)")
+    for name, value in (("Lx", lx), ("Ly", ly)):
+        if not (math.isfinite(value) and value > 0):
+            raise InputError(f"{str(path)!r}: box length {name} = {float(value)}: must be a "
+                             "finite number > 0")
     box = Box(lx, ly)
-    return Packing(box.wrap(pos[:, :2]), diam, box, meta)
+    packing = Packing(box.wrap(pos[:, :2]), diam, box, meta)
+    check_separation(packing.positions, packing.diameters, box, where=f"{str(path)!r}: ")
+    return packing
 
 
 # ------------------------------------------------------------------------------ GSD
-def write_gsd(path: str | os.PathLike, packing: Packing) -> None:
+def write_gsd(path: str | os.PathLike, packing: Packing, *, overwrite: bool = True) -> None:
     """One-frame GSD file (HOOMD schema): positions (float32, centred box), diameters,
-    typeid (one type per distinct diameter) and the box."""
+    typeid (one type per distinct diameter) and the box (atomic; extension .gsd)."""
     import gsd.hoomd
+
+    check_output(path, overwrite=overwrite, kind="gsd")
 
     diam = packing.diameters
     values, typeid = np.unique(diam, return_inverse=True)
@@ -176,8 +227,8 @@ def _load_gsd(path: Path) -> Packing:
     except Exception as exc:  # gsd raises RuntimeError/OSError/KeyError on corrupt files
         raise InputError(f"GSD file {str(path)!r} is unreadable (truncated or corrupt: "
                          f"{exc})") from exc
-    if abs(box[3]) > 0:
-        raise InputError(f"GSD file {str(path)!r}: tilted box (xy = {box[3]!r}); only "
+    if not (box[3] == 0):  # NaN fails it too
+        raise InputError(f"GSD file {str(path)!r}: tilted box (xy = {float(box[3])}); only "
                          "rectangular boxes are supported")
     pos = pos[:, :2] + box[:2] / 2
     return _checked(path, pos, diam, float(box[0]), float(box[1]),
@@ -185,8 +236,10 @@ def _load_gsd(path: Path) -> Packing:
 
 
 # ------------------------------------------------------------------------ extended XYZ
-def write_xyz(path: str | os.PathLike, packing: Packing) -> None:
-    """Extended XYZ (17 significant digits: an exact float64 round trip)."""
+def write_xyz(path: str | os.PathLike, packing: Packing, *, overwrite: bool = True) -> None:
+    """Extended XYZ (17 significant digits: an exact float64 round trip; atomic; extension
+    .xyz/.extxyz)."""
+    check_output(path, overwrite=overwrite, kind="xyz")
     lx, ly = float(packing.box.lx), float(packing.box.ly)
     lines = [
         str(packing.n),
@@ -217,8 +270,11 @@ def _parse_comment(line: str) -> dict:
 def _load_xyz(path: Path) -> Packing:
     try:
         text = path.read_text()
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"{str(path)!r} is not a readable extended XYZ file: {exc}") from exc
+    except UnicodeDecodeError:
+        raise InputError(f"{str(path)!r}: not HDF5, GSD or extended XYZ (binary content that "
+                         "is not text)") from None
+    except OSError as exc:
+        raise InputError(f"{str(path)!r} cannot be read: {exc.strerror or exc}") from exc
     lines = text.splitlines()
     try:
         n = int(lines[0].split()[0])
@@ -231,9 +287,14 @@ def _load_xyz(path: Path) -> Packing:
     info = _parse_comment(lines[1])
     if "lattice" not in info:
         raise InputError(f"{str(path)!r}: extended XYZ header has no Lattice= (the box)")
-    lat = np.array(info["lattice"].split(), dtype=np.float64).reshape(3, 3)
+    try:
+        lat = np.array(info["lattice"].split(), dtype=np.float64).reshape(3, 3)
+    except ValueError:
+        raise InputError(f"{str(path)!r}: Lattice= must hold 9 numbers (the box vectors), not "
+                         f"{info['lattice']!r}") from None
     off = lat[:2, :2] - np.diag(np.diag(lat[:2, :2]))
-    if np.abs(off).max() > 0 or np.abs(lat[:2, 2]).max() > 0:
+    # NOTE: written so that NaN fails it (NaN > 0 is False)
+    if not (np.abs(off).max() == 0 and np.abs(lat[:2, 2]).max() == 0):
         raise InputError(f"{str(path)!r}: Lattice= is not a rectangular box aligned with x, y")
     props = info.get("properties", "species:S:1:pos:R:3").split(":")
     cols, c = {}, 0

@@ -3,10 +3,12 @@ relax it or refuse it. Shared by every command that takes a packing."""
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
 from collections.abc import Callable
 
-from granular_sound.errors import InputError
+from granular_sound.errors import InputError, NotInEquilibrium
 from granular_sound.io.formats import load_configuration
 from granular_sound.jamming.packing import MinimizationFailed, Packing, PackingState, analyse, relax
 
@@ -20,17 +22,23 @@ def load_packing(
     """A packing in mechanical equilibrium (max |F_i|/m < tolerance) and its state.
 
     A configuration above the tolerance is relaxed by FIRE (``allow_relax``) or refused
-    with an InputError; either way ``echo`` is told its max force.
+    with :class:`~granular_sound.errors.NotInEquilibrium`; either way ``echo`` is told its
+    max force. A non-finite max force is always refused.
     """
-    if tolerance <= 0:
-        raise InputError(f"tolerance = {tolerance!r}: must be > 0")
+    if isinstance(tolerance, bool) or not isinstance(tolerance, numbers.Real) \
+            or not (math.isfinite(tolerance) and tolerance > 0):
+        shown = tolerance.item() if hasattr(tolerance, "item") else tolerance
+        raise InputError(f"tolerance = {shown!r}: must be a finite number > 0")
     packing = load_configuration(path)
     state = analyse(packing)
-    if state.max_force >= tolerance:
+    # NOTE: "not (f < tol)", so that a NaN or infinite force fails the check
+    if not (state.max_force < tolerance):
         msg = (f"{os.fspath(path)}: max |F|/m = {state.max_force:.3e} is above the tolerance "
-               f"{tolerance:.1e} (not in mechanical equilibrium)")
+               f"{float(tolerance):.1e} (not in mechanical equilibrium)")
+        if not math.isfinite(state.max_force):
+            raise InputError(msg)
         if not allow_relax:
-            raise InputError(msg + "; let the command relax it (--relax) or raise --tolerance")
+            raise NotInEquilibrium(msg)
         if echo:
             echo(msg + "; relaxing it with FIRE")
         try:
@@ -41,5 +49,5 @@ def load_packing(
         if echo:
             echo(f"relaxed: max |F|/m = {state.max_force:.3e}")
     elif echo:
-        echo(f"{os.fspath(path)}: max |F|/m = {state.max_force:.3e} < {tolerance:.1e}")
+        echo(f"{os.fspath(path)}: max |F|/m = {state.max_force:.3e} < {float(tolerance):.1e}")
     return packing, state

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from granular_sound.errors import InputError
 from granular_sound.geometry.box import Box
 from granular_sound.jamming.neighbors import neighbor_list
 
@@ -39,10 +40,15 @@ class Contacts:
         return np.bincount(self.i, minlength=n) + np.bincount(self.j, minlength=n)
 
 
-def find_contacts(positions: np.ndarray, diameters: np.ndarray, box: Box) -> Contacts:
-    """All overlapping pairs, found in O(N) with the cell list (each pair once, i < j)."""
-    pos = np.ascontiguousarray(positions, dtype=np.float64)
-    diam = np.ascontiguousarray(diameters, dtype=np.float64)
+#: Two disks closer than this (times the mean diameter d0) are refused as coincident: their
+#: contact normal (r_i - r_j)/r_ij is undefined at r_ij = 0 and meaningless near it (the
+#: force balance, the Hessian and the dynamics would hold NaN or a random direction). Real
+#: overlaps are ~1e-3 d0 deep at phi = 0.9, so centres never come within 1e-6 d0; GSD's
+#: float32 positions move a disk by ~1e-7 d0, which stays far above it as a distance.
+COINCIDENT_DISTANCE = 1e-6
+
+
+def _candidate_pairs(pos, diam, box):
     offsets, nbr = neighbor_list(pos, diam, box, 0.0)
     i = np.repeat(np.arange(len(pos), dtype=np.int64), np.diff(offsets))
     j = nbr
@@ -52,6 +58,38 @@ def find_contacts(positions: np.ndarray, diameters: np.ndarray, box: Box) -> Con
     i, j = i[order], j[order]
     dr = box.minimum_image(pos[i] - pos[j])
     r = np.sqrt(np.einsum("ij,ij->i", dr, dr))
+    return i, j, dr, r
+
+
+def _refuse_coincident(i, j, r, diam, where: str = "") -> None:
+    limit = COINCIDENT_DISTANCE * float(np.mean(diam))
+    close = ~(r >= limit)  # NaN counts as coincident
+    if close.any():
+        k = int(np.flatnonzero(close)[np.argmin(np.where(np.isnan(r[close]), -1.0, r[close]))])
+        raise InputError(
+            f"{where}disks {int(i[k])} and {int(j[k])} are at distance {float(r[k]):.3g} "
+            f"(< {COINCIDENT_DISTANCE:g} d0: coincident; {int(close.sum())} pair(s) in all): "
+            "their contact normal is undefined; remove or move one disk of each pair")
+
+
+def check_separation(positions: np.ndarray, diameters: np.ndarray, box: Box,
+                     where: str = "") -> None:
+    """InputError naming the closest pair of disks (indices, distance) when two are closer
+    than COINCIDENT_DISTANCE d0 (``where`` prefixes the message, e.g. the file)."""
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    diam = np.ascontiguousarray(diameters, dtype=np.float64)
+    i, j, _, r = _candidate_pairs(pos, diam, box)
+    _refuse_coincident(i, j, r, diam, where)
+
+
+def find_contacts(positions: np.ndarray, diameters: np.ndarray, box: Box) -> Contacts:
+    """All overlapping pairs, found in O(N) with the cell list (each pair once, i < j).
+
+    Coincident disks (closer than COINCIDENT_DISTANCE d0) are refused (InputError)."""
+    pos = np.ascontiguousarray(positions, dtype=np.float64)
+    diam = np.ascontiguousarray(diameters, dtype=np.float64)
+    i, j, dr, r = _candidate_pairs(pos, diam, box)
+    _refuse_coincident(i, j, r, diam)
     xi = 0.5 * (diam[i] + diam[j]) - r
     keep = xi > 0
     return Contacts(i[keep], j[keep], dr[keep] / r[keep, None], r[keep], xi[keep])

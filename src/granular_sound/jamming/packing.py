@@ -33,6 +33,7 @@ from granular_sound.jamming.contacts import (
 from granular_sound.jamming.fire import FireParams, FireState, fire_minimize
 from granular_sound.jamming.mixture import bidisperse_diameters, box_for
 from granular_sound.jamming.neighbors import check_box_for_cutoff
+from granular_sound.resources import check_memory, packing_bytes
 from granular_sound.version import __version__
 
 PHI_JAMMING = 0.8433  # bidisperse 1:1.4 disks, O'Hern et al. (2003)
@@ -120,28 +121,37 @@ def analyse(packing: Packing) -> PackingState:
     )
 
 
+def _shown(v):
+    """A value as a message shows it: numpy scalars as plain Python numbers."""
+    return v.item() if isinstance(v, np.generic) else v
+
+
 def validate_packing_parameters(
     n, phi, size_ratio, fraction_large, aspect_ratio, tolerance, max_iterations
 ) -> None:
-    """Check every parameter of ``make_packing`` before any work; raise InputError."""
+    """Check every parameter of ``make_packing`` before any work, and that the packing fits
+    in memory (:mod:`granular_sound.resources`); raise InputError. NaN fails every check."""
     if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 2:
-        raise InputError(f"N = {n!r}: the number of disks must be an integer >= 2")
+        raise InputError(f"N = {_shown(n)!r}: the number of disks must be an integer >= 2")
     for name, v in (("phi", phi), ("size ratio", size_ratio), ("fraction large", fraction_large),
                     ("aspect ratio", aspect_ratio), ("tolerance", tolerance)):
-        if not isinstance(v, numbers.Real) or not math.isfinite(v):
-            raise InputError(f"{name} = {v!r}: must be a finite number")
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+            raise InputError(f"{name} = {_shown(v)!r}: must be a finite number")
     if not 0.0 < phi < 1.0:
-        raise InputError(f"phi = {phi!r}: the area fraction must lie in (0, 1)")
-    if size_ratio < 1.0:
-        raise InputError(f"size ratio = {size_ratio!r}: must be >= 1 (d_L / d_S)")
+        raise InputError(f"phi = {_shown(phi)!r}: the area fraction must lie in (0, 1)")
+    if not size_ratio >= 1.0:
+        raise InputError(f"size ratio = {_shown(size_ratio)!r}: must be >= 1 (d_L / d_S)")
     if not 0.0 <= fraction_large <= 1.0:
-        raise InputError(f"fraction large = {fraction_large!r}: must lie in [0, 1]")
-    if aspect_ratio <= 0:
-        raise InputError(f"aspect ratio = {aspect_ratio!r}: must be > 0 (Ly / Lx)")
-    if tolerance <= 0:
-        raise InputError(f"tolerance = {tolerance!r}: must be > 0 (max |F|/m in d0/t0^2)")
-    if not isinstance(max_iterations, numbers.Integral) or max_iterations < 1:
-        raise InputError(f"max iterations = {max_iterations!r}: must be an integer >= 1")
+        raise InputError(f"fraction large = {_shown(fraction_large)!r}: must lie in [0, 1]")
+    if not aspect_ratio > 0:
+        raise InputError(f"aspect ratio = {_shown(aspect_ratio)!r}: must be > 0 (Ly / Lx)")
+    if not tolerance > 0:
+        raise InputError(f"tolerance = {_shown(tolerance)!r}: must be > 0 (max |F|/m in "
+                         "d0/t0^2)")
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, numbers.Integral) \
+            or max_iterations < 1:
+        raise InputError(f"max iterations = {_shown(max_iterations)!r}: must be an integer >= 1")
+    check_memory(packing_bytes(n), f"a packing of N = {int(n)} disks")
 
 
 def make_packing(
@@ -184,7 +194,7 @@ def make_packing(
     if not result.converged:
         raise MinimizationFailed(
             f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
-            f"(max |F| = {result.max_force:.3e}); raise --max-iterations"
+            f"(max |F| = {result.max_force:.3e}); raise max_iterations"
         )
     order = morton_order(result.positions, box)
     packing = Packing(result.positions[order], diam[order], box)

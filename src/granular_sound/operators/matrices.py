@@ -25,9 +25,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from granular_sound.errors import InputError
-from granular_sound.io.atomic import atomic_path
+from granular_sound.io.atomic import atomic_path, check_output
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.operators.contact_operator import ContactOperator, build_operator
+from granular_sound.resources import check_memory, matrices_bytes
 from granular_sound.version import __version__
 
 MATRIX_FORMAT = "granular-sound matrices"
@@ -157,8 +158,8 @@ def damping_matrix(op: ContactOperator, eta: float = 1.0,
 
 
 def _check_eta(eta: float) -> None:
-    if not np.isfinite(eta) or eta < 0:
-        raise InputError(f"viscosity eta_n = {eta!r}: must be a finite number >= 0")
+    if not (np.isfinite(eta) and eta >= 0):
+        raise InputError(f"viscosity eta_n = {float(eta)!r}: must be a finite number >= 0")
 
 
 def build_matrices(
@@ -168,8 +169,11 @@ def build_matrices(
     exclude_rattlers: bool = True,
     reorder: bool = False,
 ) -> Matrices:
-    """D and B of a packing (rattlers excluded by default), with the active-particle index."""
+    """D and B of a packing (rattlers excluded by default), with the active-particle index.
+
+    InputError before any assembly when they would not fit in memory."""
     _check_eta(eta)
+    check_memory(matrices_bytes(packing.n), f"the matrices D and B of {packing.n} disks")
     st = state if state is not None else analyse(packing)
     op = build_operator(packing, st, exclude_rattlers=exclude_rattlers, reorder=reorder)
     meta = {
@@ -197,8 +201,11 @@ def save_matrices(
     eta: float,
     n_total: int | None = None,
     metadata: dict | None = None,
+    *,
+    overwrite: bool = True,
 ) -> None:
-    """Write D and B to one ``.npz`` file (atomic).
+    """Write D and B to one ``.npz`` file (atomic; the write policy of
+    :func:`granular_sound.io.atomic.check_output`, extension .npz).
 
     D is stored under scipy's own keys (``data, indices, indptr, shape, format``), so
     ``scipy.sparse.load_npz(path)`` returns D; B under ``B_data, B_indices, B_indptr,
@@ -208,6 +215,7 @@ def save_matrices(
     """
     import json
 
+    check_output(path, overwrite=overwrite, kind="matrices")
     D = sp.csr_matrix(D)
     B = sp.csr_matrix(B)
     active = np.asarray(active, dtype=np.int64)

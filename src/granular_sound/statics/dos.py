@@ -30,6 +30,7 @@ from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.operators.contact_operator import ContactOperator, build_operator
 from granular_sound.operators.matrices import hessian_matrix
 from granular_sound.operators.products import force_block
+from granular_sound.resources import check_memory, dos_bytes
 
 EXACT_MAX_PARTICLES = 2048  # "auto" uses dense eigvalsh up to this many active disks
 
@@ -92,7 +93,8 @@ def check_parameters(method: str, moments: int, vectors: int, points: int) -> No
         raise InputError(f"method {method!r}: accepted methods are auto, exact, kpm")
     for name, v, lo in (("moments", moments, 2), ("vectors", vectors, 1), ("points", points, 2)):
         if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < lo:
-            raise InputError(f"{name} = {v!r}: must be an integer >= {lo}")
+            shown = v.item() if isinstance(v, np.generic) else v
+            raise InputError(f"{name} = {shown!r}: must be an integer >= {lo}")
 
 
 def gershgorin_bound(op: ContactOperator) -> float:
@@ -264,6 +266,8 @@ def dos(
     if n < 3:
         raise InputError(f"only {n} non-rattler disks: need at least 3 for a density of states")
     chosen = method if method != "auto" else ("exact" if n <= EXACT_MAX_PARTICLES else "kpm")
+    check_memory(dos_bytes(n, chosen == "exact", vectors, points),
+                 f"the density of states of {n} disks ({chosen})")
     n_modes = 2 * n - 2
     if chosen == "exact":
         lam = np.linalg.eigvalsh(hessian_matrix(op).toarray())
@@ -308,9 +312,13 @@ def dos(
                            mass_above_grid=kpm_mass(mu, lo, hi, lam_end, hi))
 
 
-def write_csv(path: str | os.PathLike, result: DensityOfStates, header: dict | None = None):
-    """omega, dos, dos_over_omega columns with '#' metadata lines (atomic write)."""
-    from granular_sound.io.atomic import atomic_path
+def write_csv(path: str | os.PathLike, result: DensityOfStates, header: dict | None = None,
+              *, overwrite: bool = True):
+    """omega, dos, dos_over_omega columns with '#' metadata lines (atomic write; the write
+    policy of :func:`granular_sound.io.atomic.check_output`, extension .csv)."""
+    from granular_sound.io.atomic import atomic_path, check_output
+
+    check_output(path, overwrite=overwrite, kind="csv")
 
     meta = {"method": result.method, "n_active": result.n_active, "n_modes": result.n_modes,
             "normalisation": "int D(omega) d omega = 1 over the 2n-2 non-translational modes",
@@ -329,9 +337,13 @@ def write_csv(path: str | os.PathLike, result: DensityOfStates, header: dict | N
         tmp.write_text("\n".join(lines) + "\n")
 
 
-def write_figure(path: str | os.PathLike, result: DensityOfStates) -> None:
-    """Save the D(omega) and D(omega)/omega figure (format from the suffix; atomic)."""
-    from granular_sound.io.atomic import atomic_path
+def write_figure(path: str | os.PathLike, result: DensityOfStates, *,
+                 overwrite: bool = True) -> None:
+    """Save the D(omega) and D(omega)/omega figure (format from the suffix .png, .pdf or
+    .svg; atomic, the write policy of :func:`granular_sound.io.atomic.check_output`)."""
+    from granular_sound.io.atomic import atomic_path, check_output
+
+    check_output(path, overwrite=overwrite, kind="figure")
 
     axes = result.plot()
     fig = axes[0].figure

@@ -32,6 +32,7 @@ from granular_sound.errors import InputError
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.operators.contact_operator import build_operator, local_contacts
 from granular_sound.operators.matrices import hessian_matrix
+from granular_sound.resources import check_memory, moduli_bytes
 
 AXES = "xy"
 DIRECT_MAX_PARTICLES = 100_000  # "auto" switches to AMG-preconditioned CG above this
@@ -185,9 +186,11 @@ def displacement_gradient_tensor(
     a_aff = affine_tensor(nrm, r, xi_ov, volume)
     sigma = stress_tensor(nrm, r, xi_ov, volume)
     rhs = nonaffine_forces(i, j, nrm, r, xi_ov, n)
-    D = hessian_matrix(op)
     chosen = method if method != "auto" else ("direct" if n <= DIRECT_MAX_PARTICLES
                                               else "iterative")
+    check_memory(moduli_bytes(n, chosen == "direct"),
+                 f"the elastic response of {n} disks ({chosen} solve)")
+    D = hessian_matrix(op)
     t0 = time.perf_counter()
     if chosen == "direct":
         u, info = solve_direct(D, rhs)

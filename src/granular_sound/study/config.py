@@ -17,6 +17,20 @@ import numpy as np
 
 from granular_sound.errors import InputError
 from granular_sound.jamming.mixture import bidisperse_diameters, box_for
+from granular_sound.resources import (
+    analysis_bytes,
+    check_memory,
+    format_bytes,
+    moduli_bytes,
+    packing_bytes,
+    run_bytes,
+)
+
+#: Sound speeds (d0/t0) bounding those of the paper's mixture at phi = 0.9 (v_L ~ 0.9,
+#: v_T ~ 0.3), used only to estimate a study's records before its moduli are known: a
+#: faster L wave means finer sampling, a slower T wave longer runs.
+V_L_BOUND = 1.5
+V_T_LOWER = 0.2
 
 
 def _k_indices(n: int, phi: float, count: int, k_max: float = 2.93) -> list[int]:
@@ -59,11 +73,20 @@ class StudyConfig:
     fig1_k_index: int = 2
     fig1_eps: float = 0.2
 
-    def validate(self) -> StudyConfig:
+    def validate(self, memory: bool = True) -> StudyConfig:
+        """Check every parameter (NaN and infinity fail), then (``memory``) that the study's
+        largest task and its analysis fit in this machine's memory (:meth:`memory_estimate`);
+        raise InputError. Allocates nothing that grows with n."""
         def need(cond: bool, msg: str) -> None:
             if not cond:
                 raise InputError(msg)
 
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            values = v if isinstance(v, list) else [v]
+            for x in values:
+                if isinstance(x, float) and not math.isfinite(x):
+                    raise InputError(f"{f.name} = {v!r}: must be finite")
         need(self.preset in PRESETS or self.preset == "custom",
              f"preset = {self.preset!r}: accepted are {', '.join(PRESETS)} or custom")
         need(isinstance(self.n, int) and not isinstance(self.n, bool) and self.n >= 16,
@@ -75,14 +98,15 @@ class StudyConfig:
         need(self.size_ratio >= 1, f"size_ratio = {self.size_ratio!r}: must be >= 1")
         need(0 <= self.fraction_large <= 1, f"fraction_large = {self.fraction_large!r}: [0, 1]")
         need(self.tolerance > 0, f"tolerance = {self.tolerance!r}: must be > 0")
+        need(isinstance(self.fig1_n, int) and not isinstance(self.fig1_n, bool)
+             and self.fig1_n >= 16, f"fig1_n = {self.fig1_n!r}: must be an integer >= 16")
         need(len(self.eps) > 0 and all(isinstance(e, (int, float)) and e >= 0 for e in self.eps),
              f"eps = {self.eps!r}: must be a non-empty list of numbers >= 0")
         need(len(self.k_indices) > 0
              and all(isinstance(k, int) and not isinstance(k, bool) and k >= 1
                      for k in self.k_indices),
              f"k_indices = {self.k_indices!r}: must be a non-empty list of integers >= 1")
-        lx = box_for(bidisperse_diameters(self.n, self.size_ratio, self.fraction_large),
-                     self.phi).lx
+        lx = box_length(self.n, self.phi, self.size_ratio, self.fraction_large)
         nyq = nyquist_index(lx)
         need(max(self.k_indices) <= nyq,
              f"k_indices: {max(self.k_indices)} is beyond the Nyquist index {nyq} of a box "
@@ -100,9 +124,43 @@ class StudyConfig:
              f"backend = {self.backend!r}: accepted backends are numba and jax")
         need(self.dt >= 0, f"dt = {self.dt!r}: must be >= 0 (0: automatic)")
         need(self.model in ("paper", "dho"), f"model = {self.model!r}: accepted: paper, dho")
-        need(self.fig1_n >= 16, f"fig1_n = {self.fig1_n!r}: must be >= 16")
         need(self.fig1_eps >= 0, f"fig1_eps = {self.fig1_eps!r}: must be >= 0")
+        if not memory:
+            return self
+        for what, n in (("n", self.n), ("fig1_n", self.fig1_n if self.fig1 else 0)):
+            check_memory(packing_bytes(n), f"{what} = {n}: a packing of {n} disks")
+        task, analysis = self.memory_estimate(lx)
+        check_memory(task, f"the study's largest task (N = {self.n}, {len(self.pols)} x "
+                     f"{len(self.dirs)} modes to t_cap = {self.t_cap:g})")
+        check_memory(analysis, f"the study's analysis ({self.samples} samples x "
+                     f"{len(self.eps)} eps x {len(self.k_indices)} wave indices)")
         return self
+
+    def memory_estimate(self, lx: float | None = None) -> tuple[float, float]:
+        """(bytes of the largest task, bytes of the analysis), estimated from the sizes and
+        the sampling rule (:func:`block_times`) with sound speeds V_L_BOUND, V_T_LOWER."""
+        if lx is None:
+            lx = box_length(self.n, self.phi, self.size_ratio, self.fraction_large)
+        nb = len(self.pols) * len(self.dirs)
+        c = self.to_dict()
+        records = []
+        for k in self.k_indices:
+            t_max, sample_dt = block_times(c, k, lx, V_L_BOUND, V_T_LOWER)
+            records.append(t_max / sample_dt + 1)
+        # NOTE: 100_000 = statics.elasticity.DIRECT_MAX_PARTICLES (not imported: scipy)
+        task = max(packing_bytes(self.n), moduli_bytes(self.n, self.n <= 100_000),
+                   run_bytes(self.n, nb, max(records)))
+        if self.fig1:
+            task = max(task, packing_bytes(self.fig1_n))
+        n_time = max(records)
+        values = self.samples * len(self.eps) * nb * sum(records) * 8
+        analysis = analysis_bytes(values, len(self.eps) * len(self.pols) * len(records),
+                                  n_time)
+        return task, analysis
+
+    def describe_memory(self) -> str:
+        task, analysis = self.memory_estimate()
+        return f"largest task ~{format_bytes(task)}, analysis ~{format_bytes(analysis)}"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -138,18 +196,48 @@ class StudyConfig:
                 elif f.type in ("float",) and isinstance(v, int) and not isinstance(v, bool):
                     v = float(v)
                 kw[f.name] = v
-        return cls(**kw).validate()
+        # NOTE: the parameters only; the memory is checked where the study runs (reproduce)
+        return cls(**kw).validate(memory=False)
 
     @classmethod
     def from_toml(cls, path: str | Path) -> StudyConfig:
         p = Path(path)
+        if p.is_dir():
+            raise InputError(f"config {str(p)!r} is a folder: give a study TOML file (e.g. "
+                             "the config.toml inside a study folder)")
         try:
             data = tomllib.loads(p.read_text())
         except FileNotFoundError:
             raise InputError(f"config {str(p)!r} does not exist") from None
+        except UnicodeDecodeError:
+            raise InputError(f"config {str(p)!r} is not a text (TOML) file") from None
+        except OSError as exc:
+            raise InputError(f"config {str(p)!r} cannot be read ({exc.strerror or exc})") \
+                from None
         except tomllib.TOMLDecodeError as exc:
             raise InputError(f"config {str(p)!r} is not valid TOML: {exc}") from None
         return cls.from_dict(data)
+
+
+def block_times(cfg: dict, k_index: int, lx: float, v_l: float, v_t: float):
+    """(t_max, sample interval) of a block at wave index n: ``periods`` periods of the T
+    mode (t_min <= t_max <= t_cap) sampled ``samples_per_period`` times per L period."""
+    k = 2 * math.pi * k_index / lx
+    t_max = cfg["periods"] * 2 * math.pi / (v_t * k)
+    t_max = min(max(t_max, cfg["t_min"]), cfg["t_cap"])
+    # never coarser than 1 t0, so spectra reach omega = pi / t0 (above the band top)
+    sample_dt = min(2 * math.pi / (v_l * k) / cfg["samples_per_period"], 1.0)
+    return t_max, sample_dt
+
+
+def box_length(n: int, phi: float, size_ratio: float = 1.4, fraction_large: float = 0.5
+               ) -> float:
+    """L of the square box of ``jamming.mixture.box_for(bidisperse_diameters(n, ...), phi)``
+    in closed form (no array of n diameters: n may be any size here)."""
+    d_small = 2.0 / (1.0 + size_ratio)
+    n_large = int(round(n * fraction_large))
+    sum_d2 = (n - n_large) * d_small**2 + n_large * (size_ratio * d_small) ** 2
+    return math.sqrt(math.pi * sum_d2 / (4.0 * phi))
 
 
 def nyquist_index(length: float) -> int:

@@ -30,13 +30,16 @@ def paper_style():
 def _save(fig, stem: Path) -> None:
     import matplotlib.pyplot as plt
 
+    from granular_sound.io.atomic import atomic_path
+
     stem = Path(stem)
     stem.parent.mkdir(parents=True, exist_ok=True)
-    for ext in ("png", "pdf"):
-        tmp = stem.with_name(f".{stem.name}.tmp.{ext}")
-        fig.savefig(tmp, format=ext)
-        tmp.replace(stem.with_suffix(f".{ext}"))
-    plt.close(fig)
+    try:
+        for ext in ("png", "pdf"):
+            with atomic_path(stem.with_suffix(f".{ext}")) as tmp, open(tmp, "wb") as fh:
+                fig.savefig(fh, format=ext)
+    finally:
+        plt.close(fig)
 
 
 def _pol_index(ds, pol: str) -> int:

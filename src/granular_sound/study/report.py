@@ -89,6 +89,10 @@ def measure_claims(ds, mod: dict, cfg: StudyConfig, lx: float) -> list[dict]:
     claims = []
 
     def add(claim, paper, measured, ok, resolvable):
+        # a claim this N or k range cannot resolve is "not resolved", whatever the numbers
+        # say (the legend reserves "reproduced" / "not reproduced" for claims the data decide)
+        if not str(resolvable).startswith("yes"):
+            ok = None
         claims.append(dict(claim=claim, paper=paper, measured=measured, verdict=_verdict(ok),
                            resolvable=resolvable))
 

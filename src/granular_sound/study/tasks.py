@@ -11,20 +11,33 @@ Tasks (each writes its result file atomically, and is skipped when that file exi
 then, in the calling process: analysis (``analysis.nc``), figures (``figures/``),
 ``summary.json`` and ``report.md``. A killed study resumes where it stopped; a worker that
 dies loses only its task (Dask reschedules it).
+
+Distributed runs: the study folder is made absolute before any task is sent (a worker's
+working folder is not the client's); the scheduler address is checked (its scheme, and an
+answer within ``scheduler_timeout`` seconds); a probe run on every worker reads a file the
+client wrote into the study folder and writes one back, so workers that cannot see the
+folder are named before any work. Ctrl-C stops the workers quietly (they ignore SIGINT;
+the client closes them) and raises :class:`StudyInterrupted`: rerunning the same command
+resumes.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import signal
+import tempfile
+import threading
 import time
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-from granular_sound.errors import InputError
+from granular_sound.errors import InputError, OutputExists
 from granular_sound.io.atomic import atomic_path
-from granular_sound.study.config import StudyConfig
+from granular_sound.study.config import StudyConfig, block_times
 from granular_sound.study.layout import (
     CONFIG_NAME,
     fig1_path,
@@ -41,6 +54,20 @@ def _limit_threads(threads: int | None) -> None:
         import numba
 
         numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+
+
+@contextlib.contextmanager
+def _no_worker_client():
+    """Dask's own scheduler set to "synchronous" inside a task: xarray asks dask which
+    scheduler runs (for its file locks), and on a worker that question alone creates a
+    client of the cluster, which then fails noisily when the cluster is shut down (Ctrl-C)."""
+    try:
+        import dask
+    except ImportError:  # pragma: no cover - dask is a dependency
+        yield
+        return
+    with dask.config.set(scheduler="synchronous"):
+        yield
 
 
 def task_pack(cfg: dict, s: int, out: str, threads: int | None = None) -> str:
@@ -74,15 +101,16 @@ def task_moduli(packing_file: str, out: str, threads: int | None = None) -> dict
     return m
 
 
-def block_times(cfg: dict, k_index: int, lx: float, v_l: float, v_t: float):
-    """(t_max, sample interval) of a block at wave index n: ``periods`` periods of the T
-    mode (t_min <= t_max <= t_cap) sampled ``samples_per_period`` times per L period."""
-    k = 2 * math.pi * k_index / lx
-    t_max = cfg["periods"] * 2 * math.pi / (v_t * k)
-    t_max = min(max(t_max, cfg["t_min"]), cfg["t_cap"])
-    # never coarser than 1 t0, so spectra reach omega = pi / t0 (above the band top)
-    sample_dt = min(2 * math.pi / (v_l * k) / cfg["samples_per_period"], 1.0)
-    return t_max, sample_dt
+class StudyInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) stopped the study; the finished tasks' files are kept."""
+
+    def __init__(self, root):
+        self.root = str(root)
+        super().__init__(f"study {self.root} interrupted")
+
+
+__all__ = ["block_times", "study_timestep", "task_list", "run_tasks", "reproduce",
+           "StudyInterrupted", "check_scheduler_address", "connect", "probe_folder"]
 
 
 def study_timestep(cfg: dict, eps: float) -> float:
@@ -111,6 +139,12 @@ def task_simulate(packing_file: str, mods: list[dict], eps: float, k_index: int,
     if Path(out).exists():
         return out
     _limit_threads(threads)
+    with _no_worker_client():
+        return _simulate_block(packing_file, mods, eps, k_index, cfg, out)
+
+
+def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: int, cfg: dict,
+                    out: str) -> str:
     from granular_sound.dynamics.simulation import simulate
     from granular_sound.dynamics.waves import Mode
     from granular_sound.io.loading import load_packing
@@ -122,6 +156,9 @@ def task_simulate(packing_file: str, mods: list[dict], eps: float, k_index: int,
     t_max, sample_dt = block_times(cfg, k_index, packing.box.lx, v_l, v_t)
     dt = study_timestep(cfg, eps)
     every = max(1, int(round(sample_dt / dt)))
+    # a whole number of record intervals, the last at or before t_max (simulate accepts no
+    # other): the same steps as the rule "floor(t_max / interval)" of earlier versions
+    t_max = max(1, int(math.floor(t_max / (every * dt) * (1 + 1e-12)))) * (every * dt)
     modes = [Mode(k_index, pol, d) for pol in cfg["pols"] for d in cfg["dirs"]]
     simulate(packing, state, eps=eps, modes=modes, t_max=t_max, dt=dt, sample_every=every,
              amplitude=cfg["amplitude"], fixed_positions=cfg["fixed_positions"],
@@ -136,6 +173,11 @@ def task_fig1(cfg: dict, out: str, threads: int | None = None) -> str:
     if Path(out).exists():
         return out
     _limit_threads(threads)
+    with _no_worker_client():
+        return _fig1_run(cfg, out)
+
+
+def _fig1_run(cfg: dict, out: str) -> str:
     from granular_sound.dynamics.simulation import simulate
     from granular_sound.dynamics.waves import Mode
     from granular_sound.io.formats import save_packing
@@ -197,32 +239,67 @@ def _output_of(task: tuple) -> str:
 
 
 def _prepare_root(cfg: StudyConfig, root: Path, overwrite: bool) -> None:
-    root.mkdir(parents=True, exist_ok=True)
+    if root.exists() and not root.is_dir():
+        raise InputError(f"study folder {str(root)!r} exists and is not a folder")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".probe-", dir=root)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(f"study folder {str(root)!r} cannot be created or written "
+                         f"({exc.strerror or exc})") from None
     cpath = root / CONFIG_NAME
     if cpath.exists() and not overwrite:
         old = StudyConfig.from_toml(cpath)
         if old.to_dict() != cfg.to_dict():
             diff = sorted(k for k in cfg.to_dict() if cfg.to_dict()[k] != old.to_dict()[k])
-            raise InputError(
-                f"{str(root)!r} holds a study with other parameters ({', '.join(diff)}): "
-                "use another --out, or --overwrite to start afresh there"
-            )
+            raise OutputExists(root, f"{str(root)!r} holds a study with other parameters "
+                               f"({', '.join(diff)})")
     with atomic_path(cpath) as tmp:
         tmp.write_text(f"# granular-sound {__version__} study configuration\n" + cfg.to_toml())
 
 
+def check_scheduler_address(address: str) -> str:
+    """The address of a Dask scheduler, refused (InputError) unless its scheme is one Dask
+    knows (tcp, tls, ws, wss, ucx, inproc; none means tcp) and it names a host."""
+    from distributed.comm import registry
+
+    text = str(address).strip()
+    scheme, sep, where = text.partition("://")
+    if not sep:
+        scheme, where = "tcp", text
+    known = sorted(registry.backends)
+    if scheme not in known:
+        raise InputError(f"scheduler {text!r}: unknown address scheme {scheme!r}; accepted: "
+                         f"{', '.join(known)} (e.g. tcp://host:8786), 'synchronous', or none "
+                         "for a local cluster")
+    if not where or where.startswith(":"):
+        raise InputError(f"scheduler {text!r}: no host; accepted: e.g. tcp://host:8786")
+    return text
+
+
 def run_tasks(cfg: StudyConfig, root: Path, scheduler: str | None = None,
               workers: int | None = None, progress: bool = True,
-              echo: Callable[[str], None] = print) -> dict:
+              echo: Callable[[str], None] = print, scheduler_timeout: float = 5.0) -> dict:
     """Run every task not already done; return {key: result}. ``scheduler`` is None (a
     local Dask cluster), "synchronous" (in this process, for debugging and tests) or the
-    address of a running Dask scheduler."""
+    address of a running Dask scheduler (which must answer within ``scheduler_timeout``
+    seconds, and whose workers must see ``root``)."""
+    root = Path(root).absolute()
+    if scheduler not in (None, "synchronous"):
+        check_scheduler_address(scheduler)
     tasks = task_list(cfg, root)
     todo = [t for t in tasks if not Path(_output_of(t)).exists()]
     echo(f"study {root}: {len(tasks)} tasks, {len(tasks) - len(todo)} already done")
     if scheduler == "synchronous":
-        return _run_synchronous(tasks, todo, progress)
-    return _run_dask(tasks, todo, scheduler, workers, progress)
+        try:
+            return _run_synchronous(tasks, todo, progress)
+        except StudyInterrupted:
+            raise
+        except KeyboardInterrupt:
+            raise StudyInterrupted(root) from None
+    return _run_dask(tasks, todo, scheduler, workers, progress, root, scheduler_timeout)
 
 
 def _progress(total: int, enabled: bool):
@@ -252,21 +329,101 @@ def _run_synchronous(tasks, todo, progress) -> dict:
     return results
 
 
-def _run_dask(tasks, todo, scheduler, workers, progress) -> dict:
+def probe_folder(folder: str, name: str, token: str) -> str:
+    """Run on a worker: '' when it can read the file ``name`` the client wrote into
+    ``folder`` (holding ``token``) and write one beside it, else what went wrong."""
+    import socket
+
+    p = Path(folder) / name
+    host = socket.gethostname()
+    try:
+        seen = p.read_text()
+    except OSError as exc:
+        return f"on {host}, {p} cannot be read ({exc.strerror or exc})"
+    if seen != token:
+        return f"on {host}, {p} holds another file (a different folder of the same name)"
+    try:
+        with atomic_path(Path(folder) / f"{name}.{host}.{os.getpid()}.ack") as tmp:
+            tmp.write_text(token)
+    except OSError as exc:
+        return f"on {host}, {folder} cannot be written ({exc.strerror or exc})"
+    return ""
+
+
+def _probe_workers(client, root: Path, address: str, timeout: float) -> None:
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except Exception:  # noqa: BLE001 - distributed raises TimeoutError (or OSError)
+        raise InputError(f"scheduler {address}: no worker connected within {timeout:g} s; "
+                         "start workers (dask worker ADDRESS) or raise the timeout") from None
+    name = f".probe-{uuid.uuid4().hex}"
+    token = uuid.uuid4().hex
+    (root / name).write_text(token)
+    try:
+        answers = client.run(probe_folder, str(root), name, token)
+    except Exception as exc:  # noqa: BLE001 - a worker that cannot run the probe at all
+        raise InputError(f"the workers of {address} cannot run the folder probe "
+                         f"({type(exc).__name__}: {' '.join(str(exc).split())[:160]}): is "
+                         "granular-sound installed where they run?") from None
+    finally:
+        for f in root.glob(f"{name}*"):
+            with contextlib.suppress(OSError):
+                f.unlink()
+    bad = {w: msg for w, msg in answers.items() if msg}
+    if bad:
+        worker, msg = sorted(bad.items())[0]
+        raise InputError(f"{len(bad)} of {len(answers)} workers cannot use the study folder "
+                         f"{root} (worker {worker}: {msg}): give a study folder on a file "
+                         "system that the workers share with this machine")
+
+
+@contextlib.contextmanager
+def _sigint_ignored():
+    """SIGINT ignored while worker processes start, so that they inherit the disposition:
+    a Ctrl-C at the terminal then reaches only this process, which stops them quietly."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def connect(scheduler: str, timeout: float = 5.0):
+    """A dask Client of the scheduler at ``scheduler``; InputError (one line) for an address
+    Dask refuses or a scheduler that does not answer within ``timeout`` seconds."""
+    from dask.distributed import Client
+
+    check_scheduler_address(scheduler)
+    try:
+        return Client(scheduler, timeout=timeout)
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"scheduler {scheduler}: no answer within {timeout:g} s "
+                         f"({' '.join(str(exc).split())[:120]})") from None
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"scheduler {scheduler}: {' '.join(str(exc).split())}") from None
+
+
+def _run_dask(tasks, todo, scheduler, workers, progress, root: Path,
+              scheduler_timeout: float = 5.0) -> dict:
     from dask.distributed import Client, LocalCluster, as_completed
 
+    cluster = None
     if scheduler:
-        client = Client(scheduler)
-        cluster = None
+        client = connect(scheduler, scheduler_timeout)
         threads = None
     else:
         n = workers or max(1, os.cpu_count() or 1)
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=40)
+        with _sigint_ignored():
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=40)
         client = Client(cluster)
         threads = 1
+    futures: dict = {}
     try:
-        futures: dict = {}
+        _probe_workers(client, root, scheduler or "(local cluster)", scheduler_timeout)
         for key, fn, args, deps in tasks:
             futures[key] = client.submit(fn, *_resolve(args, deps, futures), threads=threads,
                                          key=key, pure=False, retries=2)
@@ -278,29 +435,53 @@ def _run_dask(tasks, todo, scheduler, workers, progress) -> dict:
                 if fut.key in todo_keys:
                     bar.advance(job)
         return {k: f.result() for k, f in futures.items()}
+    except KeyboardInterrupt:
+        with contextlib.suppress(Exception):
+            client.cancel(list(futures.values()))
+        raise StudyInterrupted(root) from None
     finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        with _sigint_ignored():
+            with contextlib.suppress(Exception):
+                client.close()
+            if cluster is not None:
+                with contextlib.suppress(Exception):
+                    cluster.close()
 
 
 def reproduce(cfg: StudyConfig, root: str | Path, scheduler: str | None = None,
               workers: int | None = None, overwrite: bool = False, progress: bool = True,
-              echo: Callable[[str], None] = print) -> dict:
-    """Run the study, then the analysis, figures, summary and report. Returns the summary."""
+              echo: Callable[[str], None] = print, scheduler_timeout: float = 5.0) -> dict:
+    """Run the study, then the analysis, figures, summary and report. Returns the summary.
+
+    ``root`` is made absolute first (workers resolve paths in their own working folder).
+    A study folder holding another configuration is refused (OutputExists) unless
+    ``overwrite``. Ctrl-C raises :class:`StudyInterrupted` (rerun to resume)."""
     from granular_sound.study.report import write_outputs
 
     cfg.validate()
-    root = Path(root)
+    if workers is not None and (isinstance(workers, bool) or int(workers) != workers
+                                or workers < 1):
+        raise InputError(f"workers = {workers!r}: must be an integer >= 1")
+    if not (isinstance(scheduler_timeout, int | float) and scheduler_timeout > 0
+            and math.isfinite(scheduler_timeout)):
+        raise InputError(f"scheduler timeout = {scheduler_timeout!r}: must be a number > 0 (s)")
+    if scheduler not in (None, "synchronous"):
+        connect(scheduler, scheduler_timeout).close()  # answers, before any folder is made
+    root = Path(root).absolute()
     _prepare_root(cfg, root, overwrite)
     t0 = time.perf_counter()
-    results = run_tasks(cfg, root, scheduler, workers, progress, echo)
-    t_tasks = time.perf_counter() - t0
-    summary = write_outputs(cfg, root, results, echo)
-    summary["wall_time_tasks"] = t_tasks
-    summary["wall_time"] = time.perf_counter() - t0
-    with atomic_path(root / "summary.json") as tmp:
-        tmp.write_text(json.dumps(summary, indent=1, default=float))
+    try:
+        results = run_tasks(cfg, root, scheduler, workers, progress, echo, scheduler_timeout)
+        t_tasks = time.perf_counter() - t0
+        summary = write_outputs(cfg, root, results, echo)
+        summary["wall_time_tasks"] = t_tasks
+        summary["wall_time"] = time.perf_counter() - t0
+        with atomic_path(root / "summary.json") as tmp:
+            tmp.write_text(json.dumps(summary, indent=1, default=float))
+    except StudyInterrupted:
+        raise
+    except KeyboardInterrupt:
+        raise StudyInterrupted(root) from None
     echo(f"study done in {summary['wall_time']:.1f} s: {root / 'report.md'}, "
          f"{root / 'figures'}")
     return summary
