@@ -145,3 +145,34 @@ def test_map_needs_the_step_grid():
         step_numbers(np.array([0.0, 0.26]), 0.05)
     with pytest.raises(InputError, match="dt = 0"):
         step_numbers(np.array([0.0]), 0.0)
+
+
+# ------------------------------------------------- the analysis of a run, mapped to Eq. (1)
+from granular_sound.analysis.dataset import analyze_runs  # noqa: E402
+from granular_sound.jamming.crystal import crystal_mode  # noqa: E402
+
+
+@pytest.mark.parametrize("model", ["dho", "paper"])
+def test_analysis_of_the_crystal_at_the_default_step(tmp_path, model):
+    # simulate --fixed-positions at the default step, then analyze: the dho fit is the
+    # crystal's exact mode to 1e-6 once mapped; the raw fit carries the O(dt^2) error
+    spacing, eps = 0.95, 0.3
+    p = triangular_crystal(16, 18, spacing=spacing)
+    out = tmp_path / "run.nc"
+    simulate(p, analyse(p), eps, [(2, "L", "x"), (2, "T", "x")], t_max=200.0,
+             fixed_positions=True, progress=False, out=out)
+    ds, _ = analyze_runs([out], model=model)
+    k = float(ds.k.values[0])
+    for ip, pol in enumerate(ds.pol.values):
+        omega, gamma = crystal_mode(np.array([k, 0.0]), str(pol), eps, spacing)
+        got = (float(ds.fit_omega.values[0, ip, 0]), float(ds.fit_gamma.values[0, ip, 0]))
+        raw = (float(ds.fit_omega_raw.values[0, ip, 0]), float(ds.fit_gamma_raw.values[0, ip, 0]))
+        assert str(ds.fit_map.values[0, ip, 0]) == "exact"
+        if model == "dho":
+            assert got == pytest.approx((omega, gamma), abs=1e-6), (pol, got, raw)
+            assert abs(raw[1] - gamma) > 1e-5  # what the map removes
+        else:  # Eq. (7) keeps its model bias O(Gamma/Omega); the map moves it by O(dt^2)
+            assert got != raw and got == pytest.approx((omega, gamma), rel=0.1)
+    ds_raw, _ = analyze_runs([out], model=model, integrator_map=False)
+    assert (ds_raw.fit_map.values == "none").all()
+    np.testing.assert_array_equal(ds_raw.fit_omega.values, ds.fit_omega_raw.values)

@@ -25,8 +25,10 @@ Pipeline of :func:`analyze_runs` (paper Sec. III):
 3. Per group: ensemble VAF, Eq. (5) (ratio of averages, delta-method standard error, see
    :func:`granular_sound.correlations.ensemble_vaf`); spectrum, Eq. (6), on the group's own
    FFT grid; fit of the mean VAF on the group's own times (Eq. 7 or the exact DHO,
-   :func:`granular_sound.fitting.fit_vaf`); phase speed Omega/k, pi Gamma/Omega,
-   Gamma/Omega^3.
+   :func:`granular_sound.fitting.fit_vaf`), then mapped from the integrator's discrete
+   dynamics back to Eq. (1) (:mod:`granular_sound.analysis.integrator_map`: exact for one
+   mode; ``fit_map`` says how, ``fit_omega_raw``/``fit_gamma_raw`` keep the raw fit; off
+   with ``integrator_map=False``); phase speed Omega/k, pi Gamma/Omega, Gamma/Omega^3.
 4. Per (eps, pol): the IR limit k_IR, Omega_IR of Eq. (8) from the ok fits.
 
 Common axes. ``time`` is the shared grid when all runs have one, else the sorted union of
@@ -42,7 +44,8 @@ Dataset (dims ``eps``, ``pol``, ``k``, ``time``, ``omega``):
   ``spectrum_d_omega``, ``spectrum_nyquist`` [eps, pol, k]; ``spectrum`` [eps, pol, k, omega];
 - ``fit_omega``, ``fit_gamma``, ``fit_omega_err``, ``fit_gamma_err``, ``fit_corr``,
   ``fit_chi2``, ``fit_rms``, ``fit_n_points``, ``fit_t_min``, ``fit_t_max``, ``fit_ok``,
-  ``fit_reason``, ``phase_speed``, ``ir_ratio``, ``gamma_over_omega3`` [eps, pol, k];
+  ``fit_reason``, ``fit_omega_raw``, ``fit_gamma_raw``, ``fit_map``, ``phase_speed``,
+  ``ir_ratio``, ``gamma_over_omega3`` [eps, pol, k];
 - ``k_ir``, ``omega_ir``, ``ir_bracketed``, ``ir_k_lo``, ``ir_k_hi``, ``ir_ratio_lo``,
   ``ir_ratio_hi``, ``ir_reason`` [eps, pol].
 
@@ -75,8 +78,11 @@ from granular_sound.analysis.fitting import (
     ir_ratio,
     phase_speed,
 )
+from granular_sound.analysis.integrator_map import map_fit, map_pole, run_scheme
+from granular_sound.dynamics.run_format import RUN_FORMAT
 from granular_sound.errors import GranularSoundWarning, InputError
 from granular_sound.io.atomic import atomic_path, check_output
+from granular_sound.io.values import plain
 from granular_sound.resources import analysis_bytes, check_memory
 from granular_sound.version import __version__
 
@@ -96,7 +102,6 @@ __all__ = [
     "DT_RTOL",
 ]
 
-RUN_FORMAT = "granular-sound run"
 RUN_FORMAT_VERSIONS = (1,)
 HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"  # netCDF4 is HDF5
 ANALYSIS_FORMAT = "granular-sound analysis"
@@ -157,17 +162,6 @@ class RunRecord:
         return self.u_l[mode] if self.pol[mode] == "L" else self.u_t[mode]
 
 
-def _plain(v):
-    """numpy scalars / 0-d arrays to Python values."""
-    if isinstance(v, np.ndarray) and v.ndim == 0:
-        v = v[()]
-    if isinstance(v, np.generic):
-        v = v.item()
-    if isinstance(v, bytes):
-        v = v.decode()
-    return v
-
-
 def read_run(path) -> RunRecord:
     """Read and validate one run file (docs/FORMATS.md, "Run file").
 
@@ -200,7 +194,7 @@ def read_run(path) -> RunRecord:
             f"cannot read run file {path} ({type(exc).__name__}: {msg}); "
             "accepted: a complete netCDF run file written by granular-sound simulate"
         ) from exc
-    attrs = {key: _plain(val) for key, val in ds.attrs.items()}
+    attrs = {key: plain(val) for key, val in ds.attrs.items()}
     fmt = attrs.get("format")
     if fmt != RUN_FORMAT:
         raise InputError(
@@ -219,7 +213,7 @@ def read_run(path) -> RunRecord:
         except (TypeError, ValueError):
             val = math.nan
         if not (math.isfinite(val) and (val > low if strict else val >= low)):
-            raise InputError(f"run file {path} has {key} = {_plain(attrs[key])!r}; accepted: a "
+            raise InputError(f"run file {path} has {key} = {plain(attrs[key])!r}; accepted: a "
                              f"finite number {'>' if strict else '>='} {low:g}")
     if ds.sizes.get("mode", 0) < 1 or ds.sizes.get("time", 0) < 2:
         raise InputError(
@@ -256,7 +250,7 @@ def read_run(path) -> RunRecord:
             f"(t[0] = {time[0]:g}, spacing {step.min():g} .. {step.max():g}); "
             "accepted: t_n = n * dt * sample_every"
         )
-    pol = np.asarray([str(_plain(p)) for p in ds["pol"].values])
+    pol = np.asarray([str(plain(p)) for p in ds["pol"].values])
     bad_pol = sorted(set(pol) - {"L", "T"})
     if bad_pol:
         raise InputError(f"run file {path} has pol = {bad_pol[0]!r}; accepted: 'L' or 'T'")
@@ -278,7 +272,7 @@ def read_run(path) -> RunRecord:
             [ds["k_index_x"].values.astype(np.int64), ds["k_index_y"].values.astype(np.int64)]
         ),
         pol=pol,
-        direction=np.asarray([str(_plain(d)) for d in ds["direction"].values]),
+        direction=np.asarray([str(plain(d)) for d in ds["direction"].values]),
         u_l=u_l,
         u_t=u_t,
     )
@@ -371,8 +365,8 @@ def check_groups(runs: list[RunRecord], eps, pols, kc, groups) -> None:
                 if not _close(float(run.attrs[att]), float(ref.attrs[att]), DT_RTOL):
                     raise InputError(
                         f"runs differ in {att} within one group ({where}): {att} = "
-                        f"{_plain(ref.attrs[att])!r} in {ref.path} but "
-                        f"{_plain(run.attrs[att])!r} in {run.path}; accepted: {att} equal "
+                        f"{plain(ref.attrs[att])!r} in {ref.path} but "
+                        f"{plain(run.attrs[att])!r} in {run.path}; accepted: {att} equal "
                         f"within {DT_RTOL:g} (relative) for runs averaged together"
                     )
             h_ref, h_run = float(ref.time[1] - ref.time[0]), float(run.time[1] - run.time[0])
@@ -410,6 +404,28 @@ def _group_series(runs: list[RunRecord], members: list[tuple[int, int]]):
         out.append(y_re + 1j * y_im)
         resampled.append(r)
     return t_ref, np.stack(out), members[ref][0], sorted(set(resampled))
+
+
+def _mapped(res, t_g, c, runs: list[RunRecord], members) -> tuple:
+    """(fit mapped from the integrator to Eq. (1), how): exact when every member shares one
+    scheme and step and the times lie on its grid, else the closed-form pole map at the
+    members' mean step (``analysis.integrator_map``)."""
+    schemes = {run_scheme(runs[r].attrs) for r, _ in members}
+    dts = [float(runs[r].attrs["dt"]) for r, _ in members]
+    if not res.ok:
+        return res, "none"
+    if len(schemes) != 1:
+        _warn(f"a group averages runs of different integrators ({', '.join(sorted(schemes))}):"
+              " its fit is not mapped to Eq. (1)")
+        return res, "none"
+    scheme = schemes.pop()
+    dt = float(np.mean(dts))
+    if max(dts) - min(dts) <= 1e-12 * dt:
+        try:
+            return map_fit(res, t_g, c, dt, scheme), "exact"
+        except InputError:
+            pass
+    return map_pole(res, dt, scheme), "pole"
 
 
 def _union_time(grids: list[np.ndarray]) -> np.ndarray:
@@ -523,6 +539,7 @@ def analyze_runs(
     window: str = "none",
     stderr_method: str = "delta",
     overwrite: bool = True,
+    integrator_map: bool = True,
 ) -> tuple[xr.Dataset, dict]:
     """Analyse run files into one Dataset (see the module docstring) and a JSON summary.
 
@@ -570,14 +587,14 @@ def analyze_runs(
     token = _NOTES.set(notes)
     try:
         ds = _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, window,
-                      stderr_method, notes)
+                      stderr_method, notes, integrator_map)
     finally:
         _NOTES.reset(token)
     return ds, summary_from_dataset(ds)
 
 
 def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, window,
-             stderr_method, notes) -> xr.Dataset:
+             stderr_method, notes, integrator_map=True) -> xr.Dataset:
     runs = [read_run(p) for p in paths]
     check_compatible(runs)
     eps, pols, kc, groups = group_members(runs)
@@ -621,6 +638,8 @@ def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, win
     sp_nyquist = np.full(shape, np.nan)
     fields = ("omega", "gamma", "omega_err", "gamma_err", "corr", "chi2", "rms", "t_min", "t_max")
     fit = {f: np.full(shape, np.nan) for f in fields}
+    fit_raw = {f: np.full(shape, np.nan) for f in ("omega", "gamma")}
+    fit_map = np.full(shape, "none", dtype=object)
     fit_n = np.zeros(shape, dtype=np.int64)
     fit_ok = np.zeros(shape, dtype=bool)
     fit_reason = np.full(shape, "no members", dtype=object)
@@ -646,6 +665,9 @@ def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, win
             t_max=t_max,
             envelope_fraction=envelope_fraction,
         )
+        fit_raw["omega"][key], fit_raw["gamma"][key] = res.omega, res.gamma
+        if integrator_map:
+            res, fit_map[key] = _mapped(res, t_g, ens.mean, runs, members)
         for f in fields:
             fit[f][key] = getattr(res, f)
         fit_n[key] = res.n_points
@@ -710,8 +732,13 @@ def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, win
         ),
         "spectrum_d_omega": var(d3, sp_d_omega, "own FFT grid spacing 2 pi/(n_fft dt)", "1/t0"),
         "spectrum_nyquist": var(d3, sp_nyquist, "own Nyquist frequency pi/dt", "1/t0"),
-        "fit_omega": var(d3, fit["omega"], "Omega_a(k), Eq. (7) fit", "1/t0"),
-        "fit_gamma": var(d3, fit["gamma"], "Gamma_a(k), Eq. (7) fit", "1/t0"),
+        "fit_omega": var(d3, fit["omega"], "Omega_a(k) of Eq. (1), fit mapped (fit_map)", "1/t0"),
+        "fit_gamma": var(d3, fit["gamma"], "Gamma_a(k) of Eq. (1), fit mapped (fit_map)", "1/t0"),
+        "fit_omega_raw": var(d3, fit_raw["omega"], "fitted Omega of the records (scheme)", "1/t0"),
+        "fit_gamma_raw": var(d3, fit_raw["gamma"], "fitted Gamma of the records (scheme)", "1/t0"),
+        "fit_map": xr.Variable(d3, fit_map.astype(str), attrs={
+            "long_name": "how the fit was mapped from the integrator to Eq. (1): exact "
+                         "(refit through the scheme), pole (closed-form pole map) or none"}),
         "fit_omega_err": var(d3, fit["omega_err"], "standard error of fit_omega", "1/t0"),
         "fit_gamma_err": var(d3, fit["gamma_err"], "standard error of fit_gamma", "1/t0"),
         "fit_corr": var(d3, fit["corr"], "correlation of the Omega, Gamma estimates", "1"),
@@ -806,7 +833,7 @@ def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, win
 
 def _num(v):
     """JSON-safe number: Python float/int, None for NaN/inf."""
-    v = _plain(v)
+    v = plain(v)
     if isinstance(v, bool | np.bool_):
         return bool(v)
     if isinstance(v, int):

@@ -28,7 +28,7 @@ from granular_sound.analysis.fitting import FitResult
 from granular_sound.dynamics.schemes import check_scheme, continuous_rates, scheme_vaf
 from granular_sound.errors import InputError
 
-__all__ = ["map_fit", "step_numbers"]
+__all__ = ["map_fit", "map_pole", "run_scheme", "step_numbers"]
 
 
 def step_numbers(t: np.ndarray, dt: float, rtol: float = 1e-6) -> np.ndarray:
@@ -53,6 +53,24 @@ def _with_errors(fit: FitResult, omega: float, gamma: float, cov: np.ndarray, **
     corr = float(cov[0, 1] / (so * sg)) if so > 0 and sg > 0 else float("nan")
     return dataclasses.replace(fit, omega=float(omega), gamma=float(gamma), omega_err=so,
                                gamma_err=sg, corr=corr, **kw)
+
+
+def run_scheme(attrs: dict) -> str:
+    """The integrator of a run from its attributes: ``scheme``, or for files written before
+    that attribute existed the one integrator they could have used (velocity Verlet)."""
+    scheme = str(attrs.get("scheme", ""))
+    if not scheme and str(attrs.get("integrator", "")).startswith("velocity Verlet"):
+        scheme = "verlet"
+    check_scheme(scheme)
+    return scheme
+
+
+def map_pole(fit: FitResult, dt: float, scheme: str = "verlet") -> FitResult:
+    """``fit`` with its pole (Omega', Gamma') mapped to Eq. (1)'s by the closed form of the
+    scheme, errors through the map's Jacobian; for any model, and for groups whose records
+    are not on one step grid. A fit that is not ``ok`` is returned unchanged."""
+    check_scheme(scheme)
+    return _map_pole(fit, dt, scheme) if fit.ok else fit
 
 
 def _map_pole(fit: FitResult, dt: float, scheme: str) -> FitResult:

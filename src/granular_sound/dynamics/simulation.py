@@ -86,6 +86,8 @@ import xarray as xr
 
 from granular_sound.dynamics import kernels
 from granular_sound.dynamics.backends import StepState, get_backend
+from granular_sound.dynamics.run_format import CHECKPOINT_FORMAT, RUN_FORMAT, RUN_FORMAT_VERSION
+from granular_sound.dynamics.schemes import one_step_matrix
 from granular_sound.dynamics.waves import (
     DEFAULT_AMPLITUDE,
     Mode,
@@ -95,7 +97,6 @@ from granular_sound.dynamics.waves import (
     mode_block,
 )
 from granular_sound.errors import (
-    ComputationError,
     InputError,
     IntegrationDiverged,
     OutputExists,
@@ -103,6 +104,7 @@ from granular_sound.errors import (
 from granular_sound.io.atomic import atomic_path, check_output
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.operators.contact_operator import ContactOperator, build_operator
+from granular_sound.operators.spectral import lanczos_largest
 from granular_sound.resources import check_memory, run_bytes
 from granular_sound.version import __version__
 
@@ -125,11 +127,10 @@ __all__ = [
     "RUN_FORMAT_VERSION",
 ]
 
+SCHEME = "verlet"
+"""The integrator's name in ``dynamics.schemes.SCHEMES`` (the run attribute ``scheme``)."""
 INTEGRATOR = ("velocity Verlet, damping force at the predicted velocity v_n + dt a_n "
               "(second order; symplectic at eps = 0)")
-RUN_FORMAT = "granular-sound run"
-RUN_FORMAT_VERSION = 1
-CHECKPOINT_FORMAT = "granular-sound checkpoint"
 SAFETY_UNDAMPED = 0.1  # dt <= 0.1 * 2/omega_max
 SAFETY_DAMPED = 0.25  # dt <= 0.25 * dt_lim
 LANCZOS_ITERATIONS = 40
@@ -138,35 +139,11 @@ LANCZOS_ITERATIONS = 40
 # ------------------------------------------------------------------ spectral bounds, dt
 def lanczos_max(apply: Callable[[np.ndarray], np.ndarray], shape: tuple, dot,
                 iterations: int = LANCZOS_ITERATIONS, seed: int = 0) -> float:
-    """Largest eigenvalue of a symmetric operator by plain Lanczos (a Ritz value <= lambda_max).
-
-    ``apply`` maps an array of ``shape`` to one of the same shape; ``dot`` returns the
-    per-column inner products (deterministic kernels, so the estimate does not depend on
-    the number of threads). No reorthogonalisation: that only duplicates Ritz values, it
-    does not spoil the extreme one.
-    """
-    rng = np.random.default_rng(seed)
-    v = rng.standard_normal(shape)
-    v /= math.sqrt(float(dot(v, v)[0]))
-    v_prev = np.zeros(shape)
-    alphas, betas = [], []
-    beta = 0.0
-    for _ in range(iterations):
-        w = apply(v) - beta * v_prev
-        alpha = float(dot(w, v)[0])
-        w -= alpha * v
-        beta = math.sqrt(max(float(dot(w, w)[0]), 0.0))
-        alphas.append(alpha)
-        if beta <= 1e-14 * max(abs(alpha), 1.0):
-            break
-        betas.append(beta)
-        v_prev, v = v, w / beta
-    m = len(alphas)
-    if not (np.isfinite(alphas).all() and np.isfinite(betas).all()):
-        raise ComputationError("the operator gives NaN or infinite products (a packing with "
-                               "NaN positions or coincident disks?): no spectral bound")
-    t = np.diag(alphas) + np.diag(betas[: m - 1], 1) + np.diag(betas[: m - 1], -1)
-    return float(np.linalg.eigvalsh(t)[-1])
+    """Largest Ritz value (<= lambda_max) of a symmetric operator on arrays of ``shape``
+    [n, 2, 1] after ``iterations`` Lanczos steps from a seeded random start;
+    ``dot`` returns per-column inner products (``operators.spectral.lanczos_largest``)."""
+    start = np.random.default_rng(seed).standard_normal(shape)
+    return lanczos_largest(apply, start, lambda x, y: float(dot(x, y)[0]), iterations).theta
 
 
 @dataclass(frozen=True)
@@ -214,17 +191,8 @@ def estimate_bounds(op: ContactOperator, eps: float, backend="numba",
     return SpectralBounds(lam, beta, float(eps))
 
 
-def _amplification(h: float, lam: float, beta: float) -> np.ndarray:
-    """One step of the scheme for x'' = -lam x - beta x', state (x_p, vp_p, w_{p-1/2})."""
-    a = np.array([-lam, -beta, 0.0])
-    w = np.array([0.0, 0.0, 1.0]) + h * a
-    x = np.array([1.0, 0.0, 0.0]) + h * w
-    vp = w + 0.5 * h * a
-    return np.array([x, vp, w])
-
-
 def _stable(h: float, lam: float, beta: float) -> bool:
-    return float(np.abs(np.linalg.eigvals(_amplification(h, lam, beta))).max()) <= 1.0 + 1e-12
+    return float(np.abs(np.linalg.eigvals(one_step_matrix(h, lam, beta))).max()) <= 1.0 + 1e-12
 
 
 def _scalar_limit(lam: float, beta: float) -> float:
@@ -490,6 +458,7 @@ def _run_dataset(records: np.ndarray, n_done: int, ctx: dict, snapshots: list,
         "packing_id": ctx["packing_id"],
         "packing_seed": ctx["packing_seed"],
         "integrator": INTEGRATOR,
+        "scheme": SCHEME,
         "backend": ctx["backend"],
         "steps_done": int(steps_done),
         "n_steps": int(ctx["n_steps"]),

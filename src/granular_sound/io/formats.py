@@ -21,6 +21,7 @@ import numpy as np
 from granular_sound.errors import InputError
 from granular_sound.geometry.box import Box
 from granular_sound.io.atomic import atomic_path, check_output
+from granular_sound.io.values import plain
 from granular_sound.jamming.contacts import check_separation
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.version import __version__
@@ -131,21 +132,13 @@ def _load_hdf5(path: Path) -> Packing:
             pos = np.array(f["positions"], dtype=np.float64)
             diam = np.array(f["diameters"], dtype=np.float64)
             lx, ly = (float(x) for x in np.array(f["box"]))
-            meta = {k: _plain(v) for k, v in f.attrs.items()}
+            meta = {k: plain(v) for k, v in f.attrs.items()}
     except InputError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as exc:
         raise InputError(f"{str(path)!r} is not a readable packing file (truncated or corrupt: "
                          f"{exc})") from exc
     return _checked(path, pos, diam, lx, ly, meta)
-
-
-def _plain(v):
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, bytes):
-        return v.decode()
-    return v
 
 
 def _checked(path, pos, diam, lx, ly, meta) -> Packing:

@@ -30,6 +30,7 @@ from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.operators.contact_operator import ContactOperator, build_operator
 from granular_sound.operators.matrices import hessian_matrix
 from granular_sound.operators.products import force_block
+from granular_sound.operators.spectral import lanczos_largest
 from granular_sound.resources import check_memory, dos_bytes
 
 EXACT_MAX_PARTICLES = 2048  # "auto" uses dense eigvalsh up to this many active disks
@@ -129,27 +130,12 @@ def lanczos_bound(op: ContactOperator, steps: int = 60, margin: float = 0.01,
     only the extreme Ritz value is used, and ghosts do not move it.
     """
     n = op.n
-    m = min(steps, 2 * n)
     zeros = np.zeros((n, 2, 1))
     out = np.empty((n, 2, 1))
-    v = np.random.default_rng(seed).standard_normal((n, 2, 1))
-    v /= np.linalg.norm(v)
-    v_old = np.zeros_like(v)
-    alpha, beta = np.zeros(m), np.zeros(m)
-    b = 0.0
-    for k in range(m):
-        w = _apply(op, v, zeros, out).copy()
-        alpha[k] = float(np.vdot(w, v))
-        w -= alpha[k] * v + b * v_old
-        b = float(np.linalg.norm(w))
-        beta[k] = b
-        if b < 1e-12 * max(abs(alpha[k]), 1.0):
-            m = k + 1
-            break
-        v_old, v = v, w / b
-    theta, s = np.linalg.eigh(np.diag(alpha[:m]) + np.diag(beta[: m - 1], 1)
-                              + np.diag(beta[: m - 1], -1))
-    bound = (theta[-1] + abs(beta[m - 1] * s[-1, -1])) * (1.0 + margin)
+    start = np.random.default_rng(seed).standard_normal((n, 2, 1))
+    est = lanczos_largest(lambda v: _apply(op, v, zeros, out).copy(), start,
+                          lambda x, y: float(np.vdot(x, y)), min(steps, 2 * n))
+    bound = est.upper_bound * (1.0 + margin)
     return float(min(bound, gershgorin_bound(op)))
 
 
