@@ -847,7 +847,8 @@ def summary_from_dataset(ds: xr.Dataset) -> dict:
 
     Keys: ``format``, ``version``, ``model``, ``fit_window``, ``files``,
     ``modes`` (one object per (eps, pol, k) with members: eps, pol, k, omega, gamma,
-    omega_err, gamma_err, v, ir_ratio, model, ok, reason, n_members, n_samples, t_min, t_max,
+    omega_err, gamma_err, omega_raw, gamma_raw, fit_map, v, ir_ratio, model, ok, reason,
+    n_members, n_samples, t_min, t_max,
     gamma_over_omega3) and ``ir`` (one per (eps, pol): eps, pol, k_ir, omega_ir, bracketed,
     k_lo, k_hi, ratio_lo, ratio_hi, reason).
     """
@@ -872,6 +873,9 @@ def summary_from_dataset(ds: xr.Dataset) -> dict:
                         "omega": g("fit_omega"),
                         "gamma": g("fit_gamma"),
                         "omega_err": g("fit_omega_err"),
+                        "omega_raw": g("fit_omega_raw"),
+                        "gamma_raw": g("fit_gamma_raw"),
+                        "fit_map": str(ds["fit_map"].values[idx]) if "fit_map" in ds else "none",
                         "gamma_err": g("fit_gamma_err"),
                         "v": g("phase_speed"),
                         "ir_ratio": g("ir_ratio"),

@@ -22,12 +22,17 @@ def analyze(
     as_json: bool = typer.Option(False, "--json", help="print the JSON summary"),
     overwrite: bool = typer.Option(False, "--overwrite/--no-overwrite",
                                    help="replace an existing --out (never one of the runs)"),
+    integrator_map: bool = typer.Option(True, "--integrator-map/--no-integrator-map",
+                                        help="map fitted Omega, Gamma from the integrator's "
+                                        "discrete dynamics to Eq. (1) (exact for one mode)"),
 ) -> None:
     """Analyse run files: C_L, C_T (Eq. 5), S(k, omega) (Eq. 6), fits (Eq. 7), IR (Eq. 8).
 
     Runs averaged in one group may differ in their record interval by up to 5 % (samples
     run with their own default dt): they are resampled onto one grid, with a warning; wave
-    numbers within 1e-6 (relative) are one group, with a warning when not identical."""
+    numbers within 1e-6 (relative) are one group, with a warning when not identical. Fits are
+    mapped from the integrator's discrete dynamics to Eq. (1) (docs/PHYSICS.md); the raw
+    values stay in the analysis file (fit_omega_raw, fit_gamma_raw)."""
     from granular_sound.analysis.dataset import analyze_runs
 
     check_outputs([("--out", out, "analysis")], inputs=runs, overwrite=overwrite)
@@ -35,7 +40,7 @@ def analyze(
         raise InputError(f"--model {model!r}: accepted models are paper and dho")
     with warnings_to_stderr():
         _, summary = analyze_runs(runs, out=out, model=model, t_min=t_min, t_max=t_max,
-                                  overwrite=True)
+                                  overwrite=True, integrator_map=integrator_map)
     if as_json:
         typer.echo(json.dumps(summary, allow_nan=False))
         return
