@@ -490,3 +490,21 @@ def test_cli_refuses_existing_output_and_foreign_checkpoint(crystal_file, tmp_pa
     assert cli_main(other_args) == 2  # the partial output exists
     assert cli_main([*other_args, "--overwrite"]) == 0
     assert open_run(other).attrs["complete"] == 1
+
+
+def test_a_shuffled_packing_gives_the_same_run(packing256):
+    # the dynamics puts the disks in Morton order whatever the file's order: the records
+    # (default step included) agree to round-off, snapshots come back in the file's order
+    p, st = packing256
+    perm = np.random.default_rng(3).permutation(p.n)
+    shuffled = Packing(p.positions[perm], p.diameters[perm], p.box, p.metadata)
+    modes = [(1, "L", "x"), (2, "T", "y")]
+    kw = dict(t_max=20.0, progress=False, snapshot_times=[10.0])
+    a = simulate(p, st, 0.2, modes, **kw)
+    b = simulate(shuffled, analyse(shuffled), 0.2, modes, **kw)
+    assert a.attrs["dt"] == b.attrs["dt"] and a.sizes == b.sizes
+    for name in ("u_l_real", "u_l_imag", "u_t_real", "u_t_imag", "kinetic_energy"):
+        scale = np.abs(a[name].values).max()
+        np.testing.assert_allclose(b[name].values, a[name].values, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(b.snapshot_velocities.values, a.snapshot_velocities.values[
+        :, :, perm], rtol=0, atol=1e-15)

@@ -113,7 +113,7 @@ __all__ = [
     "SpectralBounds",
     "Integrator",
     "estimate_bounds",
-    "lanczos_max",
+    "position_start",
     "stability_limit",
     "default_timestep",
     "default_sample_every",
@@ -137,15 +137,6 @@ LANCZOS_ITERATIONS = 40
 
 
 # ------------------------------------------------------------------ spectral bounds, dt
-def lanczos_max(apply: Callable[[np.ndarray], np.ndarray], shape: tuple, dot,
-                iterations: int = LANCZOS_ITERATIONS, seed: int = 0) -> float:
-    """Largest Ritz value (<= lambda_max) of a symmetric operator on arrays of ``shape``
-    [n, 2, 1] after ``iterations`` Lanczos steps from a seeded random start;
-    ``dot`` returns per-column inner products (``operators.spectral.lanczos_largest``)."""
-    start = np.random.default_rng(seed).standard_normal(shape)
-    return lanczos_largest(apply, start, lambda x, y: float(dot(x, y)[0]), iterations).theta
-
-
 @dataclass(frozen=True)
 class SpectralBounds:
     """lambda_max(D) (k_n/m), beta_max = eps lambda_max(B/eta_n) (1/t0), and dt_lim (t0)."""
@@ -167,9 +158,24 @@ class SpectralBounds:
         return default_timestep(self.lambda_max, self.beta_max)
 
 
+def position_start(positions: np.ndarray) -> np.ndarray:
+    """A pseudo-random start vector [n, 2, 1] that is a function of each disk's position
+    [n, 2] alone, so that a bound estimated from it does not depend on the order of the
+    disks in a file (a hash of the position: fractional parts of a fast sine)."""
+    x, y = np.asarray(positions, dtype=np.float64).T
+    ux = np.sin(12.9898 * x + 78.233 * y) * 43758.5453
+    uy = np.sin(39.3468 * x + 11.135 * y) * 24634.6345
+    return np.stack([ux - np.floor(ux) - 0.5, uy - np.floor(uy) - 0.5], axis=1)[..., None]
+
+
 def estimate_bounds(op: ContactOperator, eps: float, backend="numba",
-                    iterations: int = LANCZOS_ITERATIONS) -> SpectralBounds:
-    """Lanczos estimates of lambda_max(D) and eps lambda_max(B/eta_n) (matrix-free)."""
+                    iterations: int = LANCZOS_ITERATIONS,
+                    positions: np.ndarray | None = None) -> SpectralBounds:
+    """Lanczos estimates of lambda_max(D) and eps lambda_max(B/eta_n) (matrix-free).
+
+    With ``positions`` [n, 2] (operator order) the start vector is ``position_start`` of
+    them, so the estimate is the same for any order of the disks; else a seeded random one.
+    """
     be = get_backend(backend)
     data = be.prepare(op, np.zeros((op.n, 2)))
     shape = (op.n, 2, 1)
@@ -186,8 +192,16 @@ def estimate_bounds(op: ContactOperator, eps: float, backend="numba",
 
     if op.n == 0 or len(op.neighbors) == 0:
         raise InputError("the packing has no contacts between active particles: no dynamics")
-    lam = lanczos_max(apply_d, shape, dot, iterations)
-    beta = eps * lanczos_max(apply_b, shape, dot, iterations) if eps > 0 else 0.0
+    if positions is None:
+        start = np.random.default_rng(0).standard_normal(shape)
+    else:
+        start = position_start(positions)
+
+    def largest(apply):
+        return lanczos_largest(apply, start, lambda x, y: float(dot(x, y)[0]), iterations).theta
+
+    lam = largest(apply_d)
+    beta = eps * largest(apply_b) if eps > 0 else 0.0
     return SpectralBounds(lam, beta, float(eps))
 
 
@@ -654,8 +668,10 @@ def simulate(
         sample_every = prior_params.get("sample_every") if sample_every is None else sample_every
 
     st = state if state is not None else analyse(packing)
-    op = build_operator(packing, st, exclude_rattlers=exclude_rattlers)
-    bounds = estimate_bounds(op, eps, be)
+    # NOTE: the disks in Morton order whatever the file's order (a packing made here already
+    # is): the kernels' gathers stay local; every per-disk output maps back through op.active
+    op = build_operator(packing, st, exclude_rattlers=exclude_rattlers, reorder=True)
+    bounds = estimate_bounds(op, eps, be, positions=packing.positions[op.active])
     lim = bounds.dt_limit
     fit_dt = dt is None
     if dt is None:
