@@ -108,3 +108,62 @@ def test_bad_parameters_are_refused(crystal):
         _block(p, st, [(1, "L", "x")], 0.1, 0.0)
     with pytest.raises(InputError, match="eps = -1"):
         _block(p, st, [(1, "L", "x")], -1.0, 0.1)
+
+
+# ----------------------------------------------------------- through simulate and analyze
+from granular_sound.analysis.dataset import analyze_runs  # noqa: E402
+from granular_sound.cli.main import main as cli_main  # noqa: E402
+from granular_sound.dynamics.implicit import accurate_timestep, carried_frequency  # noqa: E402
+
+
+def test_simulate_with_crank_nicolson_end_to_end(crystal, tmp_path):
+    # the default implicit step on the crystal (40 steps per period of the L mode),
+    # analysed: the mapped dho fit is the exact mode; resume after a stop is bitwise
+    p, st = crystal
+    eps = 0.2
+    out = tmp_path / "cn.nc"
+    ds = simulate(p, st, eps, [(1, "L", "x"), (1, "T", "x")], t_max=300.0, out=out,
+                  fixed_positions=True, progress=False, integrator="crank-nicolson")
+    assert ds.attrs["scheme"] == "crank-nicolson" and ds.attrs["dt"] > 0.3  # explicit: 0.08
+    an, _ = analyze_runs([out], model="dho")
+    k = float(an.k.values[0])
+    for ip, pol in enumerate(an.pol.values):
+        omega, gamma = crystal_mode(np.array([k, 0.0]), str(pol), eps, SPACING)
+        assert str(an.fit_map.values[0, ip, 0]) == "exact"
+        assert float(an.fit_omega.values[0, ip, 0]) == pytest.approx(omega, abs=1e-7)
+        assert float(an.fit_gamma.values[0, ip, 0]) == pytest.approx(gamma, abs=1e-7)
+    # stopped after 40 steps by an observer, then resumed: the same file bit for bit
+    out2 = tmp_path / "cn2.nc"
+
+    def stop(info):
+        if info["step"] >= 40:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate(p, st, eps, [(1, "L", "x"), (1, "T", "x")], t_max=300.0, out=out2,
+                 fixed_positions=True, progress=False, integrator="crank-nicolson",
+                 chunk_steps=20, checkpoint_interval=0.0, observer=stop)
+    done = simulate(p, st, eps, [(1, "L", "x"), (1, "T", "x")], t_max=300.0, out=out2,
+                    fixed_positions=True, progress=False, integrator="crank-nicolson",
+                    resume=True)
+    for name in ("u_l_real", "u_t_real", "kinetic_energy", "dissipated_energy"):
+        np.testing.assert_array_equal(done[name].values, ds[name].values)
+
+
+def test_the_default_implicit_step_follows_the_carried_frequency(crystal):
+    p, st = crystal
+    op = build_operator(p, st)
+    r0 = p.positions[op.active]
+    k, pol = mode_block(p.box, as_modes([(1, "L", "x")]))
+    omega_c = carried_frequency(op, initial_velocities(r0, k, pol, 1.0))
+    exact, _ = crystal_mode(k[0], "L", 0.0, SPACING)
+    assert omega_c == pytest.approx(exact, rel=1e-9)  # a crystal's wave is one mode
+    assert accurate_timestep(omega_c) == pytest.approx(2 * np.pi / (40 * exact), rel=1e-2)
+    assert accurate_timestep(omega_c) <= 2 * np.pi / (40 * exact)
+
+
+def test_cli_refuses_an_unknown_integrator(tmp_path, capsys):
+    rc = cli_main(["simulate", str(tmp_path / "p.h5"), "--out", str(tmp_path / "r.nc"),
+                   "--eps", "0.1", "--k-index", "1", "--t-max", "10", "--integrator", "rk4"])
+    assert rc == 2
+    assert "--integrator: integrator 'rk4' is not known" in capsys.readouterr().err

@@ -71,9 +71,16 @@ def simulate(
                                        help="times (t0) of full velocity snapshots, e.g. 0,50"),
     checkpoint_interval: float = typer.Option(300.0, "--checkpoint-interval", hidden=True),
     chunk_steps: int = typer.Option(None, "--chunk-steps", hidden=True),
+    integrator: str = typer.Option("verlet", "--integrator",
+                                   help="verlet (explicit) or crank-nicolson (implicit: long "
+                                   "steps for the longest waves)"),
+    steps_per_period: float = typer.Option(None, "--steps-per-period",
+                                           help="crank-nicolson: steps per period of the "
+                                           "highest carried frequency (default 40)"),
 ) -> None:
     """Integrate m q'' = -D q - B q' for the standing waves k x pol x dir (one block)."""
     from granular_sound.dynamics.backends import get_backend
+    from granular_sound.dynamics.schemes import check_scheme
     from granular_sound.dynamics.simulation import simulate as run_simulation
     from granular_sound.dynamics.simulation import validate_run_parameters
     from granular_sound.dynamics.waves import check_mode, mode_product
@@ -85,6 +92,12 @@ def simulate(
     snaps = _floats(snapshot_times, "--snapshot-times") if snapshot_times.strip() else []
     validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snaps)
     get_backend(backend)
+    try:
+        check_scheme(integrator)
+    except InputError as exc:
+        raise InputError(f"--integrator: {exc}") from None
+    if steps_per_period is not None and integrator != "crank-nicolson":
+        raise InputError("--steps-per-period: only with --integrator crank-nicolson")
     check_outputs([("--out", out, "run")], inputs=[packing], overwrite=overwrite or resume,
                   resumable=True)
     if checkpoint_interval < 0:
@@ -103,7 +116,8 @@ def simulate(
                             exclude_rattlers=not keep_rattlers, out=out, resume=resume,
                             overwrite=overwrite, progress=not no_progress, backend=backend,
                             snapshot_times=snaps, checkpoint_interval=checkpoint_interval,
-                            chunk_steps=chunk_steps, packing_path=str(packing), echo=echo)
+                            chunk_steps=chunk_steps, packing_path=str(packing), echo=echo,
+                            integrator=integrator, steps_per_period=steps_per_period)
     except KeyboardInterrupt:
         echo("interrupted: rerun the same command with --resume to continue")
         raise typer.Exit(130) from None

@@ -29,11 +29,51 @@ from scipy.sparse.linalg import splu
 
 from granular_sound.dynamics import kernels
 from granular_sound.dynamics.backends import get_backend
+from granular_sound.dynamics.state import StepState
 from granular_sound.errors import ComputationError, InputError
 from granular_sound.operators.contact_operator import ContactOperator
 from granular_sound.operators.matrices import BlockPattern, damping_matrix, hessian_matrix
 
-__all__ = ["CrankNicolson"]
+__all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "carried_frequency", "accurate_timestep",
+           "accurate_sample_every", "factor_bytes_estimate"]
+
+STEPS_PER_PERIOD = 40
+"""Default accuracy target: steps per period of the highest frequency a block carries. The
+raw frequency error of one mode is then (Omega dt)^2 / 12 = 2e-3 relative, and the analysis
+maps it back exactly (``analysis.integrator_map``)."""
+
+
+def carried_frequency(op: ContactOperator, v0: np.ndarray) -> float:
+    """The highest rms frequency sqrt(v.D v / v.v) over the columns of a block v0 [n, 2, nb]:
+    the frequency around which a standing wave's weight over the normal modes lies (1/t0)."""
+    n, _, nb = v0.shape
+    v = np.asarray(v0, dtype=np.float64).reshape(2 * n, nb)
+    dv = hessian_matrix(op) @ v
+    rq = np.einsum("ib,ib->b", v, dv) / np.einsum("ib,ib->b", v, v)
+    return float(np.sqrt(np.max(rq)))
+
+
+def accurate_timestep(omega: float, steps_per_period: float = STEPS_PER_PERIOD) -> float:
+    """dt = 2 pi / (steps_per_period omega), rounded down to 3 significant digits (t0)."""
+    if not (np.isfinite(omega) and omega > 0):
+        raise InputError(f"carried frequency {omega!r}: must be a finite number > 0")
+    if not (np.isfinite(steps_per_period) and steps_per_period >= 4):
+        raise InputError(f"steps per period = {steps_per_period!r}: must be a number >= 4")
+    dt = 2 * np.pi / (steps_per_period * omega)
+    e = np.floor(np.log10(dt))
+    return float(np.floor(dt / 10 ** (e - 2)) * 10 ** (e - 2))
+
+
+def accurate_sample_every(dt: float, omega: float) -> int:
+    """Steps between records of an implicit run: Nyquist frequency >= 4 omega."""
+    return max(1, int(np.floor(np.pi / (4.0 * omega * dt) + 1e-9)))
+
+
+def factor_bytes_estimate(n_active: int) -> int:
+    """Rough bytes of the SuperLU factors of S for n active disks (a 2D contact network
+    under a minimum-degree ordering: ~n log2 n fill), for the memory check before work."""
+    n2 = 2 * max(int(n_active), 2)
+    return int(12 * 30 * n2 * np.log2(n2))
 
 
 class CrankNicolson:
@@ -92,28 +132,51 @@ class CrankNicolson:
         rec[kernels.REC_W] = diss
         return rec
 
+    # -------------------------------------------- the integrator protocol of simulate()
+    name = "crank-nicolson"
+
+    def start(self, v0) -> tuple[StepState, np.ndarray]:
+        """The state after step 0 (q = 0, v = v0 [n, 2, nb]) and the record of t = 0."""
+        v0 = np.asarray(v0, dtype=np.float64)
+        nb = v0.shape[2]
+        v = v0.reshape(2 * self.op.n, nb).copy()
+        q = np.zeros_like(v)
+        state = StepState(0, q.reshape(v0.shape), v.reshape(v0.shape), np.zeros((1, 2, nb)),
+                          np.zeros(nb), np.zeros(nb))
+        return state, self._record(q, v, state.diss)
+
+    def advance(self, state: StepState, n_steps: int, sample_every: int,
+                snap_step: int = -1):
+        """Advance ``state`` (q = state.q, v = state.vp, work = state.diss) in place by
+        ``n_steps``; returns (records of the sampled steps in (step, step + n_steps], index
+        of the first of them, (q, v) at ``snap_step`` or None), as ``Integrator.advance``."""
+        n = self.op.n
+        nb = state.q.shape[2]
+        q = state.q.reshape(2 * n, nb)
+        v = state.vp.reshape(2 * n, nb)
+        s = int(sample_every)
+        first = state.step // s + 1
+        recs, snap = [], None
+        h = self.dt
+        for p in range(state.step + 1, state.step + int(n_steps) + 1):
+            v_new = self.lu.solve(self.R @ v - h * (self.D @ q))
+            vm = 0.5 * (v + v_new)
+            q += h * vm
+            state.diss += h * np.einsum("ib,ib->b", vm, self.B @ vm)
+            v[:] = v_new
+            if p % s == 0:
+                recs.append(self._record(q, v, state.diss))
+            if p == snap_step:
+                snap = (q.reshape(n, 2, nb).copy(), v.reshape(n, 2, nb).copy())
+        state.step += int(n_steps)
+        records = np.array(recs) if recs else np.zeros((0, kernels.N_REC_FIELDS, nb))
+        return records, first, snap
+
     def run(self, v0: np.ndarray, n_steps: int, sample_every: int) -> np.ndarray:
         """Records [n_steps // sample_every + 1, 8, nb] from q = 0, v = v0 [n, 2, nb]."""
         if int(n_steps) < 0 or int(sample_every) < 1:
             raise InputError(f"n_steps = {n_steps!r}, sample_every = {sample_every!r}: need "
                              "n_steps >= 0 and sample_every >= 1")
-        n = self.op.n
-        v0 = np.asarray(v0, dtype=np.float64)
-        nb = v0.shape[2]
-        v = v0.reshape(2 * n, nb).copy()
-        q = np.zeros_like(v)
-        diss = np.zeros(nb)
-        h = self.dt
-        records = [self._record(q, v, diss)]
-        for p in range(1, int(n_steps) + 1):
-            v_new = self.lu.solve(self.R @ v - h * (self.D @ q))
-            vm = 0.5 * (v + v_new)
-            q += h * vm
-            diss += h * np.einsum("ib,ib->b", vm, self.B @ vm)
-            v = v_new
-            if p % sample_every == 0:
-                if not np.isfinite(v).all():
-                    raise ComputationError(f"the implicit solve gave non-finite velocities at "
-                                           f"step {p} (dt = {h})")
-                records.append(self._record(q, v, diss))
-        return np.array(records)
+        state, rec0 = self.start(v0)
+        recs, _, _ = self.advance(state, n_steps, sample_every)
+        return np.concatenate([rec0[None], recs])

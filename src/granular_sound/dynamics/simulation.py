@@ -86,8 +86,16 @@ import xarray as xr
 
 from granular_sound.dynamics import kernels
 from granular_sound.dynamics.backends import StepState, get_backend
+from granular_sound.dynamics.implicit import (
+    STEPS_PER_PERIOD,
+    CrankNicolson,
+    accurate_sample_every,
+    accurate_timestep,
+    carried_frequency,
+    factor_bytes_estimate,
+)
 from granular_sound.dynamics.run_format import CHECKPOINT_FORMAT, RUN_FORMAT, RUN_FORMAT_VERSION
-from granular_sound.dynamics.schemes import one_step_matrix
+from granular_sound.dynamics.schemes import check_scheme, one_step_matrix
 from granular_sound.dynamics.waves import (
     DEFAULT_AMPLITUDE,
     Mode,
@@ -127,8 +135,8 @@ __all__ = [
     "RUN_FORMAT_VERSION",
 ]
 
-SCHEME = "verlet"
-"""The integrator's name in ``dynamics.schemes.SCHEMES`` (the run attribute ``scheme``)."""
+IMPLICIT_INTEGRATOR = ("Crank-Nicolson (implicit trapezoidal rule), one sparse LU "
+                       "factorisation per run (second order; A-stable)")
 INTEGRATOR = ("velocity Verlet, damping force at the predicted velocity v_n + dt a_n "
               "(second order; symplectic at eps = 0)")
 SAFETY_UNDAMPED = 0.1  # dt <= 0.1 * 2/omega_max
@@ -471,8 +479,8 @@ def _run_dataset(records: np.ndarray, n_done: int, ctx: dict, snapshots: list,
         "packing": ctx["packing_path"],
         "packing_id": ctx["packing_id"],
         "packing_seed": ctx["packing_seed"],
-        "integrator": INTEGRATOR,
-        "scheme": SCHEME,
+        "integrator": ctx["integrator"],
+        "scheme": ctx["scheme"],
         "backend": ctx["backend"],
         "steps_done": int(steps_done),
         "n_steps": int(ctx["n_steps"]),
@@ -597,8 +605,16 @@ def simulate(
     observer: Callable[[dict], None] | None = None,
     packing_path: str = "",
     echo: Callable[[str], None] | None = None,
+    integrator: str = "verlet",
+    steps_per_period: float | None = None,
 ) -> xr.Dataset:
     """Integrate Eq. (1) for a block of standing waves (Eq. (3)) and record Eq. (5).
+
+    ``integrator``: "verlet" (explicit, the fused kernels of ``backend``; dt below the
+    stability limit) or "crank-nicolson" (implicit, ``dynamics.implicit``: any dt; the
+    default dt gives ``steps_per_period`` steps (default 40) per period of the highest
+    frequency the block carries, ``implicit.carried_frequency``, records at Nyquist
+    >= 4 times it; runs on the CPU whatever ``backend``).
 
     modes: ``Mode`` objects or (k_index, pol, direction) tuples, advanced as one block.
     t_max, dt in t0 (dt None: the default rule of the module docstring); records every
@@ -618,6 +634,11 @@ def simulate(
     Returns the run as an ``xarray.Dataset`` (the content of the run file).
     """
     say = echo or (lambda _msg: None)
+    check_scheme(integrator)
+    implicit = integrator == "crank-nicolson"
+    if steps_per_period is not None and not implicit:
+        raise InputError("steps_per_period sets the step of the implicit integrator only "
+                         "(integrator = 'crank-nicolson')")
     validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snapshot_times)
     be = get_backend(backend)
     modes = as_modes(modes)
@@ -674,7 +695,18 @@ def simulate(
     bounds = estimate_bounds(op, eps, be, positions=packing.positions[op.active])
     lim = bounds.dt_limit
     fit_dt = dt is None
-    if dt is None:
+    k, pol_vec = mode_block(packing.box, modes)
+    r0 = packing.positions[op.active]
+    if implicit:
+        omega_c = carried_frequency(op, initial_velocities(r0, k, pol_vec, 1.0))
+        if dt is None:
+            dt = accurate_timestep(omega_c, steps_per_period or STEPS_PER_PERIOD)
+        if sample_every is None:
+            sample_every = accurate_sample_every(float(dt), omega_c)
+        check_memory(factor_bytes_estimate(op.n), f"the sparse factorisation of the implicit "
+                     f"step for {op.n} active disks")
+        lim = math.inf
+    elif dt is None:
         dt = bounds.dt_default
     elif dt >= lim:
         raise InputError(
@@ -697,7 +729,7 @@ def simulate(
     n_steps = (n_records - 1) * sample_every
     # a time between the last record and t_max is taken at the last step
     snap_steps = sorted({min(int(round(t / dt)), n_steps) for t in snapshot_times})
-    k, pol_vec = mode_block(packing.box, modes)
+    description = IMPLICIT_INTEGRATOR if implicit else INTEGRATOR
     params = {
         "packing_id": packing.identity,
         "eps": float(eps),
@@ -709,7 +741,7 @@ def simulate(
         "fixed_positions": bool(fixed_positions),
         "exclude_rattlers": bool(exclude_rattlers),
         "snapshot_steps": snap_steps,
-        "integrator": INTEGRATOR,
+        "integrator": description,
     }
     fingerprint = _fingerprint(params)
     if prior_fp is not None and prior_kind is not None and prior_fp != fingerprint:
@@ -721,8 +753,10 @@ def simulate(
         return open_run(out_path)
 
     active = op.active
-    r0 = packing.positions[active]
-    integ = Integrator(op, r0, eps, dt, k, fixed_positions, be)
+    if implicit:
+        integ = CrankNicolson(op, r0, eps, dt, k, fixed_positions)
+    else:
+        integ = Integrator(op, r0, eps, dt, k, fixed_positions, be)
     nb = len(modes)
     meta = packing.metadata
     ctx = {
@@ -732,7 +766,8 @@ def simulate(
         "exclude_rattlers": exclude_rattlers, "n_rattlers": st.n_rattlers,
         "fixed_positions": fixed_positions, "packing_path": str(packing_path),
         "packing_id": packing.identity, "packing_seed": int(meta.get("seed", -1)),
-        "backend": be.name, "bounds": bounds, "fingerprint": fingerprint,
+        "backend": "scipy" if implicit else be.name, "bounds": bounds,
+        "fingerprint": fingerprint, "scheme": integrator, "integrator": description,
         "positions_all": packing.positions, "diameters": packing.diameters,
     }
     records = np.zeros((n_records, kernels.N_REC_FIELDS, nb))
@@ -747,7 +782,7 @@ def simulate(
         n_done = 1
         snapshots = [(0, np.zeros_like(v0), v0.copy())] if 0 in snap_steps else []
     fitted = f", default {bounds.dt_default:.4g} fitted to t_max" if fit_dt else ""
-    say(f"eps = {eps:g}, {nb} modes, N_active = {op.n}, dt = {dt:.5g}{fitted} (limit "
+    say(f"eps = {eps:g}, {integrator}, {nb} modes, N_active = {op.n}, dt = {dt:.5g}{fitted} (limit "
         f"{lim:.4g}, omega_max = {bounds.omega_max:.4g}), {n_steps} steps, record every "
         f"{sample_every}, last record at t = {n_steps * dt:.6g}")
 
