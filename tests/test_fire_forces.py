@@ -1,15 +1,22 @@
 """FIRE's SIMD force pass over groups of four rows (fire_forces.py) against the row-by-row
-contact law (energy.particle_force): the same bits, also after the disks moved, across
-the periodic boundary, in the chunk tails, and in row-by-row groups."""
+contact law (forces.row_force): the same bits, also after the disks moved, across the
+periodic boundary, in the chunk tails, and in row-by-row groups. The serial and parallel
+drivers (one body, jit.serial_and_parallel) agree bitwise and are cached apart."""
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from granular_sound.accel.flags import slp_vectorize
 from granular_sound.geometry.box import Box
-from granular_sound.jamming import fire
+from granular_sound.jamming import fire, fire_forces
 from granular_sound.jamming.fire_forces import NOWRAP, ROWS, WRAP, force_chunk, group_layout
-from granular_sound.jamming.forces import harmonic_forces_kernel
+from granular_sound.jamming.forces import displacement, harmonic_forces_kernel, harmonic_pair
 from granular_sound.jamming.neighbors import build_neighbor_list
 from granular_sound.jamming.packing import bidisperse_diameters, box_for
 
@@ -150,3 +157,76 @@ def test_fire_engine_serial_and_parallel_agree_bitwise():
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
     assert runs[0][2] == runs[1][2] > 1
+
+
+def test_pair_law_and_displacement():
+    """eq. A2 for one pair: force xi n, half the energy xi^2/2 per end; exactly zero out of
+    contact; the minimum image only when asked for."""
+    dx, dy = 0.6, 0.8  # r = 1
+    fx, fy, e = harmonic_pair(dx, dy, 1.2)
+    assert (fx, fy) == pytest.approx((0.2 * 0.6, 0.2 * 0.8), rel=1e-15)
+    assert e == pytest.approx(0.5 * 0.2**2 / 2, rel=1e-15)
+    fx, fy, e = harmonic_pair(-dx, dy, 0.9)
+    assert (fx, fy, e) == (0.0, 0.0, 0.0)
+    lx, ly = 10.0, 8.0
+    assert displacement(True, 0.5, 7.5, 9.5, 0.5, lx, ly, 1 / lx, 1 / ly) == \
+        pytest.approx((1.0, -1.0), abs=1e-14)
+    assert displacement(False, 0.5, 7.5, 9.5, 0.5, lx, ly, 1 / lx, 1 / ly) == (-9.0, 7.0)
+
+
+_TWINS = (("fire", "_forces"), ("fire", "_steps"), ("fire_forces", "_fill"))
+
+_LOAD_TWINS = """
+import json, numpy as np
+from granular_sound.jamming import fire, fire_forces
+from granular_sound.jamming.packing import bidisperse_diameters, box_for
+d = bidisperse_diameters(512, 1.4, 0.5)
+box = box_for(d, 0.9)
+pos = np.random.default_rng(0).random((512, 2)) * box.lengths
+eng = fire._Engine(pos, d, box, fire.FireParams())
+for mode in (0, 1):
+    eng.mode = mode
+    eng.rebuild()
+    eng.evaluate()
+    eng.advance(5, -1.0)
+out = {}
+for mod, name in TWINS:
+    for kind in ("ser", "par"):
+        st = getattr(globals()[mod], f"{name}_{kind}").stats
+        out[f"{name}_{kind}"] = [sum(st.cache_hits.values()), sum(st.cache_misses.values())]
+print(json.dumps(out))
+"""
+
+
+def test_serial_and_parallel_twins_are_cached_apart():
+    """Each serial/parallel pair is one Python function compiled twice: numba's cache files
+    them under different names (one name would make the second load the first's code), the
+    parallel file holds the threaded loop and the serial one does not, and a fresh process
+    loads both from the cache."""
+    pos, d, box = _system(512, seed=0)
+    eng = fire._Engine(pos, d, box, fire.FireParams())
+    for mode in (0, 1):  # compile (or load) both kinds here first
+        eng.mode = mode
+        eng.rebuild()
+        eng.evaluate()
+        eng.advance(5, -1.0)
+    mods = {"fire": fire, "fire_forces": fire_forces}
+    for mod, name in _TWINS:
+        ser = getattr(mods[mod], f"{name}_ser")
+        par = getattr(mods[mod], f"{name}_par")
+        files = []
+        for disp in (ser, par):
+            if not hasattr(disp._cache, "_cache_file"):
+                pytest.skip("numba's on-disk cache is off")
+            index = Path(disp._cache._cache_file._index_path)
+            data = sorted(index.parent.glob(index.name.removesuffix(".nbi") + ".*.nbc"))
+            assert data, f"{name}: no cache file"
+            files.append(b"".join(f.read_bytes() for f in data))
+        assert ser._cache._cache_file._index_path != par._cache._cache_file._index_path
+        assert b"parfor_gufunc" not in files[0] and b"parfor_gufunc" in files[1], name
+    code = f"TWINS = {_TWINS!r}\n" + textwrap.dedent(_LOAD_TWINS)
+    run = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                         text=True)
+    stats = json.loads(run.stdout.strip().splitlines()[-1])
+    for key, (hits, misses) in stats.items():
+        assert hits >= 1 and misses == 0, (key, hits, misses)

@@ -6,7 +6,7 @@ are m = 1, so acceleration and force coincide. The state is explicit (``FireStat
 the loop is a generator (``fire_iterate``) so observers (progress bars, logs) plug in
 without touching the algorithm; ``fire_minimize`` runs it to convergence.
 
-Performance notes (measured in benchmarks/results_packing.md):
+Performance notes (measured figures: BENCHMARKS.md, "Packings"):
 
 - Many iterations run inside one numba call, for as long as the Verlet list stays valid
   (no disk moved more than skin/2 since the last build), so the Python side costs
@@ -19,14 +19,15 @@ Performance notes (measured in benchmarks/results_packing.md):
   |v + dt F|^2 = |v|^2 + 2 dt F.v + dt^2 |F|^2, so no third pass is needed.
 - Sums run over a fixed number of contiguous chunks that depends on N only, and are
   added in chunk order: the result is bit-identical whatever the number of threads,
-  and the serial and parallel drivers give the same numbers. From _Engine.AUTO_MIN_N disks on
-  the engine times both and runs the faster (``_Engine``): on a shared, loaded machine the
-  parallel one can be many times slower than one thread.
+  and the serial and parallel drivers give the same numbers (each pair is one function,
+  ``jit.serial_and_parallel``). From _Engine.AUTO_MIN_N disks on the engine times both and
+  runs the faster (``_Engine``): on a shared, loaded machine the parallel one can be many
+  times slower than one thread.
 - The force pass (``fire_forces.force_chunk``) runs over the Verlet list in groups of four
   rows, four disks at a time in SIMD registers (exact: the same bits as row by row). It
   skips the minimum-image arithmetic for groups none of whose pairs crosses the periodic
-  boundary (all but ~1-2 % of them; exact, see energy.py), and the Verlet list holds
-  uint32 indices.
+  boundary (all but ~1-2 % of them; exact, see ``forces.displacement``), and the Verlet
+  list holds uint32 indices.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ from granular_sound.jamming.fire_driver import (
     run_engine,
 )
 from granular_sound.jamming.fire_forces import force_chunk, group_layout
+from granular_sound.jamming.jit import serial_and_parallel
 from granular_sound.jamming.neighbors import build_neighbor_list, fitted_skin
 
 # Float state st[...] and integer state ist[...] shared with the kernels.
@@ -153,9 +155,10 @@ def _decide(st, ist, prm):
     return False, back, 1.0 - alpha, scale
 
 
-@njit(parallel=True, cache=True)
-def _forces_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst,
-                gbase, gmode, ell):
+def _forces(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase,
+            gmode, ell):
+    """The force pass (B) alone: forces [n, 2] into ``force`` and FIRE's sums into ``st``
+    (``fire_forces.force_chunk`` per chunk, then ``_combine``)."""
     n = pos.shape[0]
     nc = part.shape[0]
     for c in prange(nc):
@@ -164,20 +167,8 @@ def _forces_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st
     _combine(part, st)
 
 
-@njit(cache=True)
-def _forces_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst,
-                gbase, gmode, ell):
-    n = pos.shape[0]
-    nc = part.shape[0]
-    for c in range(nc):
-        force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
-                    c * n // nc, (c + 1) * n // nc, part, c, gfirst, gbase, gmode, ell)
-    _combine(part, st)
-
-
-@njit(parallel=True, cache=True)
-def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst,
-               gbase, gmode, ell, ist, prm, max_steps, tol, d2_limit):
+def _steps(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst, gbase,
+           gmode, ell, ist, prm, max_steps, tol, d2_limit):
     """Up to ``max_steps`` FIRE iterations; stops early at convergence (checked before each
     step), when the Verlet list became invalid (after the step), or when stuck."""
     n = pos.shape[0]
@@ -203,31 +194,10 @@ def _steps_par(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st,
     return MAX_STEPS
 
 
-@njit(cache=True)
-def _steps_ser(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst,
-               gbase, gmode, ell, ist, prm, max_steps, tol, d2_limit):
-    """Serial twin of ``_steps_par`` (same chunks, same arithmetic, same results)."""
-    n = pos.shape[0]
-    nc = part.shape[0]
-    for _ in range(max_steps):
-        if np.sqrt(st[_FMAX2]) < tol:
-            return CONVERGED
-        stuck, back, keep, scale = _decide(st, ist, prm)
-        if stuck:
-            return STUCK
-        dt = st[_DT]
-        for c in range(nc):
-            _update_chunk(pos, vel, force, c * n // nc, (c + 1) * n // nc, dt, keep, scale,
-                          back)
-        for c in range(nc):
-            force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
-                        c * n // nc, (c + 1) * n // nc, part, c, gfirst, gbase, gmode, ell)
-        _combine(part, st)
-        if not st[_FMAX2] <= 1e300 or not abs(st[_POWER]) <= 1e300:
-            return NONFINITE
-        if st[_D2MAX] > d2_limit:
-            return REBUILD
-    return MAX_STEPS
+# The serial and parallel drivers: the same chunks in the same order (one body, its prange a
+# range in the serial kernel), so the same numbers to the last bit.
+_forces_ser, _forces_par = serial_and_parallel(_forces)
+_steps_ser, _steps_par = serial_and_parallel(_steps)
 
 
 @njit(cache=True)
@@ -257,12 +227,12 @@ class _Engine:
     thread must be ``SERIAL_MARGIN`` cheaper to be preferred). After
     each switch, ``SETTLE`` iterations run untimed first: the first iterations on the
     other kind pay for moving the arrays between the cores' caches (and for waking the
-    threads), and timing them made the parallel kernels look slower than they are (the
-    engine then ran 1.2-1.4x slower than parallel-only at N = 8192-16384). On a dedicated
-    machine the parallel kernels win from N ~ 4096 on; on a shared, loaded one (other
-    processes on the same cores) every barrier can wait for a descheduled thread, and we
-    measured them 3-4x slower than one thread even at N = 65536. Both kinds give the same
-    numbers to the last bit, so the choice never changes the result.
+    threads), and timed they make the parallel kernels look slower than they are (an
+    engine that times them runs 1.2-1.4x slower than parallel-only at N = 8192-16384). On
+    a dedicated machine the parallel kernels win from N ~ 4096 on; on a shared, loaded one
+    (other processes on the same cores) every barrier can wait for a descheduled thread,
+    and they can run 3-4x slower than one thread even at N = 65536. Both kinds give the
+    same numbers to the last bit, so the choice never changes the result.
     """
 
     AUTO_MIN_N = 4096

@@ -1,21 +1,22 @@
-"""FIRE's force pass: harmonic contact forces (eq. A2) fused with the sums FIRE needs, over
-the Verlet list in groups of four rows, computed four rows at a time in SIMD registers.
+"""FIRE's force pass: the harmonic contact forces (paper Sec. II A, eq. A2; the law is
+``forces.harmonic_pair``) fused with the sums FIRE needs, over the Verlet list in groups of
+four rows, computed four rows at a time in SIMD registers.
 
 The force loop of one disk is short (~6 pairs) and bound by scalar instruction throughput
 and the per-row loop exit, not by memory. So consecutive rows go in groups of four
 (``group_layout``): the neighbours of the group's rows are stored slot by slot, [slot,
 lane] (an ELLPACK layout), each row padded to the group's longest with a pad neighbour
 that is out of contact. ``force_chunk`` then walks the slots of the four rows together,
-one lane per row written out in scalars, and LLVM's SLP vectoriser packs the four lanes
-(``simd.slp_vectorize``: the kernels must compile inside it). Measured at N = 2^16-2^21:
-the force pass 1.25-1.8x faster than row by row (BENCHMARKS.md, "Packings").
+one lane per row in scalars side by side, and LLVM's SLP vectoriser packs the four lanes
+(``accel.flags.slp_vectorize``: the kernels must compile inside it). At N = 2^16-2^21
+the force pass is 1.25-1.8x faster than row by row (BENCHMARKS.md, "Packings").
 
 Exactness: a pad j of row i is a particle that is not i and not in i's Verlet list, so
 r_ij >= s_ij + skin when the list was built and r_ij >= s_ij for as long as the list is
 valid (no disk moved more than skin/2): its overlap max(s - r, 0) is exactly 0 and it adds
 exactly +-0.0 to i's sums. Each row's pairs are summed in its own list order, pads last,
 and the per-disk sums are added in disk order, so every force and every sum is bitwise
-equal to the row-by-row pass (``particle_force``), which tests/test_fire_forces.py checks.
+equal to the row-by-row pass (``forces.row_force``), which tests/test_fire_forces.py checks.
 """
 
 from __future__ import annotations
@@ -24,7 +25,13 @@ import numpy as np
 from numba import njit, prange
 
 from granular_sound.accel.intrinsics import prefetch
-from granular_sound.jamming.forces import particle_force, particle_force_nowrap
+from granular_sound.jamming.forces import (
+    displacement,
+    harmonic_pair,
+    particle_force,
+    particle_force_nowrap,
+)
+from granular_sound.jamming.jit import serial_and_parallel
 
 # Modes of a group: no pair of its rows crosses the boundary / some pair does (minimum image)
 # / row by row, for a group that padding would more than double (e.g. one disk of a dense
@@ -34,10 +41,10 @@ NOWRAP, WRAP, ROWS = 0, 1, 2
 PREFETCH_GROUPS = 256
 """How many groups (of four disks) ahead ``force_chunk`` prefetches the disks' rows
 (positions, velocities, forces, reference positions, diameters: 16 KB of positions) and
-the group's first two cache lines of the grouped list. Measured with
-benchmarks/bench_fire_kernels.py (BENCHMARKS.md): at N = 2^21 the force pass 20-26 %
-faster (2 threads 25 -> 20 ms, 1 thread 53 -> 39 ms), 64 groups alike; 2^14-2^18 unchanged
-(there the chunk is shorter than the distance, or its data sits in cache)."""
+the group's first two cache lines of the grouped list. With it the force pass at N = 2^21
+is 20-26 % faster (2 threads 25 -> 20 ms, 1 thread 53 -> 39 ms; 64 groups alike), and
+2^14-2^18 unchanged: there the chunk is shorter than the distance, or its data sits in
+cache (benchmarks/bench_fire_kernels.py; BENCHMARKS.md, "Packings")."""
 
 
 @njit(cache=True)
@@ -114,16 +121,14 @@ def _fill_chunk(c, n, nc, offsets, nbr, wrap, gfirst, gbase, gmode, ell):
         gmode[g] = mode
 
 
-@njit(parallel=True, cache=True)
-def _fill_par(n, nc, offsets, nbr, wrap, gfirst, gbase, gmode, ell):
+def _fill(n, nc, offsets, nbr, wrap, gfirst, gbase, gmode, ell):
+    """The grouped list of every chunk (``_fill_chunk``), chunk by chunk."""
     for c in prange(nc):
         _fill_chunk(c, n, nc, offsets, nbr, wrap, gfirst, gbase, gmode, ell)
 
 
-@njit(cache=True)
-def _fill_ser(n, nc, offsets, nbr, wrap, gfirst, gbase, gmode, ell):
-    for c in range(nc):
-        _fill_chunk(c, n, nc, offsets, nbr, wrap, gfirst, gbase, gmode, ell)
+# one body, its prange a range in the serial kernel: the same layout either way
+_fill_ser, _fill_par = serial_and_parallel(_fill)
 
 
 def group_layout(offsets: np.ndarray, nbr: np.ndarray, wrap: np.ndarray, n_chunks: int,
@@ -178,15 +183,58 @@ def _add_disk(i, e, force, vel, pos, ref, pw, v2, f2, en, fm, dm):
 
 @njit(cache=True, inline="always")
 def _row(i, pos, diam, offsets, nbr, wrap, lx, ly, inv_lx, inv_ly, force):
-    """Force of disk i row by row (``energy.particle_force``) into ``force``; returns its
-    energy."""
+    """Force of disk i row by row (``forces.row_force``) into ``force``; returns its energy.
+    The two calls stay apart, each with a constant ``periodic``: one call with
+    ``periodic=wrap[i]`` would test the flag in the pair loop (1.7x slower)."""
     if wrap[i]:
         fx, fy, e = particle_force(i, pos, diam, offsets, nbr, lx, ly, inv_lx, inv_ly)
     else:
-        fx, fy, e = particle_force_nowrap(i, pos, diam, offsets, nbr)
+        fx, fy, e = particle_force_nowrap(i, pos, diam, offsets, nbr, lx, ly, inv_lx, inv_ly)
     force[i, 0] = fx
     force[i, 1] = fy
     return e
+
+
+@njit(cache=True, inline="always")
+def _lane(periodic, x, y, d, j, pos, diam, lx, ly, inv_lx, inv_ly, fx, fy, e):
+    """One lane of a slot: the pair of a row (at x, y, of diameter d; d0) and its
+    neighbour j added to the row's sums (force fx, fy in k_n d0, energy e in k_n d0^2)."""
+    dx, dy = displacement(periodic, x, y, pos[j, 0], pos[j, 1], lx, ly, inv_lx, inv_ly)
+    pfx, pfy, pe = harmonic_pair(dx, dy, 0.5 * (d + diam[j]))
+    return fx + pfx, fy + pfy, e + pe
+
+
+@njit(cache=True, inline="always")
+def _group_slots(periodic, i, b, bend, ell, pos, diam, lx, ly, inv_lx, inv_ly):
+    """Forces and energies of rows i..i+3 over their slots ell[b:bend] (4 per slot):
+    (fx0, fy0, e0, ..., fx3, fy3, e3). The four lanes are scalars side by side, for the SLP
+    vectoriser to pack."""
+    x0 = pos[i, 0]
+    y0 = pos[i, 1]
+    d0 = diam[i]
+    x1 = pos[i + 1, 0]
+    y1 = pos[i + 1, 1]
+    d1 = diam[i + 1]
+    x2 = pos[i + 2, 0]
+    y2 = pos[i + 2, 1]
+    d2 = diam[i + 2]
+    x3 = pos[i + 3, 0]
+    y3 = pos[i + 3, 1]
+    d3 = diam[i + 3]
+    fx0 = fy0 = e0 = 0.0
+    fx1 = fy1 = e1 = 0.0
+    fx2 = fy2 = e2 = 0.0
+    fx3 = fy3 = e3 = 0.0
+    for k in range(b, bend, 4):
+        fx0, fy0, e0 = _lane(periodic, x0, y0, d0, ell[k], pos, diam, lx, ly, inv_lx, inv_ly,
+                             fx0, fy0, e0)
+        fx1, fy1, e1 = _lane(periodic, x1, y1, d1, ell[k + 1], pos, diam, lx, ly, inv_lx,
+                             inv_ly, fx1, fy1, e1)
+        fx2, fy2, e2 = _lane(periodic, x2, y2, d2, ell[k + 2], pos, diam, lx, ly, inv_lx,
+                             inv_ly, fx2, fy2, e2)
+        fx3, fy3, e3 = _lane(periodic, x3, y3, d3, ell[k + 3], pos, diam, lx, ly, inv_lx,
+                             inv_ly, fx3, fy3, e3)
+    return fx0, fy0, e0, fx1, fy1, e1, fx2, fy2, e2, fx3, fy3, e3
 
 
 @njit(cache=True, error_model="numpy")
@@ -196,14 +244,16 @@ def force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, lo, hi, 
     F.v, |v|^2, |F|^2, energy (k_n d0^2), max |F_i|^2, max squared displacement since
     ``ref``. Groups of four rows from ``group_layout``; the chunk's last rows row by row.
 
-    NOTE: the code's shape is measured, not incidental. The four lanes are written out in
-    scalars (helpers returning tuples per lane, or a lane loop, did not vectorise: 1.1-2.0
-    ms vs 0.6 ms at N = 2^16, two threads); the two slot loops (without / with the minimum
-    image) stay apart; and the per-disk sums come once, after the branches. Variants that
-    summed inside each branch, or had no row-by-row branch, were compiled by LLVM into AVX
-    gathers, 1.4x slower here (1.55 vs 1.11 ms serial at 2^16). The rows
-    ``PREFETCH_GROUPS`` groups ahead are prefetched (20-26 % at 2^21). Check the timing
-    (benchmarks/bench_fire_kernels.py) after any change.
+    NOTE: the code's shape is measured, not incidental; after any change check the
+    timing (benchmarks/bench_fire_kernels.py) and ``inspect_asm()`` (packed vsqrtpd and
+    vdivpd in the two slot loops). The four lanes are scalars side by side
+    (``_group_slots``, one ``_lane`` per row: spliced in, so LLVM sees four independent
+    straight-line chains; a loop over the lanes is not vectorised, 1.1-2.0 ms against
+    0.6 ms at N = 2^16, two threads). The two slot loops (without / with the minimum image)
+    stay apart, each with a constant ``periodic``, and the per-disk sums come once, after
+    the branches: summing inside each branch, or no row-by-row branch, makes LLVM compile
+    the loop into AVX gathers, 1.4x slower (1.55 against 1.11 ms serial at 2^16). The rows
+    ``PREFETCH_GROUPS`` groups ahead are prefetched (20-26 % at 2^21).
     """
     inv_lx = 1.0 / lx
     inv_ly = 1.0 / ly
@@ -242,116 +292,14 @@ def force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, lo, hi, 
                 else:
                     e3 = e
         else:
-            x0 = pos[i, 0]
-            y0 = pos[i, 1]
-            d0 = diam[i]
-            x1 = pos[i + 1, 0]
-            y1 = pos[i + 1, 1]
-            d1 = diam[i + 1]
-            x2 = pos[i + 2, 0]
-            y2 = pos[i + 2, 1]
-            d2 = diam[i + 2]
-            x3 = pos[i + 3, 0]
-            y3 = pos[i + 3, 1]
-            d3 = diam[i + 3]
-            fx0 = fy0 = 0.0
-            fx1 = fy1 = 0.0
-            fx2 = fy2 = 0.0
-            fx3 = fy3 = 0.0
             b = gbase[g]
             bend = gbase[g + 1]
             if mode == NOWRAP:
-                for k in range(b, bend, 4):
-                    j0 = ell[k]
-                    j1 = ell[k + 1]
-                    j2 = ell[k + 2]
-                    j3 = ell[k + 3]
-                    dx0 = x0 - pos[j0, 0]
-                    dy0 = y0 - pos[j0, 1]
-                    dx1 = x1 - pos[j1, 0]
-                    dy1 = y1 - pos[j1, 1]
-                    dx2 = x2 - pos[j2, 0]
-                    dy2 = y2 - pos[j2, 1]
-                    dx3 = x3 - pos[j3, 0]
-                    dy3 = y3 - pos[j3, 1]
-                    s0 = 0.5 * (d0 + diam[j0])
-                    s1 = 0.5 * (d1 + diam[j1])
-                    s2 = 0.5 * (d2 + diam[j2])
-                    s3 = 0.5 * (d3 + diam[j3])
-                    r0 = np.sqrt(dx0 * dx0 + dy0 * dy0)
-                    r1 = np.sqrt(dx1 * dx1 + dy1 * dy1)
-                    r2 = np.sqrt(dx2 * dx2 + dy2 * dy2)
-                    r3 = np.sqrt(dx3 * dx3 + dy3 * dy3)
-                    q0 = max(s0 - r0, 0.0)
-                    q1 = max(s1 - r1, 0.0)
-                    q2 = max(s2 - r2, 0.0)
-                    q3 = max(s3 - r3, 0.0)
-                    c0 = q0 / r0
-                    c1 = q1 / r1
-                    c2 = q2 / r2
-                    c3 = q3 / r3
-                    fx0 += c0 * dx0
-                    fy0 += c0 * dy0
-                    e0 += 0.25 * q0 * q0
-                    fx1 += c1 * dx1
-                    fy1 += c1 * dy1
-                    e1 += 0.25 * q1 * q1
-                    fx2 += c2 * dx2
-                    fy2 += c2 * dy2
-                    e2 += 0.25 * q2 * q2
-                    fx3 += c3 * dx3
-                    fy3 += c3 * dy3
-                    e3 += 0.25 * q3 * q3
+                fx0, fy0, e0, fx1, fy1, e1, fx2, fy2, e2, fx3, fy3, e3 = _group_slots(
+                    False, i, b, bend, ell, pos, diam, lx, ly, inv_lx, inv_ly)
             else:
-                for k in range(b, bend, 4):
-                    j0 = ell[k]
-                    j1 = ell[k + 1]
-                    j2 = ell[k + 2]
-                    j3 = ell[k + 3]
-                    dx0 = x0 - pos[j0, 0]
-                    dy0 = y0 - pos[j0, 1]
-                    dx1 = x1 - pos[j1, 0]
-                    dy1 = y1 - pos[j1, 1]
-                    dx2 = x2 - pos[j2, 0]
-                    dy2 = y2 - pos[j2, 1]
-                    dx3 = x3 - pos[j3, 0]
-                    dy3 = y3 - pos[j3, 1]
-                    dx0 -= lx * np.floor(dx0 * inv_lx + 0.5)
-                    dy0 -= ly * np.floor(dy0 * inv_ly + 0.5)
-                    dx1 -= lx * np.floor(dx1 * inv_lx + 0.5)
-                    dy1 -= ly * np.floor(dy1 * inv_ly + 0.5)
-                    dx2 -= lx * np.floor(dx2 * inv_lx + 0.5)
-                    dy2 -= ly * np.floor(dy2 * inv_ly + 0.5)
-                    dx3 -= lx * np.floor(dx3 * inv_lx + 0.5)
-                    dy3 -= ly * np.floor(dy3 * inv_ly + 0.5)
-                    s0 = 0.5 * (d0 + diam[j0])
-                    s1 = 0.5 * (d1 + diam[j1])
-                    s2 = 0.5 * (d2 + diam[j2])
-                    s3 = 0.5 * (d3 + diam[j3])
-                    r0 = np.sqrt(dx0 * dx0 + dy0 * dy0)
-                    r1 = np.sqrt(dx1 * dx1 + dy1 * dy1)
-                    r2 = np.sqrt(dx2 * dx2 + dy2 * dy2)
-                    r3 = np.sqrt(dx3 * dx3 + dy3 * dy3)
-                    q0 = max(s0 - r0, 0.0)
-                    q1 = max(s1 - r1, 0.0)
-                    q2 = max(s2 - r2, 0.0)
-                    q3 = max(s3 - r3, 0.0)
-                    c0 = q0 / r0
-                    c1 = q1 / r1
-                    c2 = q2 / r2
-                    c3 = q3 / r3
-                    fx0 += c0 * dx0
-                    fy0 += c0 * dy0
-                    e0 += 0.25 * q0 * q0
-                    fx1 += c1 * dx1
-                    fy1 += c1 * dy1
-                    e1 += 0.25 * q1 * q1
-                    fx2 += c2 * dx2
-                    fy2 += c2 * dy2
-                    e2 += 0.25 * q2 * q2
-                    fx3 += c3 * dx3
-                    fy3 += c3 * dy3
-                    e3 += 0.25 * q3 * q3
+                fx0, fy0, e0, fx1, fy1, e1, fx2, fy2, e2, fx3, fy3, e3 = _group_slots(
+                    True, i, b, bend, ell, pos, diam, lx, ly, inv_lx, inv_ly)
             force[i, 0] = fx0
             force[i, 1] = fy0
             force[i + 1, 0] = fx1
