@@ -38,13 +38,16 @@ def main() -> None:
     ap.add_argument("--base-n", type=int, default=4096)
     ap.add_argument("--cache", type=Path, default=Path(__file__).parent / ".cache")
     ap.add_argument("--min-time", type=float, default=2.0, help="seconds per explicit timing")
+    ap.add_argument("--solver", choices=["cholmod", "superlu"], default=None,
+                    help="sparse solver of the implicit step (default: cholmod if installed)")
     args = ap.parse_args()
     if any(not 10 <= s <= 22 for s in args.sizes):
         raise SystemExit(f"--sizes {args.sizes}: accepted are 10 ... 22")
 
-    print("| N | nb | factorisation (s) | factor (MiB) | implicit step (ms) | explicit step (ms) "
-          "| k_min | Verlet steps | CN steps (dt) | Verlet (s) | CN incl. factor (s) | CN gain |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| N | nb | solver | factorisation (s) | factor (MiB) | implicit step (ms) "
+          "| explicit step (ms) | k_min | Verlet steps | CN steps (dt) | Verlet (s) "
+          "| CN incl. factor (s) | CN gain |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for log2n in args.sizes:
         packing = get_packing(log2n, args.base_n, args.cache)
         state = analyse(packing)
@@ -61,10 +64,11 @@ def main() -> None:
             k, e = mode_block(packing.box, modes)
             v0 = initial_velocities(r0, k, e)
             t0 = time.perf_counter()
-            cn = CrankNicolson(op, r0, args.eps, dt_cn, k)
+            cn = CrankNicolson(op, r0, args.eps, dt_cn, k, solver=args.solver)
             t_fact = time.perf_counter() - t0
-            fact_mib = (cn.lu.L.data.nbytes + cn.lu.U.data.nbytes + cn.lu.L.indices.nbytes
-                        + cn.lu.U.indices.nbytes) / 2**20
+            lu = cn.lu
+            fact_mib = ((lu.L.data.nbytes + lu.U.data.nbytes + lu.L.indices.nbytes
+                         + lu.U.indices.nbytes) / 2**20 if hasattr(lu, "L") else float("nan"))
             n_probe = 20
             t0 = time.perf_counter()
             cn.run(v0, n_probe, n_probe)
@@ -72,8 +76,9 @@ def main() -> None:
             t_exp = time_steps(op, packing, nb, args.eps, args.min_time, parallel=True)
             cost_v = n_verlet * t_exp
             cost_cn = t_fact + n_cn * t_imp
-            print(f"| 2^{log2n} | {nb} | {t_fact:.2f} | {fact_mib:.0f} | {1e3 * t_imp:.2f} | "
-                  f"{1e3 * t_exp:.3f} | {k_min:.4g} | {n_verlet} | {n_cn} ({dt_cn:.3g}) | "
+            print(f"| 2^{log2n} | {nb} | {cn.solver} | {t_fact:.2f} | {fact_mib:.0f} | "
+                  f"{1e3 * t_imp:.2f} | {1e3 * t_exp:.3f} | {k_min:.4g} | {n_verlet} | "
+                  f"{n_cn} ({dt_cn:.3g}) | "
                   f"{cost_v:.1f} | {cost_cn:.1f} | {cost_v / cost_cn:.1f}x |", flush=True)
         del op
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pytest
 
@@ -167,3 +169,16 @@ def test_cli_refuses_an_unknown_integrator(tmp_path, capsys):
                    "--eps", "0.1", "--k-index", "1", "--t-max", "10", "--integrator", "rk4"])
     assert rc == 2
     assert "--integrator: integrator 'rk4' is not known" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(importlib.util.find_spec("cholespy") is None, reason="cholespy missing")
+def test_both_solvers_give_the_same_run(packing256):
+    p, st = packing256
+    a, v0, _ = _block(p, st, [(1, "L", "x"), (1, "T", "y")], 0.3, 1.5)
+    op = a.op
+    b = CrankNicolson(op, p.positions[op.active], 0.3, 1.5, a.k, solver="superlu")
+    assert a.solver == "cholmod"
+    ra, rb = a.run(v0, 100, 10), b.run(v0, 100, 10)
+    np.testing.assert_allclose(ra, rb, rtol=1e-9, atol=1e-12 * np.abs(ra).max())
+    with pytest.raises(InputError, match="solver 'mkl'"):
+        CrankNicolson(op, p.positions[op.active], 0.3, 1.5, a.k, solver="mkl")

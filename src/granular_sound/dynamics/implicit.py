@@ -12,10 +12,10 @@ and at eps > 0 dissipates exactly E_p - E_{p+1} = h v_m.B v_m with v_m = (v_p + 
 A mode of frequency Omega is carried with the poles of (2/h) artanh(h A/2)
 (``dynamics.schemes``), so h is set by the accuracy wanted at the frequencies a run carries,
 not by the packing's highest frequency: at the lowest wave numbers a step tens of times
-longer than velocity Verlet's. The price is one sparse LU factorisation of S per
-(packing, eps, h) (SuperLU through scipy: minimum-degree ordering of S + S^T, no
-pivoting since S is positive definite), reused for every step and every column of the
-block.
+longer than velocity Verlet's. The price is one sparse Cholesky factorisation of S per
+(packing, eps, h) (CHOLMOD through cholespy; SuperLU through scipy without pivoting, S
+being positive definite, where cholespy is not installed), reused for every step and every
+column of the block.
 
 Records are those of the explicit integrator (``kernels.REC_FIELDS``): u_L, u_T of Eq. (5)
 with r_i(t) = r_i(0) + u_i(t) (or r_i(0) with ``fixed_positions``), the kinetic and
@@ -23,6 +23,8 @@ potential energies, |F|^2 with F = -D q - B v, and the dissipated work summed as
 """
 
 from __future__ import annotations
+
+import importlib.util
 
 import numpy as np
 import scipy.sparse as sp
@@ -77,6 +79,33 @@ def factor_bytes_estimate(n_active: int) -> int:
     return int(12 * 30 * n2 * np.log2(n2))
 
 
+SOLVERS = ("cholmod", "superlu")
+
+
+def default_solver() -> str:
+    """"cholmod" when cholespy is installed (a supernodal Cholesky: at N = 2^14 8x faster
+    to factor and 8-16x faster to solve than SuperLU, BENCHMARKS.md), else "superlu"."""
+    return "cholmod" if importlib.util.find_spec("cholespy") is not None else "superlu"
+
+
+class _Cholmod:
+    """S = L L^T by CHOLMOD (cholespy); ``solve(b)`` for b [2n] or [2n, nb]."""
+
+    def __init__(self, s: sp.csr_matrix):
+        import cholespy
+
+        s = s.tocsr()
+        self._f = cholespy.CholeskySolverD(s.shape[0], s.indptr.astype(np.int32),
+                                           s.indices.astype(np.int32),
+                                           np.ascontiguousarray(s.data), cholespy.MatrixType.CSR)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.ascontiguousarray(b, dtype=np.float64)
+        x = np.empty_like(b)
+        self._f.solve(b, x)
+        return x
+
+
 class CrankNicolson:
     """The trapezoidal-rule propagator of Eq. (1) on one contact operator.
 
@@ -88,7 +117,7 @@ class CrankNicolson:
     """
 
     def __init__(self, op: ContactOperator, positions: np.ndarray, eps: float, dt: float,
-                 k: np.ndarray, fixed_positions: bool = False):
+                 k: np.ndarray, fixed_positions: bool = False, solver: str | None = None):
         if not (np.isfinite(dt) and dt > 0):
             raise InputError(f"time step dt = {dt!r}: must be a finite number > 0")
         if not (np.isfinite(eps) and eps >= 0):
@@ -105,12 +134,18 @@ class CrankNicolson:
         eye = sp.identity(2 * op.n, format="csr")
         c = 0.5 * h * self.B + 0.25 * h * h * self.D
         self.R = (eye - c).tocsr()
+        self.solver = solver or default_solver()
+        if self.solver not in SOLVERS:
+            raise InputError(f"solver {self.solver!r}: accepted are {', '.join(SOLVERS)}")
         try:
-            # S is symmetric positive definite: no pivoting, a symmetric ordering (30x faster
-            # to factor, 8x faster to solve than SuperLU's partial pivoting at N = 2^14)
-            self.lu = splu((eye + c).tocsc(), permc_spec="MMD_AT_PLUS_A",
-                           diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        except RuntimeError as exc:  # SuperLU: a singular factor
+            if self.solver == "cholmod":
+                self.lu = _Cholmod(eye + c)
+            else:
+                # S is symmetric positive definite: no pivoting, a symmetric ordering (30x
+                # faster to factor, 8x faster to solve than partial pivoting at N = 2^14)
+                self.lu = splu((eye + c).tocsc(), permc_spec="MMD_AT_PLUS_A",
+                               diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        except (RuntimeError, ValueError) as exc:  # a factor that is not positive definite
             raise ComputationError(f"the factorisation of S = I + h B/2 + h^2 D/4 failed "
                                    f"(dt = {h}): {exc}") from exc
 
