@@ -67,3 +67,27 @@ def test_bad_config_rejected(line, match, tmp_path, capsys):
 def test_unknown_preset(capsys):
     assert main(["reproduce", "--preset", "huge"]) == 2
     assert "tiny, small, medium, paper" in capsys.readouterr().err
+
+
+def test_auto_integrator_takes_the_implicit_step_only_where_it_pays():
+    from granular_sound.study.config import block_times, box_length
+    from granular_sound.study.tasks import block_steps
+
+    def choices(name):
+        cfg = preset(name)
+        lx = box_length(cfg.n, cfg.phi)
+        out = []
+        for k in cfg.k_indices:
+            t_max, sample_dt = block_times(cfg.to_dict(), k, lx, 1.0, 0.3)
+            period_l = lx / k  # v_L = 1
+            out.append(block_steps(cfg.to_dict(), 0.2, t_max, sample_dt, period_l)[2])
+        return out
+
+    assert set(choices("small")) == {"verlet"}  # N = 8192: explicit steps are cheap enough
+    paper = choices("paper")
+    assert paper[0] == "crank-nicolson" and paper[-1] == "verlet"  # k_min vs k ~ 3
+    cfg = preset("paper").to_dict() | {"integrator": "verlet"}
+    assert block_steps(cfg, 0.2, 40000.0, 1.0, 1400.0)[2] == "verlet"
+    cfg = preset("tiny").to_dict() | {"integrator": "crank-nicolson"}
+    dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 100.0)
+    assert (dt, every, scheme) == (2.5, 1, "crank-nicolson")  # 40 steps per L period

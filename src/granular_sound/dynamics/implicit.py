@@ -38,7 +38,7 @@ from granular_sound.operators.contact_operator import ContactOperator
 from granular_sound.operators.matrices import BlockPattern, damping_matrix, hessian_matrix
 
 __all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "carried_frequency", "accurate_timestep",
-           "accurate_sample_every", "factor_bytes_estimate"]
+           "accurate_sample_every", "choose_integrator", "factor_bytes_estimate"]
 
 STEPS_PER_PERIOD = 40
 """Default accuracy target: steps per period of the highest frequency a block carries. The
@@ -70,6 +70,23 @@ def accurate_timestep(omega: float, steps_per_period: float = STEPS_PER_PERIOD) 
 def accurate_sample_every(dt: float, omega: float) -> int:
     """Steps between records of an implicit run: Nyquist frequency >= 4 omega."""
     return max(1, int(np.floor(np.pi / (4.0 * omega * dt) + 1e-9)))
+
+
+# The cost model of choose_integrator, from `python benchmarks/bench_implicit.py --sizes 14 16
+# 18 --blocks 1 4` (2 vCPU Xeon, CHOLMOD): an implicit step costs 25-50 explicit ones of the
+# same block, the factorisation 1500 (2^14) to 9000 (2^18) of them.
+IMPLICIT_STEP_COST = 50.0
+FACTOR_COST_2E18 = 9000.0
+
+
+def choose_integrator(n: int, n_explicit: int, n_implicit: int) -> str:
+    """"crank-nicolson" when its steps (each IMPLICIT_STEP_COST explicit steps) and its
+    factorisation (FACTOR_COST_2E18 (n / 2^18)^0.8 explicit steps) cost less than the
+    explicit run's ``n_explicit`` steps, else "verlet". Deterministic: a function of the
+    nominal size ``n`` and the step counts alone, so every sample of a study chooses alike."""
+    factor = FACTOR_COST_2E18 * (max(int(n), 1) / 2**18) ** 0.8
+    implicit = IMPLICIT_STEP_COST * int(n_implicit) + factor
+    return "crank-nicolson" if implicit < int(n_explicit) else "verlet"
 
 
 def factor_bytes_estimate(n_active: int) -> int:

@@ -67,6 +67,8 @@ class StudyConfig:
     fixed_positions: bool = False
     dt: float = 0.0  # integrator step (t0); 0: the study's rule (see study.study_timestep)
     backend: str = "numba"  # kernels of FIRE and the dynamics: numba (CPU) or jax (GPU)
+    # verlet, crank-nicolson, or auto: per block the cheaper by dynamics.implicit's cost model
+    integrator: str = "auto"
     model: str = "paper"
     fig1: bool = True  # the N = 2048 snapshot figure (Fig. 1)
     fig1_n: int = 2048
@@ -123,6 +125,8 @@ class StudyConfig:
         need(self.backend in ("numba", "jax"),
              f"backend = {self.backend!r}: accepted backends are numba and jax")
         need(self.dt >= 0, f"dt = {self.dt!r}: must be >= 0 (0: automatic)")
+        need(self.integrator in ("verlet", "crank-nicolson", "auto"),
+             f"integrator = {self.integrator!r}: accepted are verlet, crank-nicolson, auto")
         need(self.model in ("paper", "dho"), f"model = {self.model!r}: accepted: paper, dho")
         need(self.fig1_eps >= 0, f"fig1_eps = {self.fig1_eps!r}: must be >= 0")
         if not memory:

@@ -154,8 +154,8 @@ def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: in
     v_l = sum(m["v_l"] for m in mods) / len(mods)
     v_t = sum(m["v_t"] for m in mods) / len(mods)
     t_max, sample_dt = block_times(cfg, k_index, packing.box.lx, v_l, v_t)
-    dt = study_timestep(cfg, eps)
-    every = max(1, int(round(sample_dt / dt)))
+    period_l = 2 * math.pi * packing.box.lx / (v_l * 2 * math.pi * k_index)
+    dt, every, integrator = block_steps(cfg, eps, t_max, sample_dt, period_l)
     # a whole number of record intervals, the last at or before t_max (simulate accepts no
     # other): the same steps as the rule "floor(t_max / interval)" of earlier versions
     t_max = max(1, int(math.floor(t_max / (every * dt) * (1 + 1e-12)))) * (every * dt)
@@ -163,8 +163,31 @@ def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: in
     simulate(packing, state, eps=eps, modes=modes, t_max=t_max, dt=dt, sample_every=every,
              amplitude=cfg["amplitude"], fixed_positions=cfg["fixed_positions"],
              out=out, progress=False, packing_path=packing_file, backend=cfg["backend"],
-             checkpoint=str(out) + ".ckpt", resume=Path(str(out) + ".ckpt").exists())
+             checkpoint=str(out) + ".ckpt", resume=Path(str(out) + ".ckpt").exists(),
+             integrator=integrator)
     return out
+
+
+def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
+                period_l: float) -> tuple:
+    """(dt, sample_every, integrator) of a block: velocity Verlet at ``study_timestep``
+    recording every ``sample_dt``, or Crank-Nicolson with ``samples_per_period`` steps per
+    period ``period_l`` of the L mode, recording every step (Nyquist at
+    samples_per_period / 2 times Omega_L: the block's whole spectrum);
+    ``cfg["integrator"] = "auto"`` takes the cheaper by
+    ``dynamics.implicit.choose_integrator`` (a function of N and the step counts, so every
+    sample of the block chooses alike and their records share one time grid)."""
+    from granular_sound.dynamics.implicit import accurate_timestep, choose_integrator
+
+    dt = study_timestep(cfg, eps)
+    every = max(1, int(round(sample_dt / dt)))
+    dt_cn = accurate_timestep(2 * math.pi / period_l, cfg["samples_per_period"])
+    choice = cfg.get("integrator", "verlet")
+    if choice == "auto":
+        choice = choose_integrator(cfg["n"], math.ceil(t_max / dt), math.ceil(t_max / dt_cn))
+    if choice == "crank-nicolson":
+        return dt_cn, 1, choice
+    return dt, every, choice
 
 
 def task_fig1(cfg: dict, out: str, threads: int | None = None) -> str:
