@@ -412,10 +412,11 @@ def _mapped(res, t_g, c, runs: list[RunRecord], members) -> tuple:
     members' mean step (``analysis.integrator_map``)."""
     schemes = {run_scheme(runs[r].attrs) for r, _ in members}
     dts = [float(runs[r].attrs["dt"]) for r, _ in members]
-    if not res.ok:
+    if not res.ok or schemes == {None}:
         return res, "none"
-    if len(schemes) != 1:
-        _warn(f"a group averages runs of different integrators ({', '.join(sorted(schemes))}):"
+    if len(schemes) != 1 or None in schemes:
+        names = ", ".join(sorted(str(s) for s in schemes))
+        _warn(f"a group averages runs of different integrators ({names}):"
               " its fit is not mapped to Eq. (1)")
         return res, "none"
     scheme = schemes.pop()

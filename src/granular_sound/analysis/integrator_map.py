@@ -55,12 +55,15 @@ def _with_errors(fit: FitResult, omega: float, gamma: float, cov: np.ndarray, **
                                gamma_err=sg, corr=corr, **kw)
 
 
-def run_scheme(attrs: dict) -> str:
+def run_scheme(attrs: dict) -> str | None:
     """The integrator of a run from its attributes: ``scheme``, or for files written before
-    that attribute existed the one integrator they could have used (velocity Verlet)."""
+    that attribute existed the one integrator they could have used (velocity Verlet);
+    None for a run that names no integrator of this package (nothing to map)."""
     scheme = str(attrs.get("scheme", ""))
     if not scheme and str(attrs.get("integrator", "")).startswith("velocity Verlet"):
         scheme = "verlet"
+    if not scheme:
+        return None
     check_scheme(scheme)
     return scheme
 
