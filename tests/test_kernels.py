@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +20,9 @@ from granular_sound.operators.contact_operator import build_operator
 _spec = importlib.util.spec_from_file_location(
     "probes", Path(__file__).resolve().parents[1] / "benchmarks" / "probes.py")
 probes = importlib.util.module_from_spec(_spec)
+# registered first: numba caches a kernel of a module it cannot find under "<dynamic>", and
+# such a cache entry fails to load in the next run (here and in the benchmarks)
+sys.modules.setdefault("probes", probes)
 _spec.loader.exec_module(probes)
 
 
@@ -237,6 +242,16 @@ def _raw_steps(data, eta, h, q, vp, w, steps, sample_every, half):
     if steps % 2:
         q, vp = qs, vps
     return q, vp, w, diss, records
+
+
+def test_generated_lanes_are_current():
+    """``dynamics/_lanes.py`` (the row kernels of the lean step, unrolled per lane width) is
+    exactly what its generator writes from the one template: regenerated here in memory.
+    After a change of the template run ``python -m granular_sound.dynamics._generate_lanes``."""
+    from granular_sound.dynamics import _generate_lanes, _lanes
+
+    assert Path(_lanes.__file__).read_text() == _generate_lanes.render()
+    assert _generate_lanes.main(["--check"]) == 0
 
 
 def test_tiled_packing_stays_in_equilibrium(packing1024):

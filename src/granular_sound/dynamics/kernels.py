@@ -12,15 +12,18 @@ Conventions (units d0 = m = k_n = 1, so the mass drops out and force = accelerat
 - Contact data (``operators.ContactOperator``): CSR ``offsets`` [n+1] int64, ``neighbors``
   [2m] int32, unit normals ``nx``, ``ny`` [2m] and scaled overlaps ``a = xi/r`` [2m]. The
   2x2 block of a contact is K = n n^T - a t t^T (paper eqs. A3-A6), the damping block
-  eta n n^T (eqs. A8-A11); (D q)_i = sum_j K_ij (q_i - q_j), (B v)_i = eta sum_j
-  n_ij [n_ij . (v_i - v_j)] (eqs. A15-A16). The integrator's kernels evaluate K dq as
-  (1 + a) n (n.dq) - a dq with fused multiply-adds (``_acc``, ``intrinsics.fma``).
+  eta n n^T (eqs. A9-A12); (D q)_i = sum_j K_ij (q_i - q_j), (B v)_i = eta sum_j
+  n_ij [n_ij . (v_i - v_j)] (eqs. A16-A17). Every kernel evaluates a contact by the one
+  law of ``contact_law`` (K dq as (1 + a) n (n.dq) - a dq with fused multiply-adds,
+  ``intrinsics.fma``) and updates a lane by its ``_vv_update``; the row kernels of the
+  lean step, unrolled per lane width for the SLP vectoriser, are generated into
+  ``_lanes.py`` by ``_generate_lanes.py``.
 - One vector (nb = 1) takes its forces from a half contact list (``half_list``,
   ``_half_block``) when the caller passes one, as the numba backend does: a contact
   between two rows of one block of ``HALF_BLOCK`` rows is evaluated once and acts on both
   (Newton's third law), which reads half the contact data. Its sums run in another order,
   so it agrees with the full-list kernels (and with that vector in a block) to round-off,
-  not bitwise. Without a half list one vector takes the full-list rows below.
+  not bitwise. Without a half list one vector takes the full-list rows.
 - Particles are processed in fixed chunks of ``CHUNK`` rows, and every sum over particles is
   a sum of per-chunk partial sums taken in chunk order, so all results are bitwise
   independent of the number of threads and of how steps are grouped into calls.
@@ -35,7 +38,32 @@ import numpy as np
 from numba import njit, prange
 
 from granular_sound.accel.flags import slp_vectorize
-from granular_sound.accel.intrinsics import fma, prefetch, store_fence, store_nt2
+from granular_sound.accel.intrinsics import fma, prefetch, store_fence
+from granular_sound.dynamics._lanes import (
+    _row_damped1,
+    _row_lane1,
+    _row_lane2,
+    _row_lane4,
+    _row_lane8,
+    _row_slots1,
+)
+from granular_sound.dynamics.contact_law import (
+    _P_F2,
+    _P_KE,
+    _P_PE,
+    _P_POW,
+    _P_UXI,
+    _P_UXR,
+    _P_UYI,
+    _P_UYR,
+    N_PART_FIELDS,
+    _acc,
+    _contact,
+    _energy,
+    _finish_flat1,
+    _finish_lane,
+    _pair_force,
+)
 from granular_sound.operators.products import CHUNK, PARALLEL_MIN_CHUNKS
 
 PREFETCH_BYTES = 16384
@@ -43,8 +71,7 @@ PREFETCH_BYTES = 16384
 read and write (``_lean_chunk``): 16 KB in each of up to five arrays, well inside a 256 KB
 L2. Measured at N = 2^21 (BENCHMARKS.md): 4-32 KB all make blocks of four and eight 10-20 %
 faster than no prefetch, 16-32 KB ~5 % faster than 4-8 KB for a block of eight; one vector
-is unchanged. Prefetching the contact data as well made one vector ~10 % slower and was
-dropped."""
+is unchanged. The contact data are not prefetched: that makes one vector ~10 % slower."""
 
 NT_MIN_ROWS = 1 << 19
 """From this many particles on, a one-vector lean step writes q_next and vp_next with
@@ -63,9 +90,6 @@ REC_UL_RE, REC_UL_IM, REC_UT_RE, REC_UT_IM, REC_KE, REC_PE, REC_F2, REC_W = rang
 N_REC_FIELDS = 8
 REC_FIELDS = ("u_l_real", "u_l_imag", "u_t_real", "u_t_imag", "kinetic_energy",
               "potential_energy", "force_squared", "dissipated_energy")
-# Per-chunk partial sums (``part[c, field, b]``).
-_P_UXR, _P_UXI, _P_UYR, _P_UYI, _P_KE, _P_PE, _P_F2, _P_POW = range(8)
-N_PART_FIELDS = 8
 
 
 def n_chunks(n: int) -> int:
@@ -130,25 +154,9 @@ def fourier_block(r0, q, v, kx, ky, fixed, part, out):
 
 # ------------------------------------------------------------- fused integrator steps
 @njit(inline="always", fastmath=False)
-def _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, sx, sy, tx, ty):
-    """(sx, sy, tx, ty) [nb] += the contacts of row i, by ``_acc`` (the row's force is
-    t - s)."""
-    nb = q.shape[2]
-    for e in range(offsets[i], offsets[i + 1]):
-        j = neighbors[e]
-        ex = nx[e]
-        ey = ny[e]
-        ae = a[e]
-        ce = 1.0 + ae
-        for b in range(nb):
-            sx[b], sy[b], tx[b], ty[b] = _acc(ex, ey, ae, ce, q[i, 0, b] - q[j, 0, b],
-                                              q[i, 1, b] - q[j, 1, b],
-                                              sx[b], sy[b], tx[b], ty[b])
-
-
-@njit(inline="always", fastmath=False)
-def _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw):
-    """As ``_contacts_undamped`` with the damping, by ``_acc_damped``; pw [nb] += eta
+def _contacts(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw, damped):
+    """(sx, sy, tx, ty) [nb] += the contacts of row i for every lane of the block, by
+    ``_acc`` (the row's force is t - s), and, if ``damped`` (a literal), pw [nb] += eta
     (n.dv)^2."""
     nb = q.shape[2]
     for e in range(offsets[i], offsets[i + 1]):
@@ -158,15 +166,16 @@ def _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, t
         ae = a[e]
         ce = 1.0 + ae
         for b in range(nb):
-            sx[b], sy[b], tx[b], ty[b], pw[b] = _acc_damped(
-                ex, ey, ae, ce, eta, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b],
-                vp[i, 0, b] - vp[j, 0, b], vp[i, 1, b] - vp[j, 1, b],
-                sx[b], sy[b], tx[b], ty[b], pw[b])
+            dvx = vp[i, 0, b] - vp[j, 0, b] if damped else 0.0
+            dvy = vp[i, 1, b] - vp[j, 1, b] if damped else 0.0
+            sx[b], sy[b], tx[b], ty[b], pw[b] = _acc(
+                ex, ey, ae, ce, eta, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b], dvx, dvy,
+                sx[b], sy[b], tx[b], ty[b], pw[b], damped)
 
 
 @njit(inline="always", fastmath=False)
 def _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe):
-    """pe [nb] += dq.K dq = (n.dq)^2 - a (t.dq)^2 over the contacts of row i (record steps)."""
+    """pe [nb] += dq.K dq (``_energy``) over the contacts of row i (record steps)."""
     nb = q.shape[2]
     for e in range(offsets[i], offsets[i + 1]):
         j = neighbors[e]
@@ -174,11 +183,7 @@ def _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe):
         ey = ny[e]
         ae = a[e]
         for b in range(nb):
-            dqx = q[i, 0, b] - q[j, 0, b]
-            dqy = q[i, 1, b] - q[j, 1, b]
-            ndq = ex * dqx + ey * dqy
-            tdq = ex * dqy - ey * dqx
-            pe[b] += ndq * ndq - ae * tdq * tdq
+            pe[b] += _energy(ex, ey, ae, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b])
 
 
 @njit(inline="always", fastmath=False)
@@ -242,9 +247,9 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
         if pre:
             pass
         elif damped:
-            _contacts_damped(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw)
+            _contacts(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw, True)
         else:
-            _contacts_undamped(i, offsets, neighbors, nx, ny, a, q, sx, sy, tx, ty)
+            _contacts(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw, False)
         if rec:
             _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe)
         for b in range(nb):
@@ -254,23 +259,13 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
             else:
                 ax = tx[b] - sx[b]
                 ay = ty[b] - sy[b]
-            wx = w[i, 0, b]
-            wy = w[i, 1, b]
-            vx = fma(hh, ax, wx)
-            vy = fma(hh, ay, wy)
-            wx = fma(h, ax, wx)
-            wy = fma(h, ay, wy)
-            w[i, 0, b] = wx
-            w[i, 1, b] = wy
+            vx = fma(hh, ax, w[i, 0, b])  # v_p, the synchronised velocity of the records
+            vy = fma(hh, ay, w[i, 1, b])
             qx = q[i, 0, b]
             qy = q[i, 1, b]
-            qn[i, 0, b] = fma(h, wx, qx)
-            qn[i, 1, b] = fma(h, wy, qy)
-            if damped:
-                vpn[i, 0, b] = fma(hh, ax, wx)
-                vpn[i, 1, b] = fma(hh, ay, wy)
-                if not pre:
-                    part[c, _P_POW, b] += 0.5 * pw[b]  # each contact is seen from both sides
+            _finish_lane(i, b, h, damped, qx, qy, ax, ay, q, qn, vpn, w)
+            if damped and not pre:
+                part[c, _P_POW, b] += 0.5 * pw[b]  # each contact is seen from both sides
             if rec:
                 part[c, _P_KE, b] += 0.5 * (vx * vx + vy * vy)
                 part[c, _P_PE, b] += 0.25 * pe[b]
@@ -288,428 +283,6 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
                 snap_q[i, 1, b] = qy
                 snap_v[i, 0, b] = vx
                 snap_v[i, 1, b] = vy
-
-
-@njit(inline="always", fastmath=False)
-def _acc(ex, ey, ae, ce, dqx, dqy, sx, sy, tx, ty):
-    """Add one contact of a row to the sums (sx, sy) = sum_j s_j n_j and (tx, ty) =
-    sum_j a_j dq_j of one lane, with s = (1 + a) n.dq and dq = q_i - q_j.
-
-    The contact block of eqs. A3-A6 is K = n n^T - a t t^T = (1 + a) n n^T - a 1 (n, t
-    orthonormal), so K dq = s n - a dq and the row's force is -(D q)_i = t - s: 10
-    operations per contact and lane with fused multiply-adds, against 17 for the product
-    written with the tangent. Returns the new (sx, sy, tx, ty)."""
-    sn = ce * fma(dqx, ex, dqy * ey)
-    return fma(sn, ex, sx), fma(sn, ey, sy), fma(ae, dqx, tx), fma(ae, dqy, ty)
-
-
-@njit(inline="always", fastmath=False)
-def _acc_damped(ex, ey, ae, ce, eta, dqx, dqy, dvx, dvy, sx, sy, tx, ty, pw):
-    """``_acc`` with the damping of eqs. A8-A11, B dv = eta n (n.dv) with dv = vp_i - vp_j:
-    s = (1 + a) n.dq + eta n.dv, and pw += eta (n.dv)^2 (the contact's dissipated power,
-    counted from both rows). Returns the new (sx, sy, tx, ty, pw)."""
-    dvn = fma(dvx, ex, dvy * ey)
-    edv = eta * dvn
-    sn = fma(ce, fma(dqx, ex, dqy * ey), edv)
-    return (fma(sn, ex, sx), fma(sn, ey, sy), fma(ae, dqx, tx), fma(ae, dqy, ty),
-            fma(edv, dvn, pw))
-
-
-@njit(inline="always", fastmath=False)
-def _finish_lane(i, b, h, damped, qx, qy, fx, fy, q, qn, vpn, w):
-    """The velocity-Verlet update of lane b of row i from its force (fx, fy)."""
-    hh = 0.5 * h
-    wx = fma(h, fx, w[i, 0, b])
-    wy = fma(h, fy, w[i, 1, b])
-    w[i, 0, b] = wx
-    w[i, 1, b] = wy
-    qn[i, 0, b] = fma(h, wx, qx)
-    qn[i, 1, b] = fma(h, wy, qy)
-    if damped:
-        vpn[i, 0, b] = fma(hh, fx, wx)
-        vpn[i, 1, b] = fma(hh, fy, wy)
-
-
-@njit(inline="always", fastmath=False)
-def _row_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
-    """Lane b of row i of a lean step, in scalars (see ``_lean_chunk``)."""
-    damped = eta != 0.0
-    x0 = q[i, 0, b]
-    y0 = q[i, 1, b]
-    sx0 = 0.0
-    sy0 = 0.0
-    tx0 = 0.0
-    ty0 = 0.0
-    lo = np.uint64(offsets[i])
-    hi = np.uint64(offsets[i + 1])
-    if damped:
-        u0 = vp[i, 0, b]
-        v0 = vp[i, 1, b]
-        pw0 = 0.0
-        for e in range(lo, hi):
-            j = np.uint32(neighbors[e])
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            ce = 1.0 + ae
-            sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
-                u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
-        part[c, _P_POW, b] += 0.5 * pw0
-    else:
-        for e in range(lo, hi):
-            j = np.uint32(neighbors[e])
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            ce = 1.0 + ae
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, ce, x0 - q[j, 0, b],
-                                          y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
-
-
-@njit(inline="always", fastmath=False)
-def _row_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
-    """Lanes b..b+3 of row i of a lean step, the row state in scalars: the arithmetic of
-    ``_row_lane1`` per lane, written out for four lanes side by side so that LLVM's SLP
-    vectoriser packs them into SIMD registers (``vv_steps`` is compiled with it on): one
-    pass over a row's contacts then serves four state vectors at the cost of ~1.5.
-    (Written out by hand: helpers that pass 4-tuples make numba's parfor array analysis
-    fail with "Dimension mismatch" once inlined into the parallel ``_vv_steps``.)"""
-    damped = eta != 0.0
-    b1 = b + 1
-    b2 = b + 2
-    b3 = b + 3
-    x0 = q[i, 0, b]
-    x1 = q[i, 0, b1]
-    x2 = q[i, 0, b2]
-    x3 = q[i, 0, b3]
-    y0 = q[i, 1, b]
-    y1 = q[i, 1, b1]
-    y2 = q[i, 1, b2]
-    y3 = q[i, 1, b3]
-    sx0 = sx1 = sx2 = sx3 = 0.0
-    sy0 = sy1 = sy2 = sy3 = 0.0
-    tx0 = tx1 = tx2 = tx3 = 0.0
-    ty0 = ty1 = ty2 = ty3 = 0.0
-    lo = np.uint64(offsets[i])
-    hi = np.uint64(offsets[i + 1])
-    if damped:
-        u0 = vp[i, 0, b]
-        u1 = vp[i, 0, b1]
-        u2 = vp[i, 0, b2]
-        u3 = vp[i, 0, b3]
-        v0 = vp[i, 1, b]
-        v1 = vp[i, 1, b1]
-        v2 = vp[i, 1, b2]
-        v3 = vp[i, 1, b3]
-        pw0 = pw1 = pw2 = pw3 = 0.0
-        for e in range(lo, hi):
-            j = np.uint32(neighbors[e])
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            ce = 1.0 + ae
-            sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
-                u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
-            sx1, sy1, tx1, ty1, pw1 = _acc_damped(
-                ex, ey, ae, ce, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
-                u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
-            sx2, sy2, tx2, ty2, pw2 = _acc_damped(
-                ex, ey, ae, ce, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
-                u2 - vp[j, 0, b2], v2 - vp[j, 1, b2], sx2, sy2, tx2, ty2, pw2)
-            sx3, sy3, tx3, ty3, pw3 = _acc_damped(
-                ex, ey, ae, ce, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
-                u3 - vp[j, 0, b3], v3 - vp[j, 1, b3], sx3, sy3, tx3, ty3, pw3)
-        part[c, _P_POW, b] += 0.5 * pw0
-        part[c, _P_POW, b1] += 0.5 * pw1
-        part[c, _P_POW, b2] += 0.5 * pw2
-        part[c, _P_POW, b3] += 0.5 * pw3
-    else:
-        for e in range(lo, hi):
-            j = np.uint32(neighbors[e])
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            ce = 1.0 + ae
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, ce, x0 - q[j, 0, b],
-                                          y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, ce, x1 - q[j, 0, b1],
-                                          y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
-            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, ce, x2 - q[j, 0, b2],
-                                          y2 - q[j, 1, b2], sx2, sy2, tx2, ty2)
-            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, ce, x3 - q[j, 0, b3],
-                                          y3 - q[j, 1, b3], sx3, sy3, tx3, ty3)
-    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
-    _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
-    _finish_lane(i, b2, h, damped, x2, y2, tx2 - sx2, ty2 - sy2, q, qn, vpn, w)
-    _finish_lane(i, b3, h, damped, x3, y3, tx3 - sx3, ty3 - sy3, q, qn, vpn, w)
-
-
-@njit(inline="always", fastmath=False)
-def _row_lane8(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
-    """``_row_lane4`` for eight lanes b..b+7: one pass over the contacts loads the contact
-    data once for eight state vectors, and the SLP vectoriser packs each quantity into
-    one 512-bit register (AVX-512) or two 256-bit ones. Written out by hand for the reason
-    given in ``_row_lane4``; tested bitwise against the recording kernel like it."""
-    damped = eta != 0.0
-    b1 = b + 1
-    b2 = b + 2
-    b3 = b + 3
-    b4 = b + 4
-    b5 = b + 5
-    b6 = b + 6
-    b7 = b + 7
-    x0 = q[i, 0, b]
-    x1 = q[i, 0, b1]
-    x2 = q[i, 0, b2]
-    x3 = q[i, 0, b3]
-    x4 = q[i, 0, b4]
-    x5 = q[i, 0, b5]
-    x6 = q[i, 0, b6]
-    x7 = q[i, 0, b7]
-    y0 = q[i, 1, b]
-    y1 = q[i, 1, b1]
-    y2 = q[i, 1, b2]
-    y3 = q[i, 1, b3]
-    y4 = q[i, 1, b4]
-    y5 = q[i, 1, b5]
-    y6 = q[i, 1, b6]
-    y7 = q[i, 1, b7]
-    sx0 = sx1 = sx2 = sx3 = sx4 = sx5 = sx6 = sx7 = 0.0
-    sy0 = sy1 = sy2 = sy3 = sy4 = sy5 = sy6 = sy7 = 0.0
-    tx0 = tx1 = tx2 = tx3 = tx4 = tx5 = tx6 = tx7 = 0.0
-    ty0 = ty1 = ty2 = ty3 = ty4 = ty5 = ty6 = ty7 = 0.0
-    lo = np.uint64(offsets[i])
-    hi = np.uint64(offsets[i + 1])
-    if damped:
-        u0 = vp[i, 0, b]
-        u1 = vp[i, 0, b1]
-        u2 = vp[i, 0, b2]
-        u3 = vp[i, 0, b3]
-        u4 = vp[i, 0, b4]
-        u5 = vp[i, 0, b5]
-        u6 = vp[i, 0, b6]
-        u7 = vp[i, 0, b7]
-        v0 = vp[i, 1, b]
-        v1 = vp[i, 1, b1]
-        v2 = vp[i, 1, b2]
-        v3 = vp[i, 1, b3]
-        v4 = vp[i, 1, b4]
-        v5 = vp[i, 1, b5]
-        v6 = vp[i, 1, b6]
-        v7 = vp[i, 1, b7]
-        pw0 = pw1 = pw2 = pw3 = pw4 = pw5 = pw6 = pw7 = 0.0
-        for e in range(lo, hi):
-            j = np.uint32(neighbors[e])
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            ce = 1.0 + ae
-            sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
-                u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
-            sx1, sy1, tx1, ty1, pw1 = _acc_damped(
-                ex, ey, ae, ce, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
-                u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
-            sx2, sy2, tx2, ty2, pw2 = _acc_damped(
-                ex, ey, ae, ce, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2],
-                u2 - vp[j, 0, b2], v2 - vp[j, 1, b2], sx2, sy2, tx2, ty2, pw2)
-            sx3, sy3, tx3, ty3, pw3 = _acc_damped(
-                ex, ey, ae, ce, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3],
-                u3 - vp[j, 0, b3], v3 - vp[j, 1, b3], sx3, sy3, tx3, ty3, pw3)
-            sx4, sy4, tx4, ty4, pw4 = _acc_damped(
-                ex, ey, ae, ce, eta, x4 - q[j, 0, b4], y4 - q[j, 1, b4],
-                u4 - vp[j, 0, b4], v4 - vp[j, 1, b4], sx4, sy4, tx4, ty4, pw4)
-            sx5, sy5, tx5, ty5, pw5 = _acc_damped(
-                ex, ey, ae, ce, eta, x5 - q[j, 0, b5], y5 - q[j, 1, b5],
-                u5 - vp[j, 0, b5], v5 - vp[j, 1, b5], sx5, sy5, tx5, ty5, pw5)
-            sx6, sy6, tx6, ty6, pw6 = _acc_damped(
-                ex, ey, ae, ce, eta, x6 - q[j, 0, b6], y6 - q[j, 1, b6],
-                u6 - vp[j, 0, b6], v6 - vp[j, 1, b6], sx6, sy6, tx6, ty6, pw6)
-            sx7, sy7, tx7, ty7, pw7 = _acc_damped(
-                ex, ey, ae, ce, eta, x7 - q[j, 0, b7], y7 - q[j, 1, b7],
-                u7 - vp[j, 0, b7], v7 - vp[j, 1, b7], sx7, sy7, tx7, ty7, pw7)
-        part[c, _P_POW, b] += 0.5 * pw0
-        part[c, _P_POW, b1] += 0.5 * pw1
-        part[c, _P_POW, b2] += 0.5 * pw2
-        part[c, _P_POW, b3] += 0.5 * pw3
-        part[c, _P_POW, b4] += 0.5 * pw4
-        part[c, _P_POW, b5] += 0.5 * pw5
-        part[c, _P_POW, b6] += 0.5 * pw6
-        part[c, _P_POW, b7] += 0.5 * pw7
-    else:
-        for e in range(lo, hi):
-            j = np.uint32(neighbors[e])
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            ce = 1.0 + ae
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, ce, x0 - q[j, 0, b],
-                                          y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, ce, x1 - q[j, 0, b1],
-                                          y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
-            sx2, sy2, tx2, ty2 = _acc(ex, ey, ae, ce, x2 - q[j, 0, b2],
-                                          y2 - q[j, 1, b2], sx2, sy2, tx2, ty2)
-            sx3, sy3, tx3, ty3 = _acc(ex, ey, ae, ce, x3 - q[j, 0, b3],
-                                          y3 - q[j, 1, b3], sx3, sy3, tx3, ty3)
-            sx4, sy4, tx4, ty4 = _acc(ex, ey, ae, ce, x4 - q[j, 0, b4],
-                                          y4 - q[j, 1, b4], sx4, sy4, tx4, ty4)
-            sx5, sy5, tx5, ty5 = _acc(ex, ey, ae, ce, x5 - q[j, 0, b5],
-                                          y5 - q[j, 1, b5], sx5, sy5, tx5, ty5)
-            sx6, sy6, tx6, ty6 = _acc(ex, ey, ae, ce, x6 - q[j, 0, b6],
-                                          y6 - q[j, 1, b6], sx6, sy6, tx6, ty6)
-            sx7, sy7, tx7, ty7 = _acc(ex, ey, ae, ce, x7 - q[j, 0, b7],
-                                          y7 - q[j, 1, b7], sx7, sy7, tx7, ty7)
-    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
-    _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
-    _finish_lane(i, b2, h, damped, x2, y2, tx2 - sx2, ty2 - sy2, q, qn, vpn, w)
-    _finish_lane(i, b3, h, damped, x3, y3, tx3 - sx3, ty3 - sy3, q, qn, vpn, w)
-    _finish_lane(i, b4, h, damped, x4, y4, tx4 - sx4, ty4 - sy4, q, qn, vpn, w)
-    _finish_lane(i, b5, h, damped, x5, y5, tx5 - sx5, ty5 - sy5, q, qn, vpn, w)
-    _finish_lane(i, b6, h, damped, x6, y6, tx6 - sx6, ty6 - sy6, q, qn, vpn, w)
-    _finish_lane(i, b7, h, damped, x7, y7, tx7 - sx7, ty7 - sy7, q, qn, vpn, w)
-
-
-@njit(inline="always", fastmath=False)
-def _row_lane2(i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c):
-    """Lanes b, b+1 of row i: ``_row_lane4`` for two lanes (blocks of 2, 3, 6, 7 ...),
-    written out in scalars for the same reason (measured: a block of 2 at 2^18 took
-    2.9 ms per step with it, 5.1 ms as two single lanes)."""
-    damped = eta != 0.0
-    b1 = b + 1
-    x0 = q[i, 0, b]
-    x1 = q[i, 0, b1]
-    y0 = q[i, 1, b]
-    y1 = q[i, 1, b1]
-    sx0 = sx1 = 0.0
-    sy0 = sy1 = 0.0
-    tx0 = tx1 = 0.0
-    ty0 = ty1 = 0.0
-    lo = np.uint64(offsets[i])
-    hi = np.uint64(offsets[i + 1])
-    if damped:
-        u0 = vp[i, 0, b]
-        u1 = vp[i, 0, b1]
-        v0 = vp[i, 1, b]
-        v1 = vp[i, 1, b1]
-        pw0 = pw1 = 0.0
-        for e in range(lo, hi):
-            j = np.uint32(neighbors[e])
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            ce = 1.0 + ae
-            sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b],
-                u0 - vp[j, 0, b], v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0)
-            sx1, sy1, tx1, ty1, pw1 = _acc_damped(
-                ex, ey, ae, ce, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1],
-                u1 - vp[j, 0, b1], v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1)
-        part[c, _P_POW, b] += 0.5 * pw0
-        part[c, _P_POW, b1] += 0.5 * pw1
-    else:
-        for e in range(lo, hi):
-            j = np.uint32(neighbors[e])
-            ex = nx[e]
-            ey = ny[e]
-            ae = a[e]
-            ce = 1.0 + ae
-            sx0, sy0, tx0, ty0 = _acc(ex, ey, ae, ce, x0 - q[j, 0, b],
-                                          y0 - q[j, 1, b], sx0, sy0, tx0, ty0)
-            sx1, sy1, tx1, ty1 = _acc(ex, ey, ae, ce, x1 - q[j, 0, b1],
-                                          y1 - q[j, 1, b1], sx1, sy1, tx1, ty1)
-    _finish_lane(i, b, h, damped, x0, y0, tx0 - sx0, ty0 - sy0, q, qn, vpn, w)
-    _finish_lane(i, b1, h, damped, x1, y1, tx1 - sx1, ty1 - sy1, q, qn, vpn, w)
-
-
-SLOTS = 6
-"""``_row_slots1`` walks the first SLOTS contacts of a row in a loop of fixed length."""
-
-
-@njit(inline="always", fastmath=False)
-def _row_slots1(i, offsets, neighbors, nx, ny, a, h, q, qn, w, nt):
-    """An undamped one-vector row (nb = 1, eta = 0) of a lean step: ``_row_lane1`` with the
-    first ``SLOTS`` contacts in a loop of fixed length and the rest, if any, after it.
-
-    The contact count of a row varies (3 to 8 in a jammed packing), so a loop over the
-    row's own contacts ends with a mispredicted branch nearly every row; one vector is
-    too little work per row to hide it. Here slots past the row's end repeat its last
-    contact with the weights a and 1 + a multiplied by 0, which adds exact zeros: the
-    result is the same number as ``_row_lane1``'s (tested bitwise). Measured at N = 2^16-
-    2^21 (BENCHMARKS.md): 15-25 % faster. Damped rows have twice the arithmetic per
-    contact, and there the extra slots cost more than the branch: they keep
-    ``_row_lane1``. q is the [n, 2, 1] array (gathered from flat q the loop was measured
-    4-6 % slower); q_next and w come flat (``_flat``), written by ``_finish_flat1``."""
-    x0 = q[i, 0, 0]
-    y0 = q[i, 1, 0]
-    sx0 = 0.0
-    sy0 = 0.0
-    tx0 = 0.0
-    ty0 = 0.0
-    lo = np.uint64(offsets[i])
-    hi = np.uint64(offsets[i + 1])
-    if hi > lo:
-        for k in range(SLOTS):
-            e = min(lo + np.uint64(k), hi - np.uint64(1))
-            m = 1.0 if lo + np.uint64(k) < hi else 0.0
-            j = np.uint32(neighbors[e])
-            ae = a[e]
-            sx0, sy0, tx0, ty0 = _acc(nx[e], ny[e], ae * m, (1.0 + ae) * m, x0 - q[j, 0, 0],
-                                      y0 - q[j, 1, 0], sx0, sy0, tx0, ty0)
-    for e in range(min(hi, lo + np.uint64(SLOTS)), hi):
-        j = np.uint32(neighbors[e])
-        ae = a[e]
-        ce = 1.0 + ae
-        sx0, sy0, tx0, ty0 = _acc(nx[e], ny[e], ae, ce, x0 - q[j, 0, 0],
-                                  y0 - q[j, 1, 0], sx0, sy0, tx0, ty0)
-    _finish_flat1(i, h, False, x0, y0, tx0 - sx0, ty0 - sy0, qn, qn, w, nt)
-
-
-@njit(inline="always", fastmath=False)
-def _row_damped1(i, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c, nt):
-    """A damped one-vector row (nb = 1): ``_row_lane1`` on the flat state arrays
-    (``_flat``), where row j is at 2 j: the gathers need no multiply by a row stride that
-    the compiler cannot know."""
-    x0 = q[2 * i]
-    y0 = q[2 * i + 1]
-    u0 = vp[2 * i]
-    v0 = vp[2 * i + 1]
-    sx0 = 0.0
-    sy0 = 0.0
-    tx0 = 0.0
-    ty0 = 0.0
-    pw0 = 0.0
-    for e in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
-        j = np.uint32(neighbors[e])
-        ae = a[e]
-        ce = 1.0 + ae
-        sx0, sy0, tx0, ty0, pw0 = _acc_damped(
-            nx[e], ny[e], ae, ce, eta, x0 - q[2 * j], y0 - q[2 * j + 1],
-            u0 - vp[2 * j], v0 - vp[2 * j + 1], sx0, sy0, tx0, ty0, pw0)
-    part[c, _P_POW, 0] += 0.5 * pw0
-    _finish_flat1(i, h, True, x0, y0, tx0 - sx0, ty0 - sy0, qn, vpn, w, nt)
-
-
-@njit(inline="always", fastmath=False)
-def _finish_flat1(i, h, damped, qx, qy, fx, fy, qn, vpn, w, nt):
-    """``_finish_lane`` for one vector on flat state arrays (row i at 2 i)."""
-    hh = 0.5 * h
-    wx = fma(h, fx, w[2 * i])
-    wy = fma(h, fy, w[2 * i + 1])
-    w[2 * i] = wx
-    w[2 * i + 1] = wy
-    if nt:
-        store_nt2(qn, 2 * i, fma(h, wx, qx), fma(h, wy, qy))
-        if damped:
-            store_nt2(vpn, 2 * i, fma(hh, fx, wx), fma(hh, fy, wy))
-    else:
-        qn[2 * i] = fma(h, wx, qx)
-        qn[2 * i + 1] = fma(h, wy, qy)
-        if damped:
-            vpn[2 * i] = fma(hh, fx, wx)
-            vpn[2 * i + 1] = fma(hh, fy, wy)
 
 
 @njit(inline="always")
@@ -748,7 +321,7 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     With the prefetch the loop for a block of eight at 2^21 runs at the speed it has in
     cache, so the arithmetic decides, and one group of eight (512-bit registers where the
     processor has AVX-512) beats two groups of four by 15-25 % (BENCHMARKS.md; without
-    the prefetch the two were measured alike, and the group of eight had been dropped).
+    the prefetch the two measure alike).
     The two cases are separate row loops: with the groups of four placed after a loop of
     groups of eight in one row loop, a block of four ran 40-50 % slower (measured at 2^18;
     the compiled loop changes, not the work).
@@ -848,36 +421,47 @@ def half_buffer() -> np.ndarray:
 
 @njit(inline="always", fastmath=False)
 def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, buf, fout,
-                finish, nt, damped):
+                finish, nt):
     """Forces of Eq. (1) on the rows of block ``hb`` of a one-vector step, from the half
-    list (``half_list``); all state arrays flat (row i at 2 i). ``damped`` is a literal at
-    each call site, so the undamped copy compiles without the damping (vp is not touched).
+    list (``half_list``); all state arrays flat (row i at 2 i).
 
-    A kept contact of rows i < j of the block is evaluated once: its force g on row i is
-    added to i and subtracted from j (Newton's third law; K and B are even in n, and dq,
-    dv, n all change sign from the other side), through a per-thread buffer ``buf`` of the
-    block's rows that row j picks up when its turn comes. A contact to another block adds to
-    row i only (slot m of the buffer takes the other half and is never read). With g = a dq
-    - s n and s = (1 + a) n.dq + eta n.dv this is the force of ``_acc_damped``, summed in
-    another order. The dissipation power eta (n.dv)^2 of a contact counts once (half from
-    each row for a contact between blocks) into ``part[c, _P_POW, 0]`` of its row's chunk
-    (0 undamped).
+    A kept contact of rows i < j of the block is evaluated once: its force g on row i
+    (``_pair_force``) is added to i and subtracted from j (Newton's third law), through a
+    per-thread buffer ``buf`` of the block's rows that row j picks up when its turn comes.
+    A contact to another block adds to row i only (slot m of the buffer takes the other
+    half and is never read). g is the force of ``_acc``, summed in another order. The
+    dissipation power eta (n.dv)^2 of a contact counts once (half from each row for a
+    contact between blocks) into ``part[c, _P_POW, 0]`` of its row's chunk (0 undamped).
 
     ``finish``: do the velocity-Verlet update of the rows (``_finish_flat1``, non-temporal
     stores if ``nt``); else write the forces to ``fout`` [2 n] for ``_vv_chunk``. Reads
     about half the contact data of ``_row_damped1`` and runs ~20 % fewer instructions per
-    row (BENCHMARKS.md, eighth session).
+    row (BENCHMARKS.md).
     """
     n = q.shape[0] // 2
     bt = buf[numba.get_thread_id()]  # this thread's row
     i0 = hb * HALF_BLOCK
     i1 = min(n, i0 + HALF_BLOCK)
-    m = i1 - i0
-    mu = np.uint64(m)
-    for k in range(2 * m + 2):
+    for k in range(2 * (i1 - i0) + 2):
         bt[k] = 0.0
     for c in range(i0 // CHUNK, (i1 + CHUNK - 1) // CHUNK):
         part[c, _P_POW, 0] = 0.0
+    if eta != 0.0:
+        _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, bt, fout,
+                   finish, nt, True)
+    else:
+        _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, bt, fout,
+                   finish, nt, False)
+
+
+@njit(inline="always", fastmath=False)
+def _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, bt, fout,
+               finish, nt, damped):
+    """The rows i0..i1-1 of ``_half_block`` with its zeroed buffer row ``bt``. ``damped``
+    is a literal at each call site, so the undamped copy compiles without the damping
+    (vp is not touched)."""
+    n = q.shape[0] // 2
+    mu = np.uint64(i1 - i0)
     ahead = PREFETCH_BYTES // 16
     for i in range(i0, i1):
         ip = i + ahead
@@ -901,14 +485,10 @@ def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, b
             ae = ha[e]
             dqx = x0 - q[2 * j]
             dqy = y0 - q[2 * j + 1]
-            if damped:
-                dvn = fma(u0 - vp[2 * j], ex, (v0 - vp[2 * j + 1]) * ey)
-                edv = eta * dvn
-                sn = fma(1.0 + ae, fma(dqx, ex, dqy * ey), edv)
-            else:
-                sn = (1.0 + ae) * fma(dqx, ex, dqy * ey)
-            gx = fma(ae, dqx, -(sn * ex))
-            gy = fma(ae, dqy, -(sn * ey))
+            dvx = u0 - vp[2 * j] if damped else 0.0
+            dvy = v0 - vp[2 * j + 1] if damped else 0.0
+            sn, edv, dvn = _contact(ex, ey, 1.0 + ae, eta, dqx, dqy, dvx, dvy, damped)
+            gx, gy = _pair_force(ex, ey, ae, sn, dqx, dqy)
             fx += gx
             fy += gy
             sl = min(np.uint64(np.int64(j) - i0), mu)  # slot m: a row of another block
@@ -986,24 +566,18 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
             vp1 = _flat(vp)
             vpn1 = _flat(vpn)
             w1 = _flat(w)
-            if parallel and damped:
+            if parallel:
                 for hb in prange(nhb):
                     _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
-                                part, hbuf, hforce, lean, nt, True)
-            elif parallel:
-                for hb in prange(nhb):
-                    _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
-                                part, hbuf, hforce, lean, nt, False)
-            elif damped:
-                for hb in range(nhb):
-                    _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
-                                part, hbuf, hforce, lean, nt, True)
+                                part, hbuf, hforce, lean, nt)
             else:
                 for hb in range(nhb):
                     _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
-                                part, hbuf, hforce, lean, nt, False)
+                                part, hbuf, hforce, lean, nt)
             if nt:
                 store_fence()
+        # Lean and record steps in loops of their own: with both in one parallel loop body
+        # the lean rows compile slower (damped blocks of four at 2^18: 10-35 % per step).
         if use_half and lean:
             pass
         elif parallel and lean:
@@ -1061,8 +635,9 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
 
 
 def vv_steps(*args):
-    """``_vv_steps`` (the docstring there) compiled with the SLP vectoriser (``simd.py``),
-    which packs the four lanes of ``_row_lane4`` into SIMD registers."""
+    """``_vv_steps`` (the docstring there) compiled with the SLP vectoriser
+    (``accel.flags.slp_vectorize``), which packs the lanes of the rows of ``_lanes``
+    (``_row_lane2``, ``_row_lane4``, ``_row_lane8``) into SIMD registers."""
     with slp_vectorize():
         return _vv_steps(*args)
 
@@ -1095,3 +670,4 @@ def block_dot(x, y, part, out):
         for c in range(nchunk):
             s += part[c, 0, b]
         out[b] = s
+
