@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib.util
 import sys
-import sys
 from pathlib import Path
 
 import numpy as np
