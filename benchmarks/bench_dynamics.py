@@ -121,7 +121,9 @@ def time_steps(op, packing, nb: int, eps: float, min_time: float, parallel: bool
                repeats: int = 3) -> float:
     """Wall seconds per step of the fused kernel (no record steps): the best of ``repeats``
     timings of ~min_time/repeats seconds each."""
-    modes = as_modes([(1 + (i % 4), "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
+    # nb distinct modes (as_modes refuses repeats): k index 1, 2, ... per four polarisations
+    # x directions; the time of a lean step does not depend on k
+    modes = as_modes([(1 + i // 4, "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
     k, e = mode_block(packing.box, modes)
     r0 = packing.positions[op.active]
     integ = Integrator(op, r0, eps, 0.05, k, False, NumbaBackend(parallel=parallel))

@@ -83,7 +83,7 @@ def _gather(x, j):
 def _contact_pass(tab, q, vp, eta, damped: bool, energy: bool):
     """Contact sums of every row over the ELLPACK table (in CSR order, as numba).
 
-    Returns (fx, fy) [n, nb] = -(D q + B vp) (eqs. A3-A6, A15-A16; damping only if
+    Returns (fx, fy) [n, nb] = -(D q + B vp) (eqs. A3-A6, A16-A17; damping only if
     ``damped``), pw [n, nb] = vp_i . (B vp)_i (the row's share of the dissipation power
     vp.B vp) and pe [n, nb] = sum_e dq.K dq (four times the row's potential energy), the
     last two None when not asked for.
