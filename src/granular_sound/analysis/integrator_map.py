@@ -128,7 +128,7 @@ def map_fit(fit: FitResult, t, c, dt: float, scheme: str = "verlet") -> FitResul
     if not fit.ok:
         return fit
     t = np.asarray(t, dtype=np.float64)
-    step_numbers(t, dt)
     if fit.model == "dho":
         return _refit_dho(fit, t, c, dt, scheme)
+    step_numbers(t, dt)  # the pole map needs the step grid too: refuse what is off it
     return _map_pole(fit, dt, scheme)

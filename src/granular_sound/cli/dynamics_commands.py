@@ -98,6 +98,8 @@ def simulate(
         raise InputError(f"--integrator: {exc}") from None
     if steps_per_period is not None and integrator != "crank-nicolson":
         raise InputError("--steps-per-period: only with --integrator crank-nicolson")
+    if steps_per_period is not None and not steps_per_period >= 4:
+        raise InputError(f"--steps-per-period {steps_per_period!r}: must be a number >= 4")
     check_outputs([("--out", out, "run")], inputs=[packing], overwrite=overwrite or resume,
                   resumable=True)
     if checkpoint_interval < 0:
