@@ -6,9 +6,11 @@ For each N (a jammed packing tiled to 2^log2n disks, as bench_dynamics makes the
 block size nb, it times in one run: the SuperLU factorisation of S = I + hB/2 + h^2 D/4
 and its peak memory (the factor's bytes), one implicit step, and one explicit fused step.
 It then prices the lowest wave index of a study block (t_max = 8 transverse periods at
-v_T = 0.3, eps = 0.2): Verlet at the study's step (dt = 0.0707) against Crank-Nicolson at
-``--steps-per-period`` steps per period of the longitudinal mode (v_L = 1), factorisation
-included. Only ratios within one run are meaningful on a shared machine.
+v_T = 0.3): Verlet at the study's step (``study.tasks.block_steps``: 120 steps per L period,
+at most 0.4 of the stability limit of the bounds lambda_max(D) <= 8, lambda_max(B) <= 8 eps)
+against Crank-Nicolson at ``--steps-per-period`` steps per period of the longitudinal mode
+(v_L = 1), recording every step, factorisation included. Only ratios within one run are
+meaningful on a shared machine.
 """
 
 from __future__ import annotations
@@ -20,13 +22,14 @@ from pathlib import Path
 
 from bench_dynamics import get_packing, time_steps
 
-from granular_sound.dynamics.implicit import CrankNicolson
+from granular_sound.dynamics.implicit import STEPS_PER_PERIOD, CrankNicolson
+from granular_sound.dynamics.simulation import accurate_verlet_timestep, stability_limit
 from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_block
 from granular_sound.jamming.packing import analyse
 from granular_sound.operators.contact_operator import build_operator
 
 V_L, V_T = 1.0, 0.3  # continuum speeds at phi = 0.9 (d0/t0), for the pricing only
-EXPLICIT_DT = 0.0707  # the study's Verlet step at eps <= 0.2 (lambda_max bound 8)
+LAMBDA_BOUND = 8.0  # the study's bound on lambda_max(D) (study.tasks.LAMBDA_BOUND)
 
 
 def main() -> None:
@@ -34,7 +37,7 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[14, 16], help="log2 N")
     ap.add_argument("--blocks", type=int, nargs="+", default=[1, 4])
     ap.add_argument("--eps", type=float, default=0.2)
-    ap.add_argument("--steps-per-period", type=float, default=40.0)
+    ap.add_argument("--steps-per-period", type=float, default=float(STEPS_PER_PERIOD))
     ap.add_argument("--base-n", type=int, default=4096)
     ap.add_argument("--cache", type=Path, default=Path(__file__).parent / ".cache")
     ap.add_argument("--min-time", type=float, default=2.0, help="seconds per explicit timing")
@@ -57,7 +60,9 @@ def main() -> None:
         k_min = 2 * math.pi / lx
         t_max = 8 * 2 * math.pi / (V_T * k_min)
         dt_cn = 2 * math.pi / (V_L * k_min) / args.steps_per_period
-        n_verlet = math.ceil(t_max / EXPLICIT_DT)
+        dt_verlet = accurate_verlet_timestep(
+            stability_limit(LAMBDA_BOUND, args.eps * LAMBDA_BOUND), V_L * k_min)
+        n_verlet = math.ceil(t_max / dt_verlet)
         n_cn = math.ceil(t_max / dt_cn)
         for nb in args.blocks:
             modes = as_modes([(1, "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
@@ -71,7 +76,7 @@ def main() -> None:
                          + lu.U.indices.nbytes) / 2**20 if hasattr(lu, "L") else float("nan"))
             n_probe = 20
             t0 = time.perf_counter()
-            cn.run(v0, n_probe, n_probe)
+            cn.run(v0, n_probe, 1)  # a record every step, as the study's implicit blocks
             t_imp = (time.perf_counter() - t0) / n_probe
             t_exp = time_steps(op, packing, nb, args.eps, args.min_time, parallel=True)
             cost_v = n_verlet * t_exp

@@ -9,6 +9,7 @@ problem. Every failure is one line "error: ..." with exit status 2.
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -244,7 +245,10 @@ def test_t_max_is_honoured_exactly(packing_file, tmp_path, capsys):
     ds = open_run(out)
     assert ds.time.values[-1] == pytest.approx(5.0, abs=1e-12)
     assert ds.attrs["t_max"] == pytest.approx(5.0, abs=1e-12)
-    assert "fitted to t_max" in err and ds.attrs["dt"] <= ds.attrs["dt_default"]
+    assert "fitted to t_max" in err and ds.attrs["dt_rule"].startswith("accuracy")
+    omega_c = ds.attrs["carried_frequency"]
+    assert ds.attrs["dt"] <= min(2 * math.pi / (120 * omega_c), 0.4 * ds.attrs["dt_limit"])
+    assert ds.attrs["frequency_error_raw"] == pytest.approx((omega_c * ds.attrs["dt"]) ** 2 / 24)
     # a given step that does not divide t_max: refused with the nearest accepted values
     out2 = tmp_path / "r2.nc"
     code, _, err = cli([*base, "--t-max", "5", "--dt", "0.08", "--out", out2], capsys)

@@ -20,8 +20,10 @@ import pytest
 import xarray as xr
 
 from granular_sound.cli.main import main as cli_main
+from granular_sound.dynamics.implicit import carried_frequency
 from granular_sound.dynamics.simulation import (
     Integrator,
+    accurate_verlet_timestep,
     default_timestep,
     estimate_bounds,
     open_run,
@@ -156,15 +158,23 @@ def test_ref1024_vafs(ref1024, eps):
 
 # ----------------------------------------------------------------- conservation laws
 def test_energy_conservation_at_eps0(packing256):
-    """1e5 steps at the default dt: the shadow energy is exact, E only oscillates."""
+    """1e5 steps at the default dt (chosen by accuracy, here bounded by half the stability
+    limit): the shadow energy is exact, E only oscillates."""
     p, st = packing256
     modes = [(1, "L", "x"), (3, "T", "y")]
-    bounds = estimate_bounds(build_operator(p, st), 0.0)
-    dt, omega_max = bounds.dt_default, bounds.omega_max
-    assert dt == default_timestep(omega_max**2, 0.0)
-    assert 0.099 * 2 / omega_max < dt <= 0.1 * 2 / omega_max
+    op = build_operator(p, st, reorder=True)
+    bounds = estimate_bounds(op, 0.0)
+    omega_max = bounds.omega_max
+    assert bounds.dt_default == default_timestep(omega_max**2, 0.0)
+    assert 0.099 * 2 / omega_max < bounds.dt_default <= 0.1 * 2 / omega_max
+    k, pol = mode_block(p.box, as_modes(modes))
+    omega_c = carried_frequency(op, initial_velocities(p.positions[op.active], k, pol, 1.0))
+    dt = accurate_verlet_timestep(bounds.dt_limit, omega_c)
+    # 120 steps per carried period, at most 0.4 of the stability limit (3 digits, rounded down)
+    bound = min(2 * math.pi / (120 * omega_c), 0.4 * bounds.dt_limit)
+    assert 0.99 * bound < dt <= bound
     ds = simulate(p, st, 0.0, modes, t_max=1e5 * dt, sample_every=100, progress=False)
-    assert ds.attrs["dt"] == dt
+    assert ds.attrs["dt"] == pytest.approx(dt, rel=1e-12)
     assert ds.attrs["n_steps"] == 100_000
     e = (ds.kinetic_energy + ds.potential_energy).values
     shadow = ds.shadow_energy.values

@@ -181,3 +181,161 @@ def test_cli_moduli_refuses_unbalanced_packing(tmp_path, disordered, capsys):
     assert "max |F|/m = " in err and err.count("\n") == 1
     assert main(["moduli", str(src), "--json", "--relax"]) == 0
     assert json.loads(capsys.readouterr().out)["relaxed"] is True
+
+
+# ------------------------------------------------------------- tangential springs, rotations
+KT = 0.7
+
+
+def test_zero_kt_is_the_frictionless_moduli_and_small_kt_is_continuous(disordered):
+    p, st, m = disordered
+    m0 = moduli(p, st, method="direct", kt=0.0)
+    assert m0.keys() == m.keys()
+    assert all(m0[k] == m[k] for k in m if k != "solve_time")
+    # the 3n x 3n solve (rotations relaxing, D_theta,theta ~ k_t) joins k_t = 0 smoothly
+    tiny = moduli(p, st, method="direct", kt=1e-10)
+    assert tiny["kt"] == 1e-10 and tiny["lever"] == "contact" and tiny["residual"] < 1e-10
+    a0, a1 = _tensor(m), _tensor(tiny)
+    assert np.abs(a1 - a0).max() < 1e-7 * np.abs(a0).max()
+    assert 0 < tiny["shear_modulus"] - m["shear_modulus"] < 1e-7
+
+
+def test_crystal_with_rotations_against_its_closed_form(crystal):
+    p, m0 = crystal
+    res = displacement_gradient_tensor(p, kt=KT)
+    plain = displacement_gradient_tensor(p)
+    # tangential springs add (sqrt(3)/4) k_t (d_ac d_bd + R_ad R_cb - R_ab R_cd)
+    d, rot = np.eye(2), np.array([[0.0, -1.0], [1.0, 0.0]])
+    extra = np.sqrt(3) / 4 * KT * (np.einsum("ac,bd->abcd", d, d)
+                                   + np.einsum("ad,cb->abcd", rot, rot)
+                                   - np.einsum("ab,cd->abcd", rot, rot))
+    assert np.abs(res["A"] - plain["A"] - extra).max() < 1e-12
+    assert np.einsum("ab,abcd,cd", rot, extra, rot) == 0.0  # a rigid rotation costs nothing
+    # the relaxation: no translation (inversion symmetry), every disk turns by
+    # w = (H_yx - H_xy)/2 (columns H_xx, H_xy, H_yx, H_yy)
+    q = res["relaxation"].reshape(p.n, 3, 4)
+    assert np.abs(q[:, :2]).max() < 1e-12
+    assert np.abs(q[:, 2] - np.array([0.0, -0.5, 0.5, 0.0])).max() < 1e-12
+    m = moduli(p, kt=KT)
+    assert m["shear_modulus"] - m0["shear_modulus"] == pytest.approx(np.sqrt(3) / 4 * KT,
+                                                                     rel=1e-12)
+    assert m["bulk_modulus"] == pytest.approx(m0["bulk_modulus"], rel=1e-13)
+    for pol in ("l", "t"):
+        for axis in ("x", "y"):
+            v2 = m0[f"v_{pol}_{axis}"] ** 2 + np.sqrt(3) / 4 * KT / m["density"]
+            assert m[f"v_{pol}_{axis}"] ** 2 == pytest.approx(v2, rel=1e-12)
+
+
+def test_crystal_speeds_with_rotations_equal_the_bloch_slopes(crystal):
+    # the acoustic branches of the 3x3 Bloch matrix M^-1/2 D(k) M^-1/2 at small k
+    from test_frictional import _bloch
+
+    p, _ = crystal
+    m = moduli(p, kt=KT)
+    s = np.diag([1.0, 1.0, 1.0 / np.sqrt(1.0 / 8)])  # I = m (d/2)^2 / 2, d = 1
+    k = 1e-3
+    for axis, kv in (("x", np.array([k, 0.0])), ("y", np.array([0.0, k]))):
+        dk, _ = _bloch(kv, SPACING, 1.0, KT, 0.0, 0.0)
+        lam, vec = np.linalg.eigh(s @ dk @ s)
+        along = 0 if axis == "x" else 1
+        pol = {int(np.argmax(np.abs(vec[along, :2]))): "l",
+               int(np.argmax(np.abs(vec[1 - along, :2]))): "t"}
+        for col, name in pol.items():
+            assert m[f"v_{name}_{axis}"] == pytest.approx(np.sqrt(lam[col]) / k, rel=1e-6)
+        # the third branch is the optical rotation, omega_R^2 ~ 12 k_t l^2 / I
+        assert lam[2] == pytest.approx(24 * KT * SPACING**2, rel=1e-5)
+
+
+def _strained_energy(p: Packing, st, h: np.ndarray, kt: float, rotate: bool = True) -> float:
+    """min over u, theta of the energy after u_i = H r_i + u~_i (periodic images deformed
+    alike): the exact normal energy of the contacts plus k_t delta_t^2/2, delta_t the
+    tangential displacement at the contact point (first order; the tangential forces vanish
+    in the reference state). L-BFGS with the analytic gradient."""
+    import scipy.optimize
+
+    c = st.contacts
+    keep = ~st.rattlers[c.i] & ~st.rattlers[c.j]
+    i, j, nrm = c.i[keep], c.j[keep], c.normal[keep]
+    rij = nrm * c.distance[keep][:, None]
+    t = np.column_stack([-nrm[:, 1], nrm[:, 0]])
+    rad = 0.5 * p.diameters
+    li, lj = rad[i] - 0.5 * c.overlap[keep], rad[j] - 0.5 * c.overlap[keep]
+    sig = rad[i] + rad[j]
+    strained = rij @ (np.eye(2) + h).T
+    n = p.n
+
+    def energy(x):
+        u = x[:2 * n].reshape(n, 2)
+        th = x[2 * n:] if rotate else np.zeros(n)
+        d = strained + u[i] - u[j]
+        r = np.sqrt((d * d).sum(1))
+        ov = sig - r
+        s = ((d - rij) * t).sum(1) - li * th[i] - lj * th[j]
+        g = (-ov / r)[:, None] * d + (kt * s)[:, None] * t
+        gu = np.zeros((n, 2))
+        np.add.at(gu, i, g)
+        np.add.at(gu, j, -g)
+        gt = np.zeros(n)
+        if rotate:
+            np.add.at(gt, i, -kt * s * li)
+            np.add.at(gt, j, -kt * s * lj)
+        return 0.5 * np.sum(ov**2) + 0.5 * kt * np.sum(s**2), np.concatenate([gu.ravel(), gt])
+
+    res = scipy.optimize.minimize(energy, np.zeros(3 * n), jac=True, method="L-BFGS-B",
+                                  options=dict(maxiter=10**5, maxcor=50, ftol=1e-20, gtol=1e-13))
+    assert np.abs(res.jac).max() < 1e-8
+    return float(res.fun)
+
+
+def test_shear_modulus_with_rotations_by_finite_strains():
+    p = make_packing(128, seed=3, tolerance=1e-12)
+    st = analyse(p)
+    m = moduli(p, st, method="direct", kt=KT)
+    a = _tensor(m)
+    vol = p.box.area
+    e0 = _strained_energy(p, st, np.zeros((2, 2)), KT)
+    g = 1e-4
+
+    def curvature(h, rotate=True):
+        e = [_strained_energy(p, st, s * g * h, KT, rotate) for s in (1, -1)]
+        return (sum(e) - 2 * e0) / (vol * g**2)
+
+    simple_xy = np.array([[0.0, 1.0], [0.0, 0.0]])
+    simple_yx = simple_xy.T
+    pure = np.diag([1.0, -1.0])
+    rot = simple_yx - simple_xy
+    fd = {}
+    for name, h in (("xy", simple_xy), ("yx", simple_yx), ("pure", pure), ("rot", rot)):
+        fd[name] = curvature(h)
+        assert fd[name] == pytest.approx(np.einsum("ab,abcd,cd", h, a, h), rel=1e-6), name
+    # G = (C_xxxx + C_yyyy - 2 C_xxyy)/8 + (C_xyxy + C_yxyx)/4, C = A - d_ac sigma_bd
+    tr = m["sigma_xx"] + m["sigma_yy"]
+    shear = (fd["pure"] - tr) / 8 + (fd["xy"] + fd["yx"] - tr) / 4
+    assert shear == pytest.approx(m["shear_modulus"], rel=1e-6)
+    # the rotations relax: with theta held at 0 simple shear is stiffer by far
+    assert curvature(simple_xy, rotate=False) > 1.5 * fd["xy"]
+    assert m["shear_modulus"] > 2 * moduli(p, st, method="direct")["shear_modulus"]
+
+
+def test_iterative_solve_with_rotations(disordered):
+    p, st, _ = disordered
+    direct = moduli(p, st, method="direct", kt=KT)
+    amg = moduli(p, st, method="iterative", kt=KT)
+    assert amg["method"] == "iterative" and amg["residual"] < 1e-8
+    for key in ("shear_modulus", "bulk_modulus", "v_l", "v_t", "A_xyxy", "A_yxyx"):
+        assert amg[key] == pytest.approx(direct[key], rel=1e-9), key
+
+
+def test_cli_moduli_with_rotations(tmp_path, disordered, capsys):
+    p, st, _ = disordered
+    src = tmp_path / "p.xyz"
+    write_xyz(src, p)
+    assert main(["moduli", str(src), "--json", "--method", "direct", "--kt", "0.7"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    ref = moduli(p, st, method="direct", kt=0.7)
+    assert out["kt"] == 0.7 and out["shear_modulus"] == pytest.approx(ref["shear_modulus"],
+                                                                      rel=1e-12)
+    for bad in ("-0.5", "nan", "inf"):
+        assert main(["moduli", str(src), "--json", "--kt", bad]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error:") and "--kt" in err and err.count("\n") == 1

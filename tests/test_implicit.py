@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import importlib.util
 
+import math
+
 import numpy as np
 import pytest
 
@@ -119,14 +121,18 @@ from granular_sound.dynamics.implicit import accurate_timestep, carried_frequenc
 
 
 def test_simulate_with_crank_nicolson_end_to_end(crystal, tmp_path):
-    # the default implicit step on the crystal (40 steps per period of the L mode),
+    # the default implicit step on the crystal (60 steps per period of the L mode),
     # analysed: the mapped dho fit is the exact mode; resume after a stop is bitwise
     p, st = crystal
     eps = 0.2
     out = tmp_path / "cn.nc"
     ds = simulate(p, st, eps, [(1, "L", "x"), (1, "T", "x")], t_max=300.0, out=out,
                   fixed_positions=True, progress=False, integrator="crank-nicolson")
-    assert ds.attrs["scheme"] == "crank-nicolson" and ds.attrs["dt"] > 0.3  # explicit: 0.08
+    assert ds.attrs["scheme"] == "crank-nicolson"
+    # 60 steps per carried period (shortened by < 1 % to end on t_max); explicit: 0.08
+    assert ds.attrs["dt"] == pytest.approx(
+        2 * math.pi / (60 * ds.attrs["carried_frequency"]), rel=1e-2)
+    assert ds.attrs["dt"] > 0.2
     an, _ = analyze_runs([out], model="dho")
     k = float(an.k.values[0])
     for ip, pol in enumerate(an.pol.values):
@@ -160,8 +166,8 @@ def test_the_default_implicit_step_follows_the_carried_frequency(crystal):
     omega_c = carried_frequency(op, initial_velocities(r0, k, pol, 1.0))
     exact, _ = crystal_mode(k[0], "L", 0.0, SPACING)
     assert omega_c == pytest.approx(exact, rel=1e-9)  # a crystal's wave is one mode
-    assert accurate_timestep(omega_c) == pytest.approx(2 * np.pi / (40 * exact), rel=1e-2)
-    assert accurate_timestep(omega_c) <= 2 * np.pi / (40 * exact)
+    assert accurate_timestep(omega_c) == pytest.approx(2 * np.pi / (60 * exact), rel=1e-2)
+    assert accurate_timestep(omega_c) <= 2 * np.pi / (60 * exact)
 
 
 def test_cli_refuses_an_unknown_integrator(tmp_path, capsys):

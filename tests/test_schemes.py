@@ -176,3 +176,49 @@ def test_analysis_of_the_crystal_at_the_default_step(tmp_path, model):
     ds_raw, _ = analyze_runs([out], model=model, integrator_map=False)
     assert (ds_raw.fit_map.values == "none").all()
     np.testing.assert_array_equal(ds_raw.fit_omega.values, ds.fit_omega_raw.values)
+
+
+# ----------------------------------------------------------------- the spectra's axis
+@pytest.mark.parametrize("scheme", ["verlet", "crank-nicolson"])
+@pytest.mark.parametrize("omega", [0.3, 1.2, 1.9])
+def test_frequency_map_inverts_the_undamped_poles(scheme, omega):
+    from granular_sound.analysis.integrator_map import frequency_map
+
+    h = 0.9
+    omega_d, gamma_d = discrete_rates(h, omega * omega, 0.0, scheme)
+    assert gamma_d == pytest.approx(0.0, abs=1e-12)
+    assert abs(omega_d - omega) > 1e-3 * omega  # the scheme moves the line
+    assert frequency_map(omega_d, h, scheme) == pytest.approx(omega, rel=1e-12)
+
+
+@pytest.mark.parametrize("scheme", ["verlet", "crank-nicolson"])
+def test_mapped_spectrum_puts_the_line_at_the_true_frequency(scheme):
+    """A long undamped record of the scheme's own mode: the raw peak sits at Omega', many
+    grid spacings from Omega; the mapped one within one spacing of Omega, and the
+    integrated power is kept."""
+    from granular_sound.analysis.correlations import power_spectrum
+    from granular_sound.analysis.integrator_map import map_spectrum
+
+    h, omega = 0.5, 1.5
+    omega_d, _ = discrete_rates(h, omega * omega, 0.0, scheme)
+    t = h * np.arange(40000)
+    u = np.exp(-1j * omega_d * t)[None, :] * (1 + 0.1j)
+    sp = power_spectrum(u, h)
+    mapped = map_spectrum(sp.omega, sp.power, h, scheme)
+    raw_peak = sp.omega[np.argmax(sp.power)]
+    peak = sp.omega[np.nanargmax(mapped)]
+    assert abs(raw_peak - omega) > 20 * sp.d_omega
+    assert abs(peak - omega) <= sp.d_omega
+    keep = np.isfinite(mapped)
+    total_raw = np.trapezoid(sp.power, sp.omega)
+    total = np.trapezoid(mapped[keep], sp.omega[keep])
+    assert total == pytest.approx(total_raw, rel=2e-2)
+
+
+def test_mapped_spectrum_refuses_a_bad_step():
+    from granular_sound.analysis.integrator_map import map_spectrum
+
+    with pytest.raises(InputError, match="dt"):
+        map_spectrum(np.linspace(0, 1, 5), np.ones(5), 0.0, "verlet")
+    with pytest.raises(InputError, match="scheme|integrator"):
+        map_spectrum(np.linspace(0, 1, 5), np.ones(5), 0.1, "euler")

@@ -49,10 +49,39 @@ def test_claims_this_n_cannot_resolve_are_not_resolved(tiny):
         if not c["resolvable"].startswith("yes"):
             assert c["verdict"] == "not resolved", c
     report = (root / "report.md").read_text()
-    for line in report.splitlines():
+    table = report.split("## Verdicts")[1].split("\n\n")[1].splitlines()[2:]
+    assert len(table) == len(rows)
+    for line in table:
         cells = [x.strip() for x in line.strip("|").split("|")]
-        if len(cells) == 5 and cells[4].startswith(("no", "partly", "k range", "needs")):
-            assert cells[3] == "not resolved", line
+        assert len(cells) == 6, line
+        if cells[5].startswith(("no", "partly", "k range", "needs")):
+            assert cells[4] == "not resolved", line
+
+
+def test_every_verdict_carries_value_error_and_tolerance(tiny):
+    """summary.json: per claim the decisive value, its standard error over the two samples
+    (or the fit's, named), the expectation and the tolerance; every check likewise."""
+    _, root, _ = tiny
+    claims = json.loads((root / "summary.json").read_text())["claims"]
+    assert len(claims) == 14
+    for c in claims:
+        for key in ("value", "stderr", "stderr_method", "n_samples", "expected", "tolerance",
+                    "criterion", "verdict", "checks"):
+            assert key in c, (key, c["claim"])
+        assert c["n_samples"] == 2
+        for x in c["checks"]:
+            errs = [x[e] for e in ("stderr_samples", "stderr_fit", "stderr_regression")
+                    if x[e] is not None]
+            if errs:
+                assert x["stderr"] == max(errs)
+            if x["verdict"] in ("reproduced", "not reproduced") and x["rule"] != "info":
+                assert x["tolerance"] is not None
+    assert any(x["stderr_samples"] is not None for c in claims for x in c["checks"])
+    # two samples: the standard error of v(0) is |v_1 - v_2| / 2
+    s = json.loads((root / "summary.json").read_text())
+    v = [json.loads((root / "samples" / f"s{i}" / "moduli.json").read_text())["v_l"]
+         for i in range(2)]
+    assert s["v_l0_stderr"] == pytest.approx(abs(v[0] - v[1]) / 2, rel=1e-9)
 
 
 def test_longitudinal_faster_than_transverse(tiny):

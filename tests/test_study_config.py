@@ -90,4 +90,10 @@ def test_auto_integrator_takes_the_implicit_step_only_where_it_pays():
     assert block_steps(cfg, 0.2, 40000.0, 1.0, 1400.0)[2] == "verlet"
     cfg = preset("tiny").to_dict() | {"integrator": "crank-nicolson"}
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 100.0)
-    assert (dt, every, scheme) == (2.5, 1, "crank-nicolson")  # 40 steps per L period
+    assert (dt, every, scheme) == (1.66, 1, "crank-nicolson")  # 60 steps per L period
+    # Verlet at the same block: 120 steps per L period (0.833), under 0.4 dt_lim (0.165)
+    cfg["integrator"] = "verlet"
+    dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 100.0)
+    assert (dt, every, scheme) == (0.164, 3, "verlet")
+    dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 10.0)  # 12 steps per t0: accuracy
+    assert (dt, every, scheme) == (0.0833, 6, "verlet")

@@ -28,7 +28,8 @@ Pipeline of :func:`analyze_runs` (paper Sec. III):
    :func:`granular_sound.fitting.fit_vaf`), then mapped from the integrator's discrete
    dynamics back to Eq. (1) (:mod:`granular_sound.analysis.integrator_map`: exact for one
    mode; ``fit_map`` says how, ``fit_omega_raw``/``fit_gamma_raw`` keep the raw fit; off
-   with ``integrator_map=False``); phase speed Omega/k, pi Gamma/Omega, Gamma/Omega^3.
+   with ``integrator_map=False``), and the spectrum's frequency axis likewise
+   (``spectrum_map``); phase speed Omega/k, pi Gamma/Omega, Gamma/Omega^3.
 4. Per (eps, pol): the IR limit k_IR, Omega_IR of Eq. (8) from the ok fits.
 
 Common axes. ``time`` is the shared grid when all runs have one, else the sorted union of
@@ -44,7 +45,8 @@ Dataset (dims ``eps``, ``pol``, ``k``, ``time``, ``omega``):
   ``spectrum_d_omega``, ``spectrum_nyquist`` [eps, pol, k]; ``spectrum`` [eps, pol, k, omega];
 - ``fit_omega``, ``fit_gamma``, ``fit_omega_err``, ``fit_gamma_err``, ``fit_corr``,
   ``fit_chi2``, ``fit_rms``, ``fit_n_points``, ``fit_t_min``, ``fit_t_max``, ``fit_ok``,
-  ``fit_reason``, ``fit_omega_raw``, ``fit_gamma_raw``, ``fit_map``, ``phase_speed``,
+  ``fit_reason``, ``fit_omega_raw``, ``fit_gamma_raw``, ``fit_map``, ``spectrum_map``,
+  ``phase_speed``,
   ``ir_ratio``, ``gamma_over_omega3`` [eps, pol, k];
 - ``k_ir``, ``omega_ir``, ``ir_bracketed``, ``ir_k_lo``, ``ir_k_hi``, ``ir_ratio_lo``,
   ``ir_ratio_hi``, ``ir_reason`` [eps, pol].
@@ -59,6 +61,7 @@ Units: k in 1/d0, t in t0, omega, Omega, Gamma in 1/t0, v in d0/t0.
 from __future__ import annotations
 
 import contextvars
+import dataclasses
 import math
 import os
 import warnings
@@ -78,7 +81,7 @@ from granular_sound.analysis.fitting import (
     ir_ratio,
     phase_speed,
 )
-from granular_sound.analysis.integrator_map import map_fit, map_pole, run_scheme
+from granular_sound.analysis.integrator_map import map_fit, map_pole, map_spectrum, run_scheme
 from granular_sound.dynamics.run_format import RUN_FORMAT
 from granular_sound.errors import GranularSoundWarning, InputError
 from granular_sound.io.atomic import atomic_path, check_output
@@ -141,8 +144,10 @@ class RunRecord:
     ----------
     path : file path; attrs : global attributes (plain Python values).
     time : ``[n_time]`` (t0); k, kx, ky : ``[n_mode]`` (1/d0); k_index : ``[n_mode, 2]``.
-    pol, direction : ``[n_mode]`` str ("L"/"T", "x"/"y").
+    pol, direction : ``[n_mode]`` str ("L"/"T"/"R", "x"/"y").
     u_l, u_t : ``[n_mode, n_time]`` complex u_dot(k, t).k_hat and u_dot(k, t).t_hat (d0/t0).
+    u_r : ``[n_mode, n_time]`` complex sum_i theta_dot_i exp(-i k.r_i) (rad/t0) of a run with
+        rotations (``dynamics.rotations``), else None.
     """
 
     path: str
@@ -156,9 +161,13 @@ class RunRecord:
     direction: np.ndarray
     u_l: np.ndarray
     u_t: np.ndarray
+    u_r: np.ndarray | None = None
 
     def member(self, mode: int) -> np.ndarray:
-        """The series of mode ``mode`` that its polarisation selects (u_l for L, u_t for T)."""
+        """The series of mode ``mode`` that its polarisation selects (u_l for L, u_t for T,
+        u_r for R)."""
+        if self.pol[mode] == "R":
+            return self.u_r[mode]
         return self.u_l[mode] if self.pol[mode] == "L" else self.u_t[mode]
 
 
@@ -251,9 +260,17 @@ def read_run(path) -> RunRecord:
             "accepted: t_n = n * dt * sample_every"
         )
     pol = np.asarray([str(plain(p)) for p in ds["pol"].values])
-    bad_pol = sorted(set(pol) - {"L", "T"})
+    bad_pol = sorted(set(pol) - {"L", "T", "R"})
     if bad_pol:
-        raise InputError(f"run file {path} has pol = {bad_pol[0]!r}; accepted: 'L' or 'T'")
+        raise InputError(f"run file {path} has pol = {bad_pol[0]!r}; accepted: 'L', 'T' or "
+                         "'R' (rotational, runs with rotations)")
+    u_r = None
+    if "u_r_real" in ds.variables and "u_r_imag" in ds.variables:
+        u_r = ds["u_r_real"].values + 1j * ds["u_r_imag"].values
+    elif "R" in pol:
+        raise InputError(f"run file {path} has pol = 'R' but no rotational records (u_r_real, "
+                         "u_r_imag): a frictionless run has no rotational degrees of freedom; "
+                         "accepted: 'L' or 'T' there, 'R' in runs with rotations")
     u_l = ds["u_l_real"].values + 1j * ds["u_l_imag"].values
     u_t = ds["u_t_real"].values + 1j * ds["u_t_imag"].values
     for var in _SERIES_VARS:
@@ -275,6 +292,7 @@ def read_run(path) -> RunRecord:
         direction=np.asarray([str(plain(d)) for d in ds["direction"].values]),
         u_l=u_l,
         u_t=u_t,
+        u_r=u_r,
     )
     for m in range(rec.k.size):
         if abs(rec.member(m)[0]) == 0.0:
@@ -307,6 +325,13 @@ def check_compatible(runs: list[RunRecord]) -> None:
         raise InputError("no run files given; accepted: one or more run files")
     ref = runs[0]
     for run in runs[1:]:
+        for key in ("kt", "etat"):  # runs with rotations (dynamics.rotations); absent: 0
+            a, b = ref.attrs.get(key, 0.0), run.attrs.get(key, 0.0)
+            if not _same(a, b):
+                raise InputError(
+                    f"runs differ in {key}: {key} = {a!r} in {ref.path} but {b!r} in "
+                    f"{run.path} (a run with rotations cannot join frictionless ones or "
+                    f"another {key}); accepted: the same {key} for all runs")
         for key in MATCHING_ATTRS:
             if not _same(run.attrs[key], ref.attrs[key]):
                 raise InputError(
@@ -427,6 +452,17 @@ def _mapped(res, t_g, c, runs: list[RunRecord], members) -> tuple:
         except InputError:
             pass
     return map_pole(res, dt, scheme), "pole"
+
+
+def _mapped_spectrum(sp, runs: list[RunRecord], members) -> tuple:
+    """(group spectrum with its frequency axis mapped to Eq. (1), how): "axis" when every
+    member shares one scheme and step (``integrator_map.map_spectrum``), else unmapped."""
+    schemes = {run_scheme(runs[r].attrs) for r, _ in members}
+    dts = [float(runs[r].attrs["dt"]) for r, _ in members]
+    if len(schemes) != 1 or None in schemes or max(dts) - min(dts) > 1e-12 * max(dts):
+        return sp, "none"
+    power = map_spectrum(sp.omega, sp.power, dts[0], schemes.pop())
+    return dataclasses.replace(sp, power=power), "axis"
 
 
 def _union_time(grids: list[np.ndarray]) -> np.ndarray:
@@ -641,6 +677,7 @@ def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, win
     fit = {f: np.full(shape, np.nan) for f in fields}
     fit_raw = {f: np.full(shape, np.nan) for f in ("omega", "gamma")}
     fit_map = np.full(shape, "none", dtype=object)
+    spectrum_map = np.full(shape, "none", dtype=object)
     fit_n = np.zeros(shape, dtype=np.int64)
     fit_ok = np.zeros(shape, dtype=bool)
     fit_reason = np.full(shape, "no members", dtype=object)
@@ -656,6 +693,8 @@ def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, win
         n_samples[key] = len({str(runs[r].attrs["packing_id"]) for r, _ in members})
         u0_power[key] = ens.den_mean
         sp = power_spectrum(u, float(t_g[1] - t_g[0]), pad_factor=pad_factor, window=window)
+        if integrator_map:
+            sp, spectrum_map[key] = _mapped_spectrum(sp, runs, members)
         group_spectra[key] = sp
         sp_d_omega[key], sp_nyquist[key] = sp.d_omega, sp.nyquist
         res = fit_vaf(
@@ -740,6 +779,9 @@ def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, win
         "fit_map": xr.Variable(d3, fit_map.astype(str), attrs={
             "long_name": "how the fit was mapped from the integrator to Eq. (1): exact "
                          "(refit through the scheme), pole (closed-form pole map) or none"}),
+        "spectrum_map": xr.Variable(d3, spectrum_map.astype(str), attrs={
+            "long_name": "how the spectrum's frequency axis was mapped from the integrator "
+                         "to Eq. (1): axis (integrator_map.map_spectrum) or none"}),
         "fit_omega_err": var(d3, fit["omega_err"], "standard error of fit_omega", "1/t0"),
         "fit_gamma_err": var(d3, fit["gamma_err"], "standard error of fit_gamma", "1/t0"),
         "fit_corr": var(d3, fit["corr"], "correlation of the Omega, Gamma estimates", "1"),

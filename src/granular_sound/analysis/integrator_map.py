@@ -14,6 +14,12 @@ with poles -Gamma +- i Omega appears in the records with the scheme's poles
 
 Both need the record times on the step grid (t = p dt with integer p), which holds for
 every run the package writes and for groups of runs that share dt.
+
+Spectra (Eq. 6): the frequency axis is mapped by the undamped form of the same maps
+(``frequency_map``): velocity Verlet carries a mode of frequency Omega at Omega' with
+sin(Omega' dt/2) = Omega dt/2, Crank-Nicolson at tan(Omega' dt/2) = Omega dt/2; the power
+is carried with its density, S(Omega) dOmega = S'(Omega') dOmega' (``map_spectrum``). The
+line of an undamped mode lands on Omega exactly; a damped one to O((Gamma dt)^2).
 """
 
 from __future__ import annotations
@@ -28,7 +34,8 @@ from granular_sound.analysis.fitting import FitResult
 from granular_sound.dynamics.schemes import check_scheme, continuous_rates, scheme_vaf
 from granular_sound.errors import InputError
 
-__all__ = ["map_fit", "map_pole", "run_scheme", "step_numbers"]
+__all__ = ["map_fit", "map_pole", "run_scheme", "step_numbers", "frequency_map",
+           "map_spectrum"]
 
 
 def step_numbers(t: np.ndarray, dt: float, rtol: float = 1e-6) -> np.ndarray:
@@ -132,3 +139,49 @@ def map_fit(fit: FitResult, t, c, dt: float, scheme: str = "verlet") -> FitResul
         return _refit_dho(fit, t, c, dt, scheme)
     step_numbers(t, dt)  # the pole map needs the step grid too: refuse what is off it
     return _map_pole(fit, dt, scheme)
+
+
+def _scheme_frequency(omega, dt: float, scheme: str):
+    """Omega' (and dOmega'/dOmega) at which the scheme carries an undamped mode Omega [n];
+    NaN where it carries none (Verlet: Omega dt > 2)."""
+    x = 0.5 * dt * np.asarray(omega, dtype=np.float64)
+    if scheme == "crank-nicolson":
+        return (2.0 / dt) * np.arctan(x), 1.0 / (1.0 + x * x)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inside = x <= 1.0
+        xs = np.where(inside, x, np.nan)
+        return (2.0 / dt) * np.arcsin(xs), 1.0 / np.sqrt(1.0 - xs * xs)
+
+
+def frequency_map(omega_d, dt: float, scheme: str = "verlet"):
+    """The continuous frequency Omega of Eq. (1) whose undamped mode the scheme carries at
+    Omega' = ``omega_d`` (1/t0, arrays broadcast): Verlet (2/dt) sin(Omega' dt/2),
+    Crank-Nicolson (2/dt) tan(Omega' dt/2); NaN for Omega' dt >= pi (beyond the step's
+    own Nyquist frequency)."""
+    check_scheme(scheme)
+    y = 0.5 * dt * np.asarray(omega_d, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        y = np.where(y < 0.5 * np.pi, y, np.nan)
+    out = (2.0 / dt) * (np.tan(y) if scheme == "crank-nicolson" else np.sin(y))
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def map_spectrum(omega: np.ndarray, power: np.ndarray, dt: float,
+                 scheme: str = "verlet") -> np.ndarray:
+    """A spectrum S'(Omega') recorded on the uniform grid ``omega`` [n_omega] (1/t0) from a
+    run of step ``dt`` of ``scheme``, as S(Omega) = S'(Omega'(Omega)) dOmega'/dOmega on the
+    same grid (``power`` [..., n_omega]; linear interpolation in Omega'): the power of every
+    line at the frequency of Eq. (1) (see the module), the integral over the band kept. NaN
+    where Omega'(Omega) lies beyond the grid."""
+    check_scheme(scheme)
+    if not (math.isfinite(dt) and dt > 0):
+        raise InputError(f"time step dt = {dt!r}: must be a finite number > 0")
+    omega = np.asarray(omega, dtype=np.float64)
+    power = np.asarray(power, dtype=np.float64)
+    w_d, jac = _scheme_frequency(omega, dt, scheme)
+    valid = np.isfinite(w_d) & (w_d <= omega[-1] * (1 + 1e-12))
+    flat = power.reshape(-1, omega.size)
+    out = np.full(flat.shape, np.nan)
+    for row in range(flat.shape[0]):
+        out[row, valid] = np.interp(w_d[valid], omega, flat[row]) * jac[valid]
+    return out.reshape(power.shape)

@@ -1,4 +1,5 @@
-"""``simulate`` (standing waves, Eq. (1)) and ``crystal`` (the exact test configuration)."""
+"""``simulate`` (standing waves, Eq. (1), or the full contact law with ``--nonlinear``) and
+``crystal`` (the exact test configuration)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,11 @@ from granular_sound.cli.common import check_outputs
 from granular_sound.errors import InputError
 
 OVERWRITE_HELP = "replace an existing output (never one of the inputs)"
+NONLINEAR_HELP = ("the full contact law on the actual positions (harmonic overlap, normal "
+                  "dashpot), contacts that open and close, instead of Eq. (1)")
+KT_HELP = ("tangential stiffness k_t / k_n (>= 0): with --kt or --etat the disks rotate "
+           "(u_x, u_y, theta per disk) and --pol may include R (theta_dot = A sin(k.r))")
+ETAT_HELP = "tangential viscosity eta_t / eta_n (>= 0; rotations as for --kt)"
 
 
 def _unique(values: list, name: str, text: str) -> list:
@@ -75,10 +81,40 @@ def simulate(
                                    help="verlet (explicit) or crank-nicolson (implicit: long "
                                    "steps for the longest waves)"),
     steps_per_period: float = typer.Option(None, "--steps-per-period",
-                                           help="crank-nicolson: steps per period of the "
-                                           "highest carried frequency (default 40)"),
+                                           help="the default step's accuracy: steps per "
+                                           "period of the highest carried frequency "
+                                           "(default 40; verlet also stays below half its "
+                                           "stability limit)"),
+    kt: float = typer.Option(None, "--kt", help=KT_HELP),
+    etat: float = typer.Option(None, "--etat", help=ETAT_HELP),
+    nonlinear: bool = typer.Option(False, "--nonlinear", help=NONLINEAR_HELP),
+    skin: float = typer.Option(None, "--skin", help="--nonlinear: Verlet skin of the "
+                               "neighbour list (d0; default 0.1)"),
 ) -> None:
-    """Integrate m q'' = -D q - B q' for the standing waves k x pol x dir (one block)."""
+    """Integrate m q'' = -D q - B q' for the standing waves k x pol x dir (one block); with
+    --nonlinear the full contact law, whose contacts open and close."""
+    if nonlinear:
+        unsupported = [name for name, given in (
+            ("--fixed-positions", fixed_positions),
+            ("--snapshot-times", bool(snapshot_times.strip())),
+            ("--integrator", integrator != "verlet"), ("--backend", backend != "numba"),
+            ("--kt", kt is not None), ("--etat", etat is not None)) if given]
+        _simulate_nonlinear(packing, out, eps, k_index, pol, direction, t_max, dt,
+                            sample_every, amplitude, resume, overwrite, keep_rattlers,
+                            not no_progress, checkpoint_interval, chunk_steps,
+                            steps_per_period, skin, unsupported)
+        return
+    if skin is not None:
+        raise InputError("--skin: only with --nonlinear (the linear runs keep their contacts)")
+    if kt is not None or etat is not None:
+        unsupported = [name for name, given in (
+            ("--resume", resume), ("--snapshot-times", bool(snapshot_times.strip())),
+            ("--integrator", integrator != "verlet"), ("--backend", backend != "numba"),
+            ("--chunk-steps", chunk_steps is not None)) if given]
+        _simulate_rotating(packing, out, eps, k_index, pol, direction, t_max, dt,
+                           sample_every, amplitude, fixed_positions, overwrite, keep_rattlers,
+                           not no_progress, kt, etat, steps_per_period, unsupported)
+        return
     from granular_sound.dynamics.backends import get_backend
     from granular_sound.dynamics.schemes import check_scheme
     from granular_sound.dynamics.simulation import simulate as run_simulation
@@ -96,8 +132,6 @@ def simulate(
         check_scheme(integrator)
     except InputError as exc:
         raise InputError(f"--integrator: {exc}") from None
-    if steps_per_period is not None and integrator != "crank-nicolson":
-        raise InputError("--steps-per-period: only with --integrator crank-nicolson")
     if steps_per_period is not None and not steps_per_period >= 4:
         raise InputError(f"--steps-per-period {steps_per_period!r}: must be a number >= 4")
     check_outputs([("--out", out, "run")], inputs=[packing], overwrite=overwrite or resume,
@@ -128,6 +162,113 @@ def simulate(
                f"{a['eps']:g}, dt = {a['dt']:.4g}, {a['n_steps']} steps, N_active = "
                f"{a['n_active']} ({a['n_rattlers']} rattlers "
                f"{'excluded' if a['rattlers_excluded'] else 'kept'})")
+
+
+def _simulate_rotating(packing: Path, out: Path, eps, k_index, pol, direction, t_max, dt,
+                       sample_every, amplitude, fixed_positions, overwrite, keep_rattlers,
+                       progress, kt, etat, steps_per_period, unsupported) -> None:
+    """``simulate --kt/--etat``: frictional disks with rotations (``dynamics.rotations``)."""
+    import math
+
+    from granular_sound.dynamics.rotations import rotational_mode_product, simulate_frictional
+    from granular_sound.dynamics.simulation import validate_run_parameters
+    from granular_sound.dynamics.waves import check_mode
+    from granular_sound.io.formats import load_configuration
+    from granular_sound.io.loading import load_packing
+
+    for name, v in (("--kt", kt), ("--etat", etat)):
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise InputError(f"{name} {v!r}: must be a finite number >= 0")
+    if unsupported:
+        raise InputError(f"{unsupported[0]}: not available with rotations (--kt, --etat): "
+                         "one explicit velocity-Verlet run on the CPU, without checkpoints")
+    modes = rotational_mode_product(_ints(k_index, "--k-index"), _split(pol, "--pol"),
+                                    _split(direction, "--dir"))
+    validate_run_parameters(eps, t_max, dt, sample_every, amplitude)
+    if steps_per_period is not None and not steps_per_period >= 4:
+        raise InputError(f"--steps-per-period {steps_per_period!r}: must be a number >= 4")
+    check_outputs([("--out", out, "run")], inputs=[packing], overwrite=overwrite)
+    config = load_configuration(packing)
+    for m in modes:
+        check_mode(m, config.box, config.n)
+
+    def echo(msg: str) -> None:
+        typer.echo(msg, err=True)
+
+    pk, state = load_packing(packing, echo=echo)
+    ds = simulate_frictional(pk, state, eps, modes, t_max, kt or 0.0, etat or 0.0, dt=dt,
+                             sample_every=sample_every, amplitude=amplitude,
+                             fixed_positions=fixed_positions, exclude_rattlers=not keep_rattlers,
+                             out=out, overwrite=overwrite, steps_per_period=steps_per_period,
+                             progress=progress, packing_path=str(packing), echo=echo)
+    a = ds.attrs
+    typer.echo(f"wrote {out}: {ds.sizes['mode']} modes, {ds.sizes['time']} records, eps = "
+               f"{a['eps']:g}, k_t/k_n = {a['kt']:g}, eta_t/eta_n = {a['etat']:g}, dt = "
+               f"{a['dt']:.4g}, {a['n_steps']} steps, N_active = {a['n_active']} "
+               f"({a['n_rattlers']} rattlers {'excluded' if a['rattlers_excluded'] else 'kept'})")
+
+
+def _simulate_nonlinear(packing, out, eps, k_index, pol, direction, t_max, dt, sample_every,
+                        amplitude, resume, overwrite, keep_rattlers, progress,
+                        checkpoint_interval, chunk_steps, steps_per_period, skin,
+                        unsupported) -> None:
+    """``simulate --nonlinear``: ``dynamics.nonlinear.simulate_nonlinear`` on the packing."""
+    from granular_sound.dynamics.nonlinear import (
+        DEFAULT_SKIN,
+        simulate_nonlinear,
+        validate_amplitude,
+    )
+    from granular_sound.dynamics.simulation import validate_run_parameters
+    from granular_sound.dynamics.waves import check_mode, mode_product
+    from granular_sound.io.formats import load_configuration
+    from granular_sound.io.loading import load_packing
+
+    if unsupported:
+        raise InputError(f"{', '.join(unsupported)}: not available with --nonlinear (its "
+                         "Fourier transform always uses r_i(t); it runs velocity Verlet on "
+                         "the numba backend, without snapshots or friction)")
+    modes = mode_product(_ints(k_index, "--k-index"), _split(pol, "--pol"),
+                         _split(direction, "--dir"))
+    try:
+        validate_amplitude(amplitude)
+    except InputError as exc:
+        raise InputError(f"--amplitude: {exc}") from None
+    validate_run_parameters(eps, t_max, dt, sample_every, amplitude, [])
+    if skin is not None and not (skin > 0 and skin < float("inf")):
+        raise InputError(f"--skin {skin!r}: must be a finite number > 0 (d0)")
+    if steps_per_period is not None and not steps_per_period >= 4:
+        raise InputError(f"--steps-per-period {steps_per_period!r}: must be a number >= 4")
+    if checkpoint_interval < 0:
+        raise InputError(f"--checkpoint-interval {checkpoint_interval!r}: must be >= 0 (s)")
+    check_outputs([("--out", out, "run")], inputs=[packing], overwrite=overwrite or resume,
+                  resumable=True)
+    config = load_configuration(packing)
+    for m in modes:
+        check_mode(m, config.box, config.n)
+
+    def echo(msg: str) -> None:
+        typer.echo(msg, err=True)
+
+    pk, state = load_packing(packing, echo=echo)
+    try:
+        ds = simulate_nonlinear(pk, state, eps, modes, t_max, dt=dt, sample_every=sample_every,
+                                amplitude=amplitude, exclude_rattlers=not keep_rattlers,
+                                out=out, resume=resume, overwrite=overwrite, progress=progress,
+                                checkpoint_interval=checkpoint_interval,
+                                chunk_steps=chunk_steps, packing_path=str(packing), echo=echo,
+                                skin=DEFAULT_SKIN if skin is None else skin,
+                                steps_per_period=steps_per_period)
+    except KeyboardInterrupt:
+        echo("interrupted: rerun the same command with --resume to continue")
+        raise typer.Exit(130) from None
+    a = ds.attrs
+    typer.echo(f"wrote {out}: nonlinear, {ds.sizes['mode']} modes, {ds.sizes['time']} records, "
+               f"eps = {a['eps']:g}, |A| = {a['amplitude']:g}, dt = {a['dt']:.4g}, "
+               f"{a['n_steps']} steps, N_active = {a['n_active']} ({a['n_rattlers']} rattlers "
+               f"{'excluded' if a['rattlers_excluded'] else 'kept'}); contacts of t = 0 open "
+               f"at most {int(ds['contacts_opened'].values.max())} of "
+               f"{a['n_contacts_initial']}, new contacts at most "
+               f"{int(ds['contacts_closed'].values.max())}")
 
 
 def crystal(
@@ -164,5 +305,8 @@ def crystal(
 
 
 def register(app: typer.Typer) -> None:
+    from granular_sound.cli import scan_commands
+
     app.command()(simulate)
     app.command()(crystal)
+    scan_commands.register(app)

@@ -10,7 +10,10 @@ to resume.
 
 from __future__ import annotations
 
+import atexit
+import os
 import sys
+import threading
 
 import typer
 
@@ -81,8 +84,30 @@ def main(argv: list[str] | None = None) -> int:
 
 def _exit(code: int) -> int:
     if __name__ == "__main__" or sys.argv and sys.argv[0].endswith("granular-sound"):
-        sys.exit(code)
+        _leave(code)
     return code
+
+
+def _leave(code: int) -> None:
+    """End the process with ``code``, skipping only the interpreter's teardown.
+
+    NOTE: the teardown frees every module one by one: 0.5-1 s once numba, xarray and
+    pandas are loaded (2 s on a loaded machine), spent on nothing a command still needs.
+    The exit handlers (``atexit``: logging, multiprocessing, weakref finalizers) run and the
+    output is flushed first; while a thread other than a daemon one runs, the process exits
+    the normal way, which waits for it.
+    """
+    main_thread = threading.main_thread()
+    if any(t is not main_thread and not t.daemon and t.is_alive()
+           for t in threading.enumerate()):
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can be said
+            pass
+    os._exit(code)
 
 
 if __name__ == "__main__":

@@ -25,11 +25,16 @@ def pack(
     max_iterations: int = typer.Option(2_000_000, "--max-iterations", help="FIRE budget"),
     overwrite: bool = typer.Option(False, "--overwrite/--no-overwrite", help=OVERWRITE_HELP),
     backend: str = typer.Option("numba", "--backend", help="FIRE kernels: numba (CPU) or jax"),
+    minimizer: str = typer.Option(
+        "fire", "--minimizer",
+        help="fire (FIRE alone) or newton (FIRE to 1e-5, then Newton steps on the sparse "
+             "Hessian; numba backend)"),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Make a jammed packing by FIRE 2.0 from random positions and write it to HDF5."""
     from granular_sound.io.formats import save_packing
     from granular_sound.jamming.packing import (
+        MINIMIZERS,
         MinimizationFailed,
         analyse,
         make_packing,
@@ -41,18 +46,34 @@ def pack(
     check_outputs([("--out", out, "packing")], overwrite=overwrite)
     if backend not in ("numba", "jax"):
         raise InputError(f"--backend {backend!r}: accepted backends are numba and jax")
+    if minimizer not in MINIMIZERS:
+        raise InputError(f"--minimizer {minimizer!r}: accepted are {', '.join(MINIMIZERS)}")
+    if minimizer == "newton":
+        if backend != "numba":
+            raise InputError("--minimizer newton runs FIRE on the numba backend: drop "
+                             f"--backend {backend}")
+        from granular_sound.jamming.newton import factor_bytes
+        from granular_sound.resources import check_memory
+
+        check_memory(factor_bytes(n), f"the Cholesky factor of the Hessian of {n} disks")
     if backend == "jax":
         from granular_sound.dynamics.backends import get_backend
 
         get_backend("jax")  # a clear error now if JAX is not installed
-    observer = None
+    observer = newton_observer = None
     if not quiet:
         def observer(state):
             typer.echo(f"  FIRE iteration {state.iteration:8d}  max|F| {state.max_force:.3e}  "
                        f"E/N {state.energy / n:.6e}  dt {state.dt:.3f}", err=True)
+
+        def newton_observer(step):
+            typer.echo(f"  Newton step {step.step:4d}  max|F| {step.max_force:.3e}  "
+                       f"dE {step.energy_change:.3e}  {'kept' if step.kept else 'rejected'}"
+                       f"  {step.wall_time:.1f} s", err=True)
     try:
         packing = make_packing(n, seed, phi, size_ratio, fraction_large, aspect_ratio, tolerance,
-                               max_iterations, observer=observer, backend=backend)
+                               max_iterations, observer=observer, backend=backend,
+                               minimizer=minimizer, newton_observer=newton_observer)
     except MinimizationFailed as exc:
         msg = str(exc).replace("raise max_iterations", "raise --max-iterations")
         typer.echo(f"error: {msg}; nothing written", err=True)
@@ -60,9 +81,12 @@ def pack(
     state = analyse(packing)
     save_packing(out, packing, state, overwrite=True)
     m = packing.metadata
+    newton = (f" + {m['newton_steps']} Newton steps ({m['factorizations']} factorisations)"
+              if minimizer == "newton" else "")
     typer.echo(
         f"wrote {out}: N = {n}, phi = {packing.phi:.6f}, box {packing.box.lx:.6g} x "
-        f"{packing.box.ly:.6g}, {m['iterations']} FIRE iterations in {m['wall_time']:.2f} s, "
+        f"{packing.box.ly:.6g}, {m['iterations']} FIRE iterations{newton} in "
+        f"{m['wall_time']:.2f} s, "
         f"max |F| = {state.max_force:.3e}, Z = {state.z:.4f}, p = {state.pressure:.5g}, "
         f"E/N = {state.energy:.5g}, rattlers = {state.n_rattlers}"
     )

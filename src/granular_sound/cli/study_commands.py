@@ -1,4 +1,4 @@
-"""``reproduce``: the paper's whole study with one command."""
+"""``reproduce``: the paper's whole study with one command, or its projected cost."""
 
 from __future__ import annotations
 
@@ -29,6 +29,12 @@ def reproduce(
     backend: str = typer.Option(None, "--backend",
                                 help="numba (CPU) or jax (GPU); overrides the config"),
     no_progress: bool = typer.Option(False, "--no-progress"),
+    estimate: bool = typer.Option(False, "--estimate",
+                                  help="print the projected wall time and peak memory of "
+                                       "the study on this machine, per stage, and exit "
+                                       "(runs nothing; times the kernels for a few seconds "
+                                       "unless --out holds the study's costs.json)"),
+    as_json: bool = typer.Option(False, "--json", help="with --estimate: one JSON object"),
 ) -> None:
     """Run the paper's study: packings, moduli, dynamics, analysis, figures 1-7, report.
 
@@ -39,10 +45,17 @@ def reproduce(
     from granular_sound.study.tasks import StudyInterrupted, check_scheduler_address
     from granular_sound.study.tasks import reproduce as run
 
+    if as_json and not estimate:
+        raise InputError("--json: only with --estimate")
+    if estimate and dump_config:
+        raise InputError("--estimate, --dump-config: give one of them")
     with option("--config"):
         cfg = StudyConfig.from_toml(config) if config is not None else get_preset(preset)
     if backend is not None:
         cfg.backend = backend
+    if estimate:
+        _estimate(cfg, out, workers, scheduler, as_json)
+        return
     if dump_config:
         cfg.validate(memory=False)
         typer.echo(cfg.to_toml(), nl=False)
@@ -68,6 +81,55 @@ def reproduce(
         typer.echo(f"interrupted: the finished tasks are kept in {exc.root}; rerun the same "
                    "command to resume", err=True)
         raise typer.Exit(130) from None
+
+
+def _estimate(cfg, out: Path, workers: int | None, scheduler: str | None,
+              as_json: bool) -> None:
+    """``--estimate``: the projection of ``study.costs.estimate`` on stdout. The cost model
+    is the one in ``out``'s costs.json when the study folder has one (what the study would
+    choose by), else measured now and not stored; every input is checked first."""
+    import json
+    import os
+
+    from granular_sound.study.costs import COSTS_NAME, CostModel, format_estimate, measure_costs
+    from granular_sound.study.costs import estimate as project
+    from granular_sound.study.tasks import block_steps, check_scheduler_address, study_timestep
+
+    cfg.validate(memory=False)
+    if cfg.backend != "numba":
+        raise InputError(f"--estimate: the cost model times the numba (CPU) kernels; "
+                         f"backend {cfg.backend!r} is not modelled")
+    if workers is not None and workers < 1:
+        raise InputError(f"--workers {workers}: must be >= 1")
+    if scheduler == "synchronous":
+        if workers not in (None, 1):
+            raise InputError("--workers: a synchronous study runs one task at a time")
+        workers = 1
+    elif scheduler is not None:
+        with option("--scheduler"):
+            check_scheduler_address(scheduler)
+        if workers is None:
+            raise InputError("--estimate with --scheduler ADDRESS: give --workers, the "
+                             "number of workers of that cluster (nothing is contacted)")
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {str(out)!r} exists and is not a folder")
+    stored = out / COSTS_NAME
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None  # before any timing
+    if stored.exists():
+        with option("--out"):
+            model = CostModel.load(stored)
+        typer.echo(f"cost model: {stored} (measured {model.created})", err=True)
+    else:
+        typer.echo("cost model: timing this machine's kernels (a few seconds; not stored)",
+                   err=True)
+        model = measure_costs(nb=len(cfg.pols) * len(cfg.dirs))
+    est = project(cfg, model, block_steps=block_steps, timestep=study_timestep,
+                  workers=workers, measure=not stored.exists() and cfg.integrator == "auto",
+                  background_load=load)
+    if as_json:
+        typer.echo(json.dumps(est, indent=1, default=float))
+    else:
+        typer.echo(format_estimate(est))
 
 
 def register(app: typer.Typer) -> None:

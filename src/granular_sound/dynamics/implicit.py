@@ -36,14 +36,17 @@ from granular_sound.dynamics.state import StepState
 from granular_sound.errors import ComputationError, InputError
 from granular_sound.operators.contact_operator import ContactOperator
 from granular_sound.operators.matrices import BlockPattern, damping_matrix, hessian_matrix
+from granular_sound.operators.products import apply_d
 
 __all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "carried_frequency", "accurate_timestep",
            "accurate_sample_every", "choose_integrator", "factor_bytes_estimate"]
 
-STEPS_PER_PERIOD = 40
+STEPS_PER_PERIOD = 60
 """Default accuracy target: steps per period of the highest frequency a block carries. The
-raw frequency error of one mode is then (Omega dt)^2 / 12 = 2e-3 relative, and the analysis
-maps it back exactly (``analysis.integrator_map``)."""
+raw frequency error of one mode is then (Omega dt)^2 / 12 = 9e-4 relative, which the
+analysis maps back exactly (``analysis.integrator_map``); what is left, from the spread of
+the band around Omega, is below 1e-4 in Omega and 1e-3 in Gamma
+(tests/test_step_accuracy.py)."""
 
 
 def carried_frequency(op: ContactOperator, v0: np.ndarray) -> float:
@@ -51,7 +54,7 @@ def carried_frequency(op: ContactOperator, v0: np.ndarray) -> float:
     the frequency around which a standing wave's weight over the normal modes lies (1/t0)."""
     n, _, nb = v0.shape
     v = np.asarray(v0, dtype=np.float64).reshape(2 * n, nb)
-    dv = hessian_matrix(op) @ v
+    dv = apply_d(op, np.ascontiguousarray(v0, dtype=np.float64)).reshape(2 * n, nb)
     rq = np.einsum("ib,ib->b", v, dv) / np.einsum("ib,ib->b", v, v)
     return float(np.sqrt(np.max(rq)))
 
@@ -63,8 +66,8 @@ def accurate_timestep(omega: float, steps_per_period: float = STEPS_PER_PERIOD) 
     if not (np.isfinite(steps_per_period) and steps_per_period >= 4):
         raise InputError(f"steps per period = {steps_per_period!r}: must be a number >= 4")
     dt = 2 * np.pi / (steps_per_period * omega)
-    e = np.floor(np.log10(dt))
-    return float(np.floor(dt / 10 ** (e - 2)) * 10 ** (e - 2))
+    e = int(np.floor(np.log10(dt)))
+    return float(f"{int(np.floor(dt / 10.0 ** (e - 2) * (1 + 1e-12)))}e{e - 2}")
 
 
 def accurate_sample_every(dt: float, omega: float) -> int:
@@ -72,18 +75,31 @@ def accurate_sample_every(dt: float, omega: float) -> int:
     return max(1, int(np.floor(np.pi / (4.0 * omega * dt) + 1e-9)))
 
 
-# The cost model of choose_integrator, from `python benchmarks/bench_implicit.py --sizes 14 16
-# 18 --blocks 1 4` (2 vCPU Xeon, CHOLMOD): an implicit step costs 25-50 explicit ones of the
-# same block, the factorisation 1500 (2^14) to 9000 (2^18) of them.
+# The fallback cost model of choose_integrator (no measured model given), from `python
+# benchmarks/bench_implicit.py --sizes 14 16 18 --blocks 1 4` (2 vCPU Xeon, CHOLMOD): an
+# implicit step costs 25-50 explicit ones of the same block, the factorisation 1500 (2^14)
+# to 9000 (2^18) of them.
 IMPLICIT_STEP_COST = 50.0
 FACTOR_COST_2E18 = 9000.0
 
 
-def choose_integrator(n: int, n_explicit: int, n_implicit: int) -> str:
-    """"crank-nicolson" when its steps (each IMPLICIT_STEP_COST explicit steps) and its
-    factorisation (FACTOR_COST_2E18 (n / 2^18)^0.8 explicit steps) cost less than the
-    explicit run's ``n_explicit`` steps, else "verlet". Deterministic: a function of the
-    nominal size ``n`` and the step counts alone, so every sample of a study chooses alike."""
+def choose_integrator(n: int, n_explicit: int, n_implicit: int, costs=None, *, nb: int = 4,
+                      eps: float = 0.0, sample_every: int = 1) -> str:
+    """"crank-nicolson" when the implicit run (its factorisation and ``n_implicit`` steps)
+    costs less than the explicit run of ``n_explicit`` steps, else "verlet".
+
+    ``costs``: a measured cost model (``study.costs.CostModel``: anything with
+    ``explicit_seconds(n, nb, eps, n_steps, n_records)`` and ``implicit_seconds(n, nb,
+    n_steps)``) for a block of ``nb`` vectors at ``eps``, the explicit run recording every
+    ``sample_every`` steps; None: the fixed model above (an implicit step costs
+    IMPLICIT_STEP_COST explicit steps, the factorisation FACTOR_COST_2E18 (n / 2^18)^0.8).
+    Deterministic: a function of the nominal size ``n``, the step counts and the model's
+    numbers alone, so every sample of a study given one model chooses alike."""
+    if costs is not None:
+        explicit = costs.explicit_seconds(n, nb, eps, int(n_explicit),
+                                          int(n_explicit) // max(1, int(sample_every)))
+        implicit = costs.implicit_seconds(n, nb, int(n_implicit))
+        return "crank-nicolson" if implicit < explicit else "verlet"
     factor = FACTOR_COST_2E18 * (max(int(n), 1) / 2**18) ** 0.8
     implicit = IMPLICIT_STEP_COST * int(n_implicit) + factor
     return "crank-nicolson" if implicit < int(n_explicit) else "verlet"
@@ -145,12 +161,13 @@ class CrankNicolson:
         self.backend = get_backend("numba")
         self.r0 = np.ascontiguousarray(positions, dtype=np.float64)
         pattern = BlockPattern.of(op)
-        self.D = hessian_matrix(op, pattern)
-        self.B = damping_matrix(op, self.eps, pattern)
+        # the products D q, B v of every step are the matrix-free kernels of the explicit
+        # integrator (products.force_block); the sparse D and B only build S
+        self.data = self.backend.prepare(op, self.r0)
         h = self.dt
         eye = sp.identity(2 * op.n, format="csr")
-        c = 0.5 * h * self.B + 0.25 * h * h * self.D
-        self.R = (eye - c).tocsr()
+        c = 0.5 * h * damping_matrix(op, self.eps, pattern) + 0.25 * h * h * hessian_matrix(
+            op, pattern)
         self.solver = solver or default_solver()
         if self.solver not in SOLVERS:
             raise InputError(f"solver {self.solver!r}: accepted are {', '.join(SOLVERS)}")
@@ -166,8 +183,17 @@ class CrankNicolson:
             raise ComputationError(f"the factorisation of S = I + h B/2 + h^2 D/4 failed "
                                    f"(dt = {h}): {exc}") from exc
 
-    def _record(self, q, v, diss) -> np.ndarray:
-        """One record [8, nb] of the state q, v [2n, nb] and the work ``diss`` [nb]."""
+    def _force(self, q: np.ndarray, v: np.ndarray, eta: float) -> np.ndarray:
+        """-(D q) - eta (B / eta_n) v [2n, nb] for q, v [2n, nb] (one contact pass)."""
+        n = self.op.n
+        nb = q.shape[1]
+        out = self.backend.force(self.data, eta, np.ascontiguousarray(q).reshape(n, 2, nb),
+                                 np.ascontiguousarray(v).reshape(n, 2, nb))
+        return out.reshape(2 * n, nb)
+
+    def _record(self, q, v, dq, bv, diss) -> np.ndarray:
+        """One record [8, nb] of the state q, v [2n, nb] with its products dq = D q and
+        bv = B v, and the work ``diss`` [nb]."""
         n = self.op.n
         nb = q.shape[1]
         q3 = np.ascontiguousarray(q.reshape(n, 2, nb))
@@ -177,8 +203,7 @@ class CrankNicolson:
         khx, khy = self.k[:, 0] / kn, self.k[:, 1] / kn
         ul = u[0] * khx + u[1] * khy
         ut = -u[0] * khy + u[1] * khx
-        dq = self.D @ q
-        force = -dq - self.B @ v
+        force = -dq - bv
         rec = np.empty((kernels.N_REC_FIELDS, nb))
         rec[kernels.REC_UL_RE], rec[kernels.REC_UL_IM] = ul.real, ul.imag
         rec[kernels.REC_UT_RE], rec[kernels.REC_UT_IM] = ut.real, ut.imag
@@ -187,6 +212,12 @@ class CrankNicolson:
         rec[kernels.REC_F2] = np.einsum("ib,ib->b", force, force)
         rec[kernels.REC_W] = diss
         return rec
+
+    def _products(self, q, v) -> tuple[np.ndarray, np.ndarray]:
+        """(D q, B v), each [2n, nb]."""
+        dq = -self._force(q, np.zeros_like(v), 0.0)
+        bv = -self._force(np.zeros_like(q), v, self.eps) if self.eps > 0 else np.zeros_like(v)
+        return dq, bv
 
     # -------------------------------------------- the integrator protocol of simulate()
     name = "crank-nicolson"
@@ -199,7 +230,7 @@ class CrankNicolson:
         q = np.zeros_like(v)
         state = StepState(0, q.reshape(v0.shape), v.reshape(v0.shape), np.zeros((1, 2, nb)),
                           np.zeros(nb), np.zeros(nb))
-        return state, self._record(q, v, state.diss)
+        return state, self._record(q, v, *self._products(q, v), state.diss)
 
     def advance(self, state: StepState, n_steps: int, sample_every: int,
                 snap_step: int = -1):
@@ -214,14 +245,22 @@ class CrankNicolson:
         first = state.step // s + 1
         recs, snap = [], None
         h = self.dt
+        zeros = np.zeros_like(v)
+        bv = -self._force(zeros, v, self.eps) if self.eps > 0 else zeros
         for p in range(state.step + 1, state.step + int(n_steps) + 1):
-            v_new = self.lu.solve(self.R @ v - h * (self.D @ q))
+            # R v - h D q = v - D (h q + h^2/4 v) - (h/2) B v: one contact pass
+            v_new = self.lu.solve(v + self._force(h * q + (0.25 * h * h) * v, (0.5 * h) * v,
+                                                  self.eps))
             vm = 0.5 * (v + v_new)
             q += h * vm
-            state.diss += h * np.einsum("ib,ib->b", vm, self.B @ vm)
+            bv_new = -self._force(zeros, v_new, self.eps) if self.eps > 0 else zeros
+            # E_p - E_{p+1} = h vm.B vm exactly, with B vm = (B v_p + B v_{p+1}) / 2
+            state.diss += h * np.einsum("ib,ib->b", vm, 0.5 * (bv + bv_new))
             v[:] = v_new
+            bv = bv_new
             if p % s == 0:
-                recs.append(self._record(q, v, state.diss))
+                dq = -self._force(q, zeros, 0.0)
+                recs.append(self._record(q, v, dq, bv, state.diss))
             if p == snap_step:
                 snap = (q.reshape(n, 2, nb).copy(), v.reshape(n, 2, nb).copy())
         state.step += int(n_steps)

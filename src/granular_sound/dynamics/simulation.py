@@ -68,6 +68,7 @@ the steps are grouped into calls.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -78,9 +79,11 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import h5py
+import numba
 import numpy as np
 import xarray as xr
 
@@ -128,6 +131,10 @@ __all__ = [
     "validate_run_parameters",
     "record_count",
     "fitted_timestep",
+    "accurate_verlet_timestep",
+    "STABILITY_FRACTION",
+    "VERLET_STEPS_PER_PERIOD",
+    "VERLET_GAMMA_ERROR",
     "T_MAX_RTOL",
     "simulate",
     "open_run",
@@ -157,11 +164,13 @@ class SpectralBounds:
     def omega_max(self) -> float:
         return math.sqrt(max(self.lambda_max, 0.0))
 
-    @property
+    # NOTE: cached: each stability_limit is ~1300 2x2 eigenvalue problems (0.1-0.3 s), and
+    # the driver, every checkpoint and the run file ask for both
+    @cached_property
     def dt_limit(self) -> float:
         return stability_limit(self.lambda_max, self.beta_max)
 
-    @property
+    @cached_property
     def dt_default(self) -> float:
         return default_timestep(self.lambda_max, self.beta_max)
 
@@ -256,6 +265,33 @@ def default_timestep(lambda_max: float, beta_max: float) -> float:
     if lambda_max > 0:
         cands.append(SAFETY_UNDAMPED * 2.0 / math.sqrt(lambda_max))
     return _floor_sig(min(cands))
+
+
+#: Velocity Verlet's step by accuracy stays below this fraction of its stability limit.
+STABILITY_FRACTION = 0.4
+#: Velocity Verlet's default accuracy: steps per period of the carried frequency. The map
+#: of a fitted pole (``analysis.integrator_map``) is exact for a damped mode, but a line
+#: broadened by scattering (a spread of undamped modes) widens by dOmega'/dOmega =
+#: 1 + (Omega dt)^2/8 while the pole map assumes 1 + (Omega dt)^2/2: the mapped Gamma of a
+#: purely scattered line is low by 0.37 (Omega dt)^2, 1e-3 at 120 steps per period.
+#: (Crank-Nicolson's map is analytic in the pole, the same for both kinds of width.)
+VERLET_STEPS_PER_PERIOD = 120
+#: The coefficient of that bound: |dGamma / Gamma| <= VERLET_GAMMA_ERROR (Omega dt)^2.
+VERLET_GAMMA_ERROR = 0.37
+
+
+def accurate_verlet_timestep(dt_limit: float, omega: float,
+                             steps_per_period: float = VERLET_STEPS_PER_PERIOD) -> float:
+    """Velocity Verlet's step chosen by accuracy (t0): ``steps_per_period`` steps per period
+    of the carried frequency ``omega`` (at the default 120 the mapped Omega is exact for
+    one mode and the mapped Gamma within VERLET_GAMMA_ERROR (Omega dt)^2 = 1e-3 for a line
+    broadened by scattering), bounded by STABILITY_FRACTION of the stability limit
+    ``dt_limit``; rounded down to 3 significant digits. At the lowest wave numbers the
+    bound decides: 4x the step of :func:`default_timestep` at eps <= 0.3, 1.6x at eps = 1."""
+    accurate = accurate_timestep(omega, steps_per_period)
+    if not (math.isfinite(dt_limit) and dt_limit > 0):
+        raise InputError(f"stability limit {dt_limit!r}: must be a finite number > 0")
+    return _floor_sig(min(accurate, STABILITY_FRACTION * dt_limit))
 
 
 def default_sample_every(dt: float, omega_max: float) -> int:
@@ -489,6 +525,12 @@ def _run_dataset(records: np.ndarray, n_done: int, ctx: dict, snapshots: list,
         "beta_max": b.beta_max,
         "dt_limit": b.dt_limit,
         "dt_default": b.dt_default,
+        "dt_rule": ctx["dt_rule"],
+        "carried_frequency": ctx["omega_c"],
+        # raw relative error of the carried mode's frequency, mapped out by the analysis:
+        # Verlet Omega' = (2/dt) asin(Omega dt/2), Crank-Nicolson (2/dt) atan(Omega dt/2)
+        "frequency_error_raw": (ctx["omega_c"] * ctx["dt"]) ** 2
+        / (12.0 if ctx["scheme"] == "crank-nicolson" else 24.0),
         "run_fingerprint": ctx["fingerprint"],
         "mass": 1.0,
         "k_n": 1.0,
@@ -581,6 +623,115 @@ class _Progress:
             self.bar = None
 
 
+# ------------------------------------------------------------------ threads
+class _Threads:
+    """One numba thread or all of them for a run's kernels, whichever is faster now.
+
+    On a dedicated machine all threads win from N ~ 8192 on (``kernels.use_parallel``); on
+    a shared, loaded one every parallel region can wait for a descheduled thread, and one
+    thread is several times faster (N = 2^16 on 2 cores at load 9: 5 against 19-23 ms per
+    step, the Lanczos estimate 1.1 against 4.5-6 s). So the choice is timed: once for the
+    products of the spectral estimate (``lanczos``), then while the steps run, as FIRE's
+    engine does (``jamming.fire._Engine``): timed chunks of each kind first, then a probe of
+    the other kind now and then, the interval doubling each time the probe loses. One
+    thread must be ``SERIAL_MARGIN`` cheaper to be kept. The kernels add their partial sums
+    in a fixed chunk order, so every record is bitwise the same whatever the choice.
+    """
+
+    PROBE_S = 0.25  # seconds of a timed probe chunk
+    SETTLE = 8  # untimed steps after a switch (the arrays move between the cores' caches)
+    PROBE_EVERY_S = 15.0
+    PROBE_EVERY_MAX_S = 240.0
+    SERIAL_MARGIN = 0.9
+
+    def __init__(self, auto: bool):
+        self.all = numba.get_num_threads()
+        self.auto = bool(auto) and self.all > 1
+        self.mode = 1  # 1: all threads, 0: one
+        self.cost: list[float | None] = [None, None]  # seconds per step, per mode
+        self.phase = "warm"  # warm / settle (untimed), probe, run (timed)
+        self.after_settle = "probe"
+        self.interval = self.PROBE_EVERY_S
+        self.next_probe = math.inf
+
+    def _use(self, mode: int) -> None:
+        self.mode = mode
+        numba.set_num_threads(self.all if mode else 1)
+
+    def restore(self) -> None:
+        if self.auto:
+            numba.set_num_threads(self.all)
+
+    @contextlib.contextmanager
+    def lanczos(self, be, op: ContactOperator):
+        """Run the block inside (the spectral estimate) on the kind that does its products
+        (one force and two dots, the work of one Lanczos step) faster."""
+        try:
+            if self.auto:
+                data = be.prepare(op, np.zeros((op.n, 2)))
+                x = np.ones((op.n, 2, 1))
+                best = [math.inf, math.inf]
+                for mode in (1, 0):
+                    self._use(mode)
+                    for call in range(3):  # the first call may load the kernels
+                        t0 = time.perf_counter()
+                        be.dot(be.force(data, 0.0, x, x), x)
+                        be.dot(x, x)
+                        if call:
+                            best[mode] = min(best[mode], time.perf_counter() - t0)
+                self._use(0 if best[0] <= self.SERIAL_MARGIN * best[1] else 1)
+            yield
+        finally:
+            self.restore()
+
+    def chunk(self, n: int) -> tuple[int, bool]:
+        """Steps of the next chunk (at most ``n``) and whether to time it; sets the threads."""
+        if not self.auto:
+            return n, False
+        if self.phase == "run" and time.perf_counter() >= self.next_probe:
+            self._switch(1 - self.mode, "probe")
+        self._use(self.mode)
+        if self.phase == "warm":  # the first chunk builds the half list and loads kernels
+            return min(n, 16), False
+        if self.phase == "settle":
+            return min(n, self.SETTLE), False
+        if self.phase == "probe":
+            c = self.cost[self.mode] or self.cost[1 - self.mode]
+            return (min(n, max(16, int(self.PROBE_S / c))) if c else n), True
+        return n, True
+
+    def measured(self, per_step: float, timed: bool) -> None:
+        """Account for a chunk of ``chunk``: ``per_step`` its wall seconds per step."""
+        if not self.auto:
+            return
+        if not timed:
+            self.phase = "probe" if self.phase == "warm" else self.after_settle
+            return
+        old = self.cost[self.mode]
+        if self.phase != "probe":  # a running mean over the chunks of the chosen kind
+            self.cost[self.mode] = per_step if old is None else 0.5 * (old + per_step)
+            return
+        self.cost[self.mode] = per_step  # a probe replaces what may be minutes old
+        if self.cost[1 - self.mode] is None:
+            self._switch(1 - self.mode, "probe")
+            return
+        best = 0 if self.cost[0] <= self.SERIAL_MARGIN * self.cost[1] else 1
+        lost = best != self.mode
+        periodic = math.isfinite(self.next_probe)
+        self.interval = (min(2.0 * self.interval, self.PROBE_EVERY_MAX_S) if lost and periodic
+                         else self.PROBE_EVERY_S)
+        self.next_probe = time.perf_counter() + self.interval
+        if lost:
+            self._switch(best, "run")
+        else:
+            self.phase = "run"
+
+    def _switch(self, mode: int, then: str) -> None:
+        self.mode = mode
+        self.phase = "settle"
+        self.after_settle = then
+
+
 # ------------------------------------------------------------------ the driver
 def simulate(
     packing: Packing,
@@ -636,9 +787,6 @@ def simulate(
     say = echo or (lambda _msg: None)
     check_scheme(integrator)
     implicit = integrator == "crank-nicolson"
-    if steps_per_period is not None and not implicit:
-        raise InputError("steps_per_period sets the step of the implicit integrator only "
-                         "(integrator = 'crank-nicolson')")
     validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snapshot_times)
     be = get_backend(backend)
     modes = as_modes(modes)
@@ -692,13 +840,17 @@ def simulate(
     # NOTE: the disks in Morton order whatever the file's order (a packing made here already
     # is): the kernels' gathers stay local; every per-disk output maps back through op.active
     op = build_operator(packing, st, exclude_rattlers=exclude_rattlers, reorder=True)
-    bounds = estimate_bounds(op, eps, be, positions=packing.positions[op.active])
+    threads = _Threads(isinstance(backend, str) and be.name == "numba"
+                       and kernels.use_parallel(op.n))
+    with threads.lanczos(be, op):
+        bounds = estimate_bounds(op, eps, be, positions=packing.positions[op.active])
+    threads.auto = threads.auto and not implicit and chunk_steps is None
     lim = bounds.dt_limit
     fit_dt = dt is None
     k, pol_vec = mode_block(packing.box, modes)
     r0 = packing.positions[op.active]
+    omega_c = carried_frequency(op, initial_velocities(r0, k, pol_vec, 1.0))
     if implicit:
-        omega_c = carried_frequency(op, initial_velocities(r0, k, pol_vec, 1.0))
         if dt is None:
             dt = accurate_timestep(omega_c, steps_per_period or STEPS_PER_PERIOD)
         if sample_every is None:
@@ -707,7 +859,7 @@ def simulate(
                      f"step for {op.n} active disks")
         lim = math.inf
     elif dt is None:
-        dt = bounds.dt_default
+        dt = accurate_verlet_timestep(lim, omega_c, steps_per_period or VERLET_STEPS_PER_PERIOD)
     elif dt >= lim:
         raise InputError(
             f"dt = {float(dt)!r} is above the stability limit {lim:.5g} t0 of the integrator for "
@@ -769,6 +921,11 @@ def simulate(
         "backend": "scipy" if implicit else be.name, "bounds": bounds,
         "fingerprint": fingerprint, "scheme": integrator, "integrator": description,
         "positions_all": packing.positions, "diameters": packing.diameters,
+        "omega_c": omega_c,
+        "dt_rule": (f"accuracy: {steps_per_period or (STEPS_PER_PERIOD if implicit else VERLET_STEPS_PER_PERIOD):g}"
+                    " steps per period of the carried frequency"
+                    + ("" if implicit else f", <= {STABILITY_FRACTION:g} dt_limit")
+                    if fit_dt else "given"),
     }
     records = np.zeros((n_records, kernels.N_REC_FIELDS, nb))
     if prior_kind == "checkpoint":
@@ -781,7 +938,7 @@ def simulate(
         sstate, records[0] = integ.start(v0)
         n_done = 1
         snapshots = [(0, np.zeros_like(v0), v0.copy())] if 0 in snap_steps else []
-    fitted = f", default {bounds.dt_default:.4g} fitted to t_max" if fit_dt else ""
+    fitted = ", by accuracy, fitted to t_max" if fit_dt else ""
     say(f"eps = {eps:g}, {integrator}, {nb} modes, N_active = {op.n}, dt = {dt:.5g}{fitted} (limit "
         f"{lim:.4g}, omega_max = {bounds.omega_max:.4g}), {n_steps} steps, record every "
         f"{sample_every}, last record at t = {n_steps * dt:.6g}")
@@ -822,10 +979,12 @@ def simulate(
             nxt = [s for s in snap_steps if s > sstate.step]
             if nxt:
                 n = min(n, nxt[0] - sstate.step)
+            n, timed = threads.chunk(n)
             t0 = time.perf_counter()
             recs, first, snap = integ.advance(sstate, n, sample_every, nxt[0] if nxt else -1)
             wall = time.perf_counter() - t0
             per_step = max(wall / n, 1e-9)
+            threads.measured(per_step, timed)
             if len(recs):
                 records[first:first + len(recs)] = recs
                 n_done = first + len(recs)
@@ -833,6 +992,11 @@ def simulate(
                 snapshots.append((sstate.step, be.to_host(snap[0]).copy(),
                                   be.to_host(snap[1]).copy()))
             if len(recs) and not np.isfinite(recs[-1, kernels.REC_KE]).all():
+                if implicit:
+                    raise IntegrationDiverged(
+                        f"the implicit solve gave non-finite velocities by step {sstate.step} "
+                        f"(dt = {dt:.4g}): S = I + h B/2 + h^2 D/4 is not positive definite "
+                        "to working precision; the last checkpoint is kept")
                 raise IntegrationDiverged(
                     f"the integration diverged at step {sstate.step} (dt = {dt:.4g}, "
                     f"estimated limit {lim:.4g}): use a smaller dt")
@@ -852,6 +1016,7 @@ def simulate(
                           "wall": wall})
     finally:
         bar.close()
+        threads.restore()
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
     ds = dataset(True)

@@ -33,10 +33,14 @@ from granular_sound.jamming.contacts import (
 from granular_sound.jamming.fire import FireParams, FireState, fire_minimize
 from granular_sound.jamming.mixture import bidisperse_diameters, box_for
 from granular_sound.jamming.neighbors import check_box_for_cutoff
+from granular_sound.jamming.newton import NewtonParams, NewtonStep, factor_bytes, newton_minimize
 from granular_sound.resources import check_memory, packing_bytes
 from granular_sound.version import __version__
 
 PHI_JAMMING = 0.8433  # bidisperse 1:1.4 disks, O'Hern et al. (2003)
+
+#: make_packing's minimisers: FIRE alone, or FIRE with a Newton finish (jamming.newton)
+MINIMIZERS = ("fire", "newton")
 
 
 @dataclass
@@ -167,6 +171,9 @@ def make_packing(
     observer: Callable[[FireState], None] | None = None,
     backend: str = "numba",
     observe_every: int = 1000,
+    minimizer: str = "fire",
+    newton_params: NewtonParams | None = None,
+    newton_observer: Callable[[NewtonStep], None] | None = None,
 ) -> Packing:
     """A packing relaxed by FIRE 2.0 from uniformly random positions drawn from ``seed``.
 
@@ -175,10 +182,23 @@ def make_packing(
     Raises ``MinimizationFailed`` when ``max_iterations`` is not enough. ``backend``:
     "numba" or "jax" (FIRE on a JAX device, ``fire_jax``; a different, equally relaxed
     packing from the same start).
+
+    ``minimizer``: "fire" (FIRE alone) or "newton" (FIRE to ``newton_params.handover``,
+    then Newton steps on the sparse Hessian, ``jamming.newton``; numba backend only;
+    ``max_iterations`` bounds its FIRE iterations, ``newton_observer`` sees each step).
     """
     validate_packing_parameters(
         n, phi, size_ratio, fraction_large, aspect_ratio, tolerance, max_iterations
     )
+    if minimizer not in MINIMIZERS:
+        raise InputError(f"minimizer {minimizer!r}: accepted are {', '.join(MINIMIZERS)}")
+    if minimizer == "newton":
+        if backend != "numba":
+            raise InputError(f'minimizer "newton" runs FIRE on the numba backend only, not '
+                             f'{backend!r}')
+        newton_params = newton_params or NewtonParams()
+        newton_params.check()
+        check_memory(factor_bytes(n), f"the Cholesky factor of the Hessian of {int(n)} disks")
     diam = bidisperse_diameters(n, size_ratio, fraction_large)
     box = box_for(diam, phi, aspect_ratio)
     check_box_for_cutoff(box, diam)  # the skin shrinks to fit (neighbors.fitted_skin)
@@ -187,6 +207,10 @@ def make_packing(
     order = morton_order(pos, box)
     pos, diam = pos[order], diam[order]
     t0 = time.perf_counter()
+    if minimizer == "newton":
+        return _newton_packing(pos, diam, box, t0, seed, n, phi, size_ratio, fraction_large,
+                               aspect_ratio, tolerance, max_iterations, fire_params,
+                               newton_params, observer, newton_observer, observe_every)
     result = fire_minimize(
         pos, diam, box, tolerance, max_iterations, fire_params, observer=observer,
         observe_every=observe_every, backend=backend,
@@ -217,6 +241,50 @@ def make_packing(
     )
     if backend != "numba":
         packing.metadata["fire_backend"] = str(backend)
+    return packing
+
+
+def _newton_packing(pos, diam, box, t0, seed, n, phi, size_ratio, fraction_large,
+                    aspect_ratio, tolerance, max_iterations, fire_params, newton_params,
+                    observer, newton_observer, observe_every) -> Packing:
+    """``make_packing`` with ``minimizer="newton"`` from the sorted random start."""
+    result = newton_minimize(pos, diam, box, tolerance, newton_params, fire_params,
+                             max_fire_iterations=max_iterations, fire_observer=observer,
+                             observer=newton_observer, observe_every=observe_every)
+    if not result.converged:
+        raise MinimizationFailed(
+            f"FIRE + Newton did not reach max |F| < {tolerance:g} ({result.reason}; max |F| = "
+            f"{result.max_force:.3e}, {result.fire_iterations} FIRE iterations, "
+            f"{result.newton_steps} Newton steps); raise max_iterations"
+        )
+    order = morton_order(result.positions, box)
+    packing = Packing(result.positions[order], diam[order], box)
+    packing.metadata.update(
+        seed=int(seed),
+        n=int(n),
+        phi=float(phi),
+        size_ratio=float(size_ratio),
+        fraction_large=float(fraction_large),
+        aspect_ratio=float(aspect_ratio),
+        tolerance=float(tolerance),
+        max_iterations=int(max_iterations),
+        iterations=int(result.fire_iterations),
+        neighbor_builds=int(result.neighbor_builds),
+        fire_max_force=float(result.max_force),
+        wall_time=float(time.perf_counter() - t0),
+        minimizer="FIRE 2.0 (semi-implicit Euler), then Newton (CHOLMOD, trust region)",
+        minimizer_name="newton",
+        fire_params=json.dumps(dataclasses.asdict(fire_params or FireParams())),
+        newton_params=json.dumps(dataclasses.asdict(newton_params)),
+        fire_iterations=int(result.fire_iterations),
+        fire_fallbacks=int(result.fire_fallbacks),
+        newton_steps=int(result.newton_steps),
+        newton_rejected_steps=int(result.rejected_steps),
+        factorizations=int(result.factorizations),
+        failed_factorizations=int(result.failed_factorizations),
+        pcg_iterations=int(result.pcg_iterations),
+        version=__version__,
+    )
     return packing
 
 

@@ -16,6 +16,12 @@ remain once the two translations (lambda = 0) are removed:  int_0^inf D(omega) d
   The frequency grid ends three Jackson widths above the top of the spectrum.
   The matrix-vector products run through the matrix-free kernel
   (``operators.products.force_block``) on a block of all vectors at once.
+
+With rotations (``kt`` = k_t / k_n given, docs/PHYSICS.md "Frictional disks with
+rotations") the spectrum is that of the mass-weighted 3n x 3n Hessian M^-1/2 D M^-1/2,
+M = diag(m, m, I_i): eigenvalues omega^2 of D x = omega^2 M x, normalised over its
+3n - 2 modes (the two translations removed; k_t > 0, else the n rotations are free). The
+products run through ``operators.frictional.frictional_force_block``.
 """
 
 from __future__ import annotations
@@ -28,12 +34,21 @@ import numpy as np
 from granular_sound.errors import InputError
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.operators.contact_operator import ContactOperator, build_operator
+from granular_sound.operators.frictional import (
+    RotationalOperator,
+    check_friction,
+    frictional_force_block,
+    frictional_matrices,
+    mass_weighted,
+    rotational_operator,
+)
 from granular_sound.operators.matrices import hessian_matrix
 from granular_sound.operators.products import force_block
 from granular_sound.operators.spectral import lanczos_largest
 from granular_sound.resources import check_memory, dos_bytes
 
-EXACT_MAX_PARTICLES = 2048  # "auto" uses dense eigvalsh up to this many active disks
+EXACT_MAX_PARTICLES = 2048  # "auto" uses dense eigvalsh up to this many active disks,
+# i.e. up to 2 * 2048 degrees of freedom (with rotations: 4096 / 3 disks)
 
 
 @dataclass
@@ -42,7 +57,8 @@ class DensityOfStates:
 
     omega [g] (1/t0) and density [g] (t0): bin centres and histogram for "exact", grid
     points for "kpm"; density_over_omega [g] = D(omega)/omega (t0^2, the boson-peak plot).
-    n_modes = 2n - 2; eigenfrequencies [2n - 2] (exact only); moments [M] and
+    n_modes = 2n - 2 (3n - 2 with rotations, ``kt`` = k_t / k_n, else None);
+    eigenfrequencies [n_modes] (exact only); moments [M] and
     moments_stderr [M] (kpm only, mu_0 = 1); bounds = (lambda_lo, lambda_hi) of the
     Chebyshev mapping; mass_below_zero and mass_above_grid: the shares of the
     Jackson-broadened spectrum at lambda < 0 (dropped by the conversion to omega) and above
@@ -55,6 +71,7 @@ class DensityOfStates:
     method: str
     n_active: int
     n_modes: int
+    kt: float | None = None
     eigenfrequencies: np.ndarray | None = None
     moments: np.ndarray | None = None
     moments_stderr: np.ndarray | None = None
@@ -82,6 +99,8 @@ class DensityOfStates:
         ax2.set_xlabel(r"$\omega\ [t_0^{-1}]$")
         ax2.set_ylabel(r"$D(\omega)/\omega$")
         label = f"{self.method}, N = {self.n_active}"
+        if self.kt is not None:
+            label += f", k_t/k_n = {self.kt:g}"
         if self.method == "kpm":
             label += f", M = {len(self.moments)}, R = {self.vectors}"
         ax1.set_title(label, fontsize=9)
@@ -114,29 +133,72 @@ def gershgorin_bound(op: ContactOperator) -> float:
     return float(max(ax.max(), ay.max()))
 
 
-def _apply(op: ContactOperator, x: np.ndarray, zeros: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """out = D x for blocks [n, 2, nb] via the matrix-free kernel (which returns -D x)."""
-    force_block(op.offsets, op.neighbors, op.nx, op.ny, op.a, 0.0, x, zeros, out)
-    np.negative(out, out=out)
-    return out
+class SpectralOperator:
+    """The symmetric operator whose spectrum is taken, on blocks [n, dof, nb]:
+    D (dof = 2) or, with a RotationalOperator and k_t, M^-1/2 D M^-1/2 (dof = 3)."""
+
+    def __init__(self, op: ContactOperator, rop: RotationalOperator | None = None,
+                 kt: float = 0.0):
+        self.op, self.rop, self.kt = op, rop, float(kt)
+        self.n = op.n
+        self.dof = 2 if rop is None else 3
+        self.n_modes = self.dof * self.n - 2
+        if rop is not None:
+            self.scale = (1.0 / np.sqrt(rop.masses)).reshape(self.n, 3, 1)
+        self._scaled = None  # the block M^-1/2 x, reused from call to call
+
+    def minus_apply(self, x: np.ndarray, zeros: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """out = -A x (``zeros`` a block of x's shape, left zero)."""
+        op = self.op
+        if self.rop is None:
+            force_block(op.offsets, op.neighbors, op.nx, op.ny, op.a, 0.0, x, zeros, out)
+            return out
+        if self._scaled is None or self._scaled.shape != x.shape:
+            self._scaled = np.empty_like(x)
+        y = np.multiply(x, self.scale, out=self._scaled)
+        frictional_force_block(op.offsets, op.neighbors, op.nx, op.ny, op.a, self.rop.lever_i,
+                               self.rop.lever_j, self.kt, 0.0, 0.0, y, zeros, out)
+        out *= self.scale
+        return out
+
+    def remove_translations(self, r: np.ndarray) -> None:
+        """Project the two translations out of r [n, dof, nb] in place (in mass-weighted
+        coordinates they are (e, 0) on every disk, as the translational masses are equal)."""
+        r[:, :2] -= r[:, :2].mean(axis=0, keepdims=True)
+
+    def gershgorin(self) -> float:
+        """Upper bound on the spectrum: the largest absolute row sum."""
+        if self.rop is None:
+            return gershgorin_bound(self.op)
+        d, _ = frictional_matrices(self.rop, self.kt, 0.0, 0.0)
+        return float(np.asarray(abs(mass_weighted(d, self.rop.masses)).sum(axis=1)).max())
+
+    def dense(self) -> np.ndarray:
+        """The operator as a dense [dof n, dof n] array (for eigvalsh)."""
+        if self.rop is None:
+            return hessian_matrix(self.op).toarray()
+        d, _ = frictional_matrices(self.rop, self.kt, 0.0, 0.0)
+        return mass_weighted(d, self.rop.masses).toarray()
 
 
 def lanczos_bound(op: ContactOperator, steps: int = 60, margin: float = 0.01,
-                  seed: int = 12345) -> float:
-    """Upper bound on the eigenvalues of D from ``steps`` Lanczos steps (k_n).
+                  seed: int = 12345, spectrum: SpectralOperator | None = None) -> float:
+    """Upper bound on the eigenvalues of D (or of ``spectrum``'s operator) from ``steps``
+    Lanczos steps (k_n; 1/t0^2 with rotations).
 
     The largest Ritz value theta plus its residual |beta_m s_m| (an eigenvalue lies within
     it), times (1 + margin), capped by the Gershgorin bound. Without reorthogonalisation:
     only the extreme Ritz value is used, and ghosts do not move it.
     """
-    n = op.n
-    zeros = np.zeros((n, 2, 1))
-    out = np.empty((n, 2, 1))
-    start = np.random.default_rng(seed).standard_normal((n, 2, 1))
-    est = lanczos_largest(lambda v: _apply(op, v, zeros, out).copy(), start,
-                          lambda x, y: float(np.vdot(x, y)), min(steps, 2 * n))
+    spec = spectrum if spectrum is not None else SpectralOperator(op)
+    shape = (spec.n, spec.dof, 1)
+    zeros = np.zeros(shape)
+    out = np.empty(shape)
+    start = np.random.default_rng(seed).standard_normal(shape)
+    est = lanczos_largest(lambda v: -spec.minus_apply(v, zeros, out), start,
+                          lambda x, y: float(np.vdot(x, y)), min(steps, spec.dof * spec.n))
     bound = est.upper_bound * (1.0 + margin)
-    return float(min(bound, gershgorin_bound(op)))
+    return float(min(bound, spec.gershgorin()))
 
 
 def jackson_kernel(m: int) -> np.ndarray:
@@ -147,19 +209,21 @@ def jackson_kernel(m: int) -> np.ndarray:
 
 
 def kpm_moments(op: ContactOperator, moments: int, vectors: int, lo: float, hi: float,
-                seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                seed: int = 0, spectrum: SpectralOperator | None = None,
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Stochastic Chebyshev moments mu_k, k < moments, of D~ = (D - c)/h over the 2n - 2
-    non-translational modes, with their standard errors (mu_0 = 1 exactly).
+    non-translational modes (of ``spectrum``'s operator over its 3n - 2 with rotations),
+    with their standard errors (mu_0 = 1 exactly).
 
     Uses T_{2k} = 2 T_k^2 - T_0 and T_{2k+1} = 2 T_{k+1} T_k - T_1, so moments/2 block
-    products suffice; three [n, 2, vectors] buffers are rotated, nothing is allocated per
+    products suffice; three [n, dof, vectors] buffers are rotated, nothing is allocated per
     step.
     """
-    n = op.n
+    spec = spectrum if spectrum is not None else SpectralOperator(op)
     c, h = 0.5 * (hi + lo), 0.5 * (hi - lo)
     rng = np.random.default_rng(seed)
-    r = rng.integers(0, 2, size=(n, 2, vectors)).astype(np.float64) * 2.0 - 1.0
-    r -= r.mean(axis=0, keepdims=True)  # project out the two translations
+    r = rng.integers(0, 2, size=(spec.n, spec.dof, vectors)).astype(np.float64) * 2.0 - 1.0
+    spec.remove_translations(r)
     zeros = np.zeros_like(r)
     buf = np.empty_like(r)
 
@@ -168,7 +232,7 @@ def kpm_moments(op: ContactOperator, moments: int, vectors: int, lo: float, hi: 
 
     def step(t_cur, t_prev, out):
         """out = 2 D~ t_cur - t_prev (t_prev = None: out = D~ t_cur)."""
-        force_block(op.offsets, op.neighbors, op.nx, op.ny, op.a, 0.0, t_cur, zeros, out)
+        spec.minus_apply(t_cur, zeros, out)
         np.multiply(t_cur, c, out=buf)
         out += buf  # -(D - c) t_cur
         if t_prev is None:
@@ -190,7 +254,7 @@ def kpm_moments(op: ContactOperator, moments: int, vectors: int, lo: float, hi: 
             mu[2 * k + 1] = 2.0 * dot(t_next, t_cur) - mu1
             t_free, t_prev, t_cur = t_prev, t_cur, t_next
         k += 1
-    mu /= 2 * n - 2
+    mu /= spec.n_modes
     mean = mu.mean(axis=1)
     err = mu.std(axis=1, ddof=1) / np.sqrt(vectors) if vectors > 1 else np.full(moments, np.nan)
     mean[0], err[0] = 1.0, 0.0
@@ -235,8 +299,11 @@ def dos(
     points: int = 1000,
     bins: int | None = None,
     bounds: str | tuple[float, float] = "lanczos",
+    kt: float | None = None,
 ) -> DensityOfStates:
     """D(omega) of a packing's Hessian (rattlers excluded, translations removed).
+
+    ``kt`` = k_t / k_n > 0: with rotations, the spectrum of M^-1/2 D M^-1/2 (3n x 3n).
 
     ``method``: "exact" (dense eigvalsh, histogram with ``bins`` bins, default
     ~sqrt(2n)), "kpm" (``moments`` Chebyshev moments from ``vectors`` Rademacher vectors
@@ -246,17 +313,26 @@ def dos(
     "gershgorin" or an explicit (lambda_lo, lambda_hi) enclosing the spectrum.
     """
     check_parameters(method, moments, vectors, points)
+    if kt is not None:
+        check_friction(kt, 0.0)
+        if kt == 0:
+            raise InputError("k_t / k_n = 0 with rotations: the n rotations are free (zero "
+                             "modes); give k_t / k_n > 0, or no k_t for the frictionless DOS")
     st = state if state is not None else analyse(packing)
     op = build_operator(packing, st, exclude_rattlers=True, reorder=True)
     n = op.n
     if n < 3:
         raise InputError(f"only {n} non-rattler disks: need at least 3 for a density of states")
-    chosen = method if method != "auto" else ("exact" if n <= EXACT_MAX_PARTICLES else "kpm")
-    check_memory(dos_bytes(n, chosen == "exact", vectors, points),
+    spec = SpectralOperator(op) if kt is None else SpectralOperator(
+        op, rotational_operator(op, 0.5 * packing.diameters[op.active]), kt)
+    chosen = method if method != "auto" else (
+        "exact" if spec.dof * n <= 2 * EXACT_MAX_PARTICLES else "kpm")
+    # NOTE: dos_bytes counts 2 dof per disk; 1.5 n disks hold the 3n of rotations
+    check_memory(dos_bytes(spec.dof / 2 * n, chosen == "exact", vectors, points),
                  f"the density of states of {n} disks ({chosen})")
-    n_modes = 2 * n - 2
+    n_modes = spec.n_modes
     if chosen == "exact":
-        lam = np.linalg.eigvalsh(hessian_matrix(op).toarray())
+        lam = np.linalg.eigvalsh(spec.dense())
         scale = max(abs(lam[-1]), 1e-300)
         if np.any(np.abs(lam[:2]) > 1e-8 * scale) or lam[0] < -1e-8 * scale:
             raise InputError(f"the Hessian's lowest eigenvalues are {lam[:3]}: expected two "
@@ -269,14 +345,14 @@ def dos(
         centre = 0.5 * (edges[1:] + edges[:-1])
         dens = counts / (n_modes * width)
         n_zero = int(np.sum(np.abs(lam) < 1e-10 * scale))
-        return DensityOfStates(centre, dens, dens / centre, "exact", n, n_modes,
+        return DensityOfStates(centre, dens, dens / centre, "exact", n, n_modes, kt,
                                eigenfrequencies=freq, metadata={"n_zero_modes": n_zero})
     if isinstance(bounds, str):
         if bounds == "lanczos":
-            hi = lanczos_bound(op)
+            hi = lanczos_bound(op, spectrum=spec)
             top = hi / 1.01
         elif bounds == "gershgorin":
-            top = hi = gershgorin_bound(op)
+            top = hi = spec.gershgorin()
         else:
             raise InputError(f"bounds {bounds!r}: give lanczos, gershgorin or (lo, hi)")
         lo = -0.01 * hi
@@ -285,14 +361,14 @@ def dos(
         top = hi
         if not lo < 0.0 < hi:
             raise InputError(f"bounds {bounds!r}: need lambda_lo < 0 < lambda_hi")
-    mu, err = kpm_moments(op, moments, vectors, lo, hi, seed)
+    mu, err = kpm_moments(op, moments, vectors, lo, hi, seed, spectrum=spec)
     # NOTE: the grid stops three Jackson widths above the top of the spectrum: closer to
     # the mapping's edge x = 1, 1/sqrt(1 - x^2) amplifies the moments' statistical noise.
     c, h = 0.5 * (hi + lo), 0.5 * (hi - lo)
     lam_end = min(top + 3.0 * np.pi * h / moments, c + h * np.cos(np.pi / moments))
     omega = np.linspace(0.0, np.sqrt(lam_end), points)
     rho = kpm_density(mu, omega**2, lo, hi)
-    return DensityOfStates(omega, 2.0 * omega * rho, 2.0 * rho, "kpm", n, n_modes,
+    return DensityOfStates(omega, 2.0 * omega * rho, 2.0 * rho, "kpm", n, n_modes, kt,
                            moments=mu, moments_stderr=err, bounds=(lo, hi), vectors=vectors,
                            seed=seed, mass_below_zero=kpm_mass(mu, lo, hi, lo, 0.0),
                            mass_above_grid=kpm_mass(mu, lo, hi, lam_end, hi))
@@ -306,9 +382,12 @@ def write_csv(path: str | os.PathLike, result: DensityOfStates, header: dict | N
 
     check_output(path, overwrite=overwrite, kind="csv")
 
+    dof = "2n-2" if result.kt is None else "3n-2 (rotations)"
     meta = {"method": result.method, "n_active": result.n_active, "n_modes": result.n_modes,
-            "normalisation": "int D(omega) d omega = 1 over the 2n-2 non-translational modes",
+            "normalisation": f"int D(omega) d omega = 1 over the {dof} non-translational modes",
             "units": "omega in 1/t0, D in t0, D/omega in t0^2"}
+    if result.kt is not None:
+        meta["kt"] = result.kt
     if result.method == "kpm":
         meta.update(moments=len(result.moments), vectors=result.vectors, seed=result.seed,
                     lambda_lo=result.bounds[0], lambda_hi=result.bounds[1],

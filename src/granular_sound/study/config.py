@@ -70,6 +70,9 @@ class StudyConfig:
     # verlet, crank-nicolson, or auto: per block the cheaper by dynamics.implicit's cost model
     integrator: str = "auto"
     model: str = "paper"
+    # frictional disks with rotations (dynamics.rotations): k_t / k_n and eta_t / eta_n
+    kt: float = 0.0
+    etat: float = 0.0
     fig1: bool = True  # the N = 2048 snapshot figure (Fig. 1)
     fig1_n: int = 2048
     fig1_k_index: int = 2
@@ -129,6 +132,14 @@ class StudyConfig:
              f"integrator = {self.integrator!r}: accepted are verlet, crank-nicolson, auto")
         need(self.model in ("paper", "dho"), f"model = {self.model!r}: accepted: paper, dho")
         need(self.fig1_eps >= 0, f"fig1_eps = {self.fig1_eps!r}: must be >= 0")
+        for name in ("kt", "etat"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0,
+                 f"{name} = {v!r}: must be a finite number >= 0")
+            # NOTE: the study's tasks run the frictionless dynamics only; a frictional study
+            # is refused rather than run without its friction
+            need(v == 0, f"{name} = {v!r}: the study's tasks do not run disks with rotations "
+                 "yet; accepted: 0 (frictional runs: granular-sound simulate --kt --etat)")
         if not memory:
             return self
         for what, n in (("n", self.n), ("fig1_n", self.fig1_n if self.fig1 else 0)):

@@ -131,20 +131,22 @@ V_T_ESTIMATE = 0.30  # transverse sound speed at phi = 0.9 (moduli of N = 8192 s
 
 
 def task_simulate(packing_file: str, mods: list[dict], eps: float, k_index: int, cfg: dict,
-                  out: str, threads: int | None = None) -> str:
+                  costs, out: str, threads: int | None = None) -> str:
     """The block (pols x dirs) of standing waves at one eps and wave index (skipped if done).
 
     ``mods`` are the moduli of every sample: t_max and the record interval follow from
-    their mean sound speeds, so all samples share one time grid and average together."""
+    their mean sound speeds, so all samples share one time grid and average together.
+    ``costs``: the study's cost model (``study.costs.CostModel``) or None, for
+    :func:`block_steps`' choice of integrator."""
     if Path(out).exists():
         return out
     _limit_threads(threads)
     with _no_worker_client():
-        return _simulate_block(packing_file, mods, eps, k_index, cfg, out)
+        return _simulate_block(packing_file, mods, eps, k_index, cfg, out, costs)
 
 
 def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: int, cfg: dict,
-                    out: str) -> str:
+                    out: str, costs=None) -> str:
     from granular_sound.dynamics.simulation import simulate
     from granular_sound.dynamics.waves import Mode
     from granular_sound.io.loading import load_packing
@@ -155,7 +157,7 @@ def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: in
     v_t = sum(m["v_t"] for m in mods) / len(mods)
     t_max, sample_dt = block_times(cfg, k_index, packing.box.lx, v_l, v_t)
     period_l = 2 * math.pi * packing.box.lx / (v_l * 2 * math.pi * k_index)
-    dt, every, integrator = block_steps(cfg, eps, t_max, sample_dt, period_l)
+    dt, every, integrator = block_steps(cfg, eps, t_max, sample_dt, period_l, costs)
     # a whole number of record intervals, the last at or before t_max (simulate accepts no
     # other): the same steps as the rule "floor(t_max / interval)" of earlier versions
     t_max = max(1, int(math.floor(t_max / (every * dt) * (1 + 1e-12)))) * (every * dt)
@@ -169,22 +171,40 @@ def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: in
 
 
 def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
-                period_l: float) -> tuple:
-    """(dt, sample_every, integrator) of a block: velocity Verlet at ``study_timestep``
-    recording every ``sample_dt``, or Crank-Nicolson with ``samples_per_period`` steps per
-    period ``period_l`` of the L mode, recording every step (Nyquist at
-    samples_per_period / 2 times Omega_L: the block's whole spectrum);
-    ``cfg["integrator"] = "auto"`` takes the cheaper by
-    ``dynamics.implicit.choose_integrator`` (a function of N and the step counts, so every
-    sample of the block chooses alike and their records share one time grid)."""
-    from granular_sound.dynamics.implicit import accurate_timestep, choose_integrator
+                period_l: float, costs=None) -> tuple:
+    """(dt, sample_every, integrator) of a block, both steps chosen by accuracy on the
+    period ``period_l`` of the L mode (the fastest the block carries): velocity Verlet's
+    ``VERLET_STEPS_PER_PERIOD`` steps per period bounded by 0.4 of its stability limit at the
+    bounds lambda_max(D) <= LAMBDA_BOUND, lambda_max(B) <= eps LAMBDA_BOUND
+    (``dynamics.simulation.accurate_verlet_timestep``), recording every ``sample_dt``;
+    Crank-Nicolson's ``implicit.STEPS_PER_PERIOD`` steps per period, unbounded (A-stable),
+    recording every step (Nyquist at STEPS_PER_PERIOD / 2 times Omega_L: the block's whole
+    spectrum). ``cfg["dt"]`` > 0
+    fixes Verlet's step. ``cfg["integrator"] = "auto"`` takes the cheaper by
+    ``dynamics.implicit.choose_integrator`` with the cost model ``costs`` (the study's
+    measured ``study.costs.CostModel``; None: choose_integrator's fixed model): a function
+    of N, the step counts and the model's numbers, so every sample of the block chooses
+    alike and their records share one time grid."""
+    from granular_sound.dynamics.implicit import (
+        STEPS_PER_PERIOD,
+        accurate_timestep,
+        choose_integrator,
+    )
+    from granular_sound.dynamics.simulation import accurate_verlet_timestep, stability_limit
 
-    dt = study_timestep(cfg, eps)
+    omega_l = 2 * math.pi / period_l
+    if cfg.get("dt"):
+        dt = float(cfg["dt"])
+    else:
+        dt = accurate_verlet_timestep(stability_limit(LAMBDA_BOUND, eps * LAMBDA_BOUND),
+                                      omega_l)
     every = max(1, int(round(sample_dt / dt)))
-    dt_cn = accurate_timestep(2 * math.pi / period_l, cfg["samples_per_period"])
+    dt_cn = accurate_timestep(omega_l, STEPS_PER_PERIOD)
     choice = cfg.get("integrator", "verlet")
     if choice == "auto":
-        choice = choose_integrator(cfg["n"], math.ceil(t_max / dt), math.ceil(t_max / dt_cn))
+        choice = choose_integrator(cfg["n"], math.ceil(t_max / dt), math.ceil(t_max / dt_cn),
+                                   costs, nb=len(cfg["pols"]) * len(cfg["dirs"]), eps=eps,
+                                   sample_every=every)
     if choice == "crank-nicolson":
         return dt_cn, 1, choice
     return dt, every, choice
@@ -224,9 +244,10 @@ def _fig1_run(cfg: dict, out: str) -> str:
 
 
 # ---------------------------------------------------------------------- the task graph
-def task_list(cfg: StudyConfig, root: Path) -> list[tuple]:
+def task_list(cfg: StudyConfig, root: Path, costs=None) -> list[tuple]:
     """Every task of the study as (key, function, args, dependency keys). An argument that
-    is a dependency key, or a list of them, is replaced by those tasks' results."""
+    is a dependency key, or a list of them, is replaced by those tasks' results. ``costs``
+    (the study's cost model, or None) goes to every simulate task."""
     c = cfg.to_dict()
     tasks = []
     mkeys = [f"moduli-{s}" for s in range(cfg.samples)]
@@ -238,7 +259,8 @@ def task_list(cfg: StudyConfig, root: Path) -> list[tuple]:
         for eps in cfg.eps:
             for k in cfg.k_indices:
                 tasks.append((f"sim-{s}-{eps:g}-{k}", task_simulate,
-                              (f"pack-{s}", mkeys, eps, k, c, str(run_path(root, s, eps, k))),
+                              (f"pack-{s}", mkeys, eps, k, c, costs,
+                               str(run_path(root, s, eps, k))),
                               (f"pack-{s}", *mkeys)))
     if cfg.fig1:
         tasks.append(("fig1", task_fig1, (c, str(fig1_path(root))), ()))
@@ -304,15 +326,17 @@ def check_scheduler_address(address: str) -> str:
 
 def run_tasks(cfg: StudyConfig, root: Path, scheduler: str | None = None,
               workers: int | None = None, progress: bool = True,
-              echo: Callable[[str], None] = print, scheduler_timeout: float = 5.0) -> dict:
+              echo: Callable[[str], None] = print, scheduler_timeout: float = 5.0,
+              costs=None) -> dict:
     """Run every task not already done; return {key: result}. ``scheduler`` is None (a
     local Dask cluster), "synchronous" (in this process, for debugging and tests) or the
     address of a running Dask scheduler (which must answer within ``scheduler_timeout``
-    seconds, and whose workers must see ``root``)."""
+    seconds, and whose workers must see ``root``). ``costs``: the cost model every block's
+    integrator is chosen by (``study.costs``; None: the fixed model)."""
     root = Path(root).absolute()
     if scheduler not in (None, "synchronous"):
         check_scheduler_address(scheduler)
-    tasks = task_list(cfg, root)
+    tasks = task_list(cfg, root, costs)
     todo = [t for t in tasks if not Path(_output_of(t)).exists()]
     echo(f"study {root}: {len(tasks)} tasks, {len(tasks) - len(todo)} already done")
     if scheduler == "synchronous":
@@ -478,7 +502,11 @@ def reproduce(cfg: StudyConfig, root: str | Path, scheduler: str | None = None,
 
     ``root`` is made absolute first (workers resolve paths in their own working folder).
     A study folder holding another configuration is refused (OutputExists) unless
-    ``overwrite``. Ctrl-C raises :class:`StudyInterrupted` (rerun to resume)."""
+    ``overwrite``. Ctrl-C raises :class:`StudyInterrupted` (rerun to resume). With
+    ``integrator = "auto"`` the blocks' integrators are chosen by the cost model of the
+    folder's ``costs.json``, measured on this machine and written there on the first run
+    (``study.costs.study_costs``) and read back on every resume."""
+    from granular_sound.study.costs import study_costs
     from granular_sound.study.report import write_outputs
 
     cfg.validate()
@@ -494,7 +522,10 @@ def reproduce(cfg: StudyConfig, root: str | Path, scheduler: str | None = None,
     _prepare_root(cfg, root, overwrite)
     t0 = time.perf_counter()
     try:
-        results = run_tasks(cfg, root, scheduler, workers, progress, echo, scheduler_timeout)
+        costs = (study_costs(root, len(cfg.pols) * len(cfg.dirs), echo)
+                 if cfg.integrator == "auto" else None)
+        results = run_tasks(cfg, root, scheduler, workers, progress, echo, scheduler_timeout,
+                            costs)
         t_tasks = time.perf_counter() - t0
         summary = write_outputs(cfg, root, results, echo)
         summary["wall_time_tasks"] = t_tasks

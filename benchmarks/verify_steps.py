@@ -1,0 +1,81 @@
+"""The study's steps against velocity Verlet at a tenth of the older step, on one packing.
+
+    python benchmarks/verify_steps.py PACKING --eps 0 0.2 1 --k-index 1 2 3 5 \
+        --integrator verlet crank-nicolson --out DIR
+
+For each eps, wave index and integrator: the block (L and T along x) at the step
+``study.tasks.block_steps`` gives it, and velocity Verlet at dt ~ 0.00707 (a tenth of the
+older rule's 0.0707) on the same record grid; both analysed (both fit models, the exact
+integrator map). Prints a markdown table of the relative differences of the mapped Omega
+and Gamma and the largest VAF difference (for Crank-Nicolson after the time scaling of its
+main line, ``tests/test_step_accuracy.py``), with both runs' wall times. The fine runs are
+kept in DIR and reused when rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from test_step_accuracy import FINE_DT, V_L, V_T, _compare  # noqa: E402
+
+from granular_sound.dynamics.simulation import simulate  # noqa: E402
+from granular_sound.dynamics.waves import Mode  # noqa: E402
+from granular_sound.io.loading import load_packing  # noqa: E402
+from granular_sound.study.config import preset  # noqa: E402
+from granular_sound.study.tasks import block_steps  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("packing", type=Path)
+    ap.add_argument("--eps", type=float, nargs="+", default=[0.0, 0.2, 1.0])
+    ap.add_argument("--k-index", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--integrator", nargs="+", default=["verlet", "crank-nicolson"],
+                    choices=["verlet", "crank-nicolson"])
+    ap.add_argument("--out", type=Path, required=True, help="folder for the run files")
+    a = ap.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    p, st = load_packing(a.packing, allow_relax=False)
+    print(f"N = {p.n}, L = {p.box.lx:.4g}")
+    print("| integrator | eps | n | dt | Omega (paper / dho) | Gamma (paper / dho) | VAF "
+          "| wall: run / fine (s) |")
+    print("|---|---|---|---|---|---|---|---|")
+    for integrator in a.integrator:
+        cfg = preset("small").to_dict()
+        cfg.update(n=p.n, integrator=integrator)
+        for eps in a.eps:
+            for n in a.k_index:
+                k = 2 * math.pi * n / p.box.lx
+                t_max = min(max(cfg["periods"] * 2 * math.pi / (V_T * k), cfg["t_min"]),
+                            cfg["t_cap"])
+                sample_dt = min(2 * math.pi / (V_L * k) / cfg["samples_per_period"], 1.0)
+                dt, every, _ = block_steps(cfg, eps, t_max, sample_dt, p.box.lx / (V_L * n))
+                interval = dt * every
+                t_max = math.floor(t_max / interval) * interval
+                modes = [Mode(n, pol, "x") for pol in ("L", "T")]
+                run = a.out / f"{integrator}_{eps:g}_{n}_{dt:.6g}.nc"
+                t0 = time.perf_counter()
+                simulate(p, st, eps=eps, modes=modes, t_max=t_max, dt=dt, sample_every=every,
+                         out=run, progress=False, overwrite=True, integrator=integrator)
+                t1 = time.perf_counter()
+                m = max(1, math.ceil(interval / FINE_DT))
+                ref = a.out / f"fine_{eps:g}_{n}_{interval / m:.8g}_{m}_{t_max:.8g}.nc"
+                if not ref.exists():
+                    simulate(p, st, eps=eps, modes=modes, t_max=t_max, dt=interval / m,
+                             sample_every=m, out=ref, progress=False)
+                t2 = time.perf_counter()
+                w = _compare(run, ref, integrator)
+                print(f"| {integrator} | {eps:g} | {n} | {dt:.4g} | "
+                      f"{w['paper fit_omega']:.1e} / {w['dho fit_omega']:.1e} | "
+                      f"{w['paper fit_gamma']:.1e} / {w['dho fit_gamma']:.1e} | "
+                      f"{w['vaf']:.1e} | {t1 - t0:.1f} / {t2 - t1:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

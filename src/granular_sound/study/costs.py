@@ -1,0 +1,788 @@
+"""The study's cost model: the seconds and bytes of each of its tasks on this machine.
+
+:func:`measure_costs` times the real kernels on small synthetic systems (a FIRE packing of
+FIRE_N disks and its tiling to 2^13 disks, in exact equilibrium; a few seconds in all) and
+returns a :class:`CostModel`: costs at the measured size, and stated exponents for how
+each grows with N. The exponents come from the figures of BENCHMARKS.md (sections 1, 3, 4
+and 4b, N = 2^14-2^21); the coefficients are this machine's. With N_s the disks of the
+step timings, nb_s the block size timed (the study's) and w(nb) = 1 + VECTOR_FRACTION
+(nb - 1) the cost of a block of nb vectors in units of a lone vector:
+
+    velocity-Verlet step      t = c N (N / N_s)^(EXPLICIT_EXPONENT - 1) w(nb) / w(nb_s)
+    a recorded step, extra    t = r N (N / N_s)^(EXPLICIT_EXPONENT - 1) w(nb) / w(nb_s)
+    Crank-Nicolson step       t = s (N / N_s)^CN_STEP_EXPONENT w(nb) / w(nb_s)
+    its factorisation         t = f (N / N_s)^CN_FACTOR_EXPONENT
+    FIRE, one packing         t = i(N) N c_fire,  i(N) = FIRE_ITERATIONS_PREFACTOR
+                                                         N^FIRE_ITERATIONS_EXPONENT
+    moduli, direct            t = m (N / N_m)^MODULI_DIRECT_EXPONENT  (N <= MODULI_DIRECT_MAX)
+    moduli, AMG-CG            t = a N                                 (above)
+    a task's set-up           t = task_fixed + task_per_disk N
+    analysis, figures, report t = analysis_fixed + analysis_per_value V
+
+with EXPLICIT_EXPONENT = 1.05 (the cost per disk is flat from 2^14 to 2^18 and 40-50 %
+higher at 2^21), CN_STEP_EXPONENT = 1.2 (10.3 -> 279 ms from 2^14 to 2^18, nb = 4),
+CN_FACTOR_EXPONENT = 1.5 (0.29 -> 19.0 s), MODULI_DIRECT_EXPONENT = 1.5 (the fill of a
+sparse LU of a 2D network) and VECTOR_FRACTION = 0.4 (each vector added to a block costs
+0.45-0.53 of a lone one explicitly from nb = 1 to 4, 0.43 from 4 to 8, 0.33-0.57
+implicitly). The explicit step is the fused kernel of ``dynamics.kernels`` (``r``: what
+the recording kernel's Fourier sums and energies add to a step); the Crank-Nicolson step
+is one CHOLMOD solve with nb right-hand sides, its contact passes and a record, as the
+study runs it (a record every step); the factorisation includes the assembly of S; a
+task's set-up is loading the packing file, its contacts, the operator, the spectral bounds
+and writing the run file; V is the number of recorded values of all runs.
+
+c, r, s, f, c_fire, m, task_fixed and task_per_disk are timed on one numba thread, as each
+worker of the study's local cluster runs. FIRE's iteration count does not depend on the
+machine: i(N) is the fit of BENCHMARKS.md's mean counts at N = 4096-262144 (seeds 0-2).
+AMG-CG at small N is dominated by its set-up, so ``a``, like the start-up and analysis
+constants, is a figure of the reference machine (REFERENCE) scaled by ``speed``, the
+ratio of this machine's damped explicit step to the reference's.
+
+A study measures its model once and keeps it in its folder (``costs.json``,
+:func:`study_costs`): a resumed study, and every worker, choose each block's integrator
+from the same numbers. :func:`estimate` projects a study's wall time and peak memory from
+a model without running anything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import heapq
+import json
+import math
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from granular_sound.errors import InputError
+from granular_sound.io.atomic import atomic_path
+from granular_sound.resources import (
+    available_memory,
+    format_bytes,
+    matrices_bytes,
+    moduli_bytes,
+    packing_bytes,
+    run_bytes,
+)
+from granular_sound.study.config import StudyConfig, block_times, box_length
+from granular_sound.version import __version__
+
+__all__ = ["CostModel", "measure_costs", "study_costs", "estimate", "format_estimate",
+           "COSTS_NAME", "V_L_ESTIMATE"]
+
+COSTS_NAME = "costs.json"
+COSTS_FORMAT = "granular-sound cost model"
+COSTS_FORMAT_VERSION = 1
+
+EXPLICIT_EXPONENT = 1.05  # BENCHMARKS.md 4
+CN_STEP_EXPONENT = 1.2  # BENCHMARKS.md 4b
+CN_FACTOR_EXPONENT = 1.5  # BENCHMARKS.md 4b
+VECTOR_FRACTION = 0.4  # BENCHMARKS.md 4 and 4b
+MODULI_DIRECT_EXPONENT = 1.5
+MODULI_DIRECT_MAX = 100_000  # = statics.elasticity.DIRECT_MAX_PARTICLES (no scipy import)
+FIRE_ITERATIONS_PREFACTOR = 29.8  # iterations = 29.8 N^0.556 (BENCHMARKS.md 1, seeds 0-2)
+FIRE_ITERATIONS_EXPONENT = 0.556
+V_L_ESTIMATE = 0.78  # v_L(0) at phi = 0.9 (moduli of the small preset: 0.775)
+#: Resident bytes of one process of the study (interpreter, numpy, scipy, numba, xarray,
+#: dask; peak RSS of the small preset's largest process, BENCHMARKS.md 6) besides the
+#: estimates of ``resources``.
+PROCESS_BYTES = 400e6
+
+FIRE_N = 2048  # disks of the FIRE packing that is timed, then tiled
+STEP_TILES = (2, 2)  # its tiling for the step timings: 2^13 disks
+MEASURE_SEED = 90210
+MEASURE_EPS = 0.2  # eps of the damped step timings
+
+#: Figures of the reference machine, each scaled by ``speed``: the damped explicit step of
+#: a block of four (s per step and disk, one thread) that ``speed`` compares with, timed
+#: by :func:`measure_costs` with the start-up and analysis figures below (the tiny preset
+#: on a 2 vCPU AMD EPYC KVM guest, loaded, 2026-12-17); AMG-CG moduli (s per disk: 126 s
+#: at 2^18, BENCHMARKS.md 3); the process's imports, the local cluster's start and its
+#: workers' first imports (s); analysis, figures and report (s, and s per recorded
+#: value: 32 s for the tiny preset's 0.62 million values, 54 s for the small preset's 3.6
+#: million in BENCHMARKS.md 6).
+REFERENCE = {
+    "explicit_damped_nb4": 71e-9,
+    "moduli_iterative": 126.0 / 2**18,
+    "startup": 7.0,
+    "analysis_fixed": 27.0,
+    "analysis_per_value": 7.4e-6,
+}
+
+
+def _number(name: str, v, positive: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) \
+            or v < 0 or (positive and v == 0):
+        raise InputError(f"cost model: {name} = {v!r}: must be a finite number "
+                         f"{'> 0' if positive else '>= 0'}")
+    return float(v)
+
+
+def block_weight(nb: int, fraction: float = VECTOR_FRACTION) -> float:
+    """w(nb) = 1 + fraction (nb - 1): the cost of a block of nb vectors in units of one."""
+    return 1.0 + fraction * (int(nb) - 1)
+
+
+def _per_disk(explicit: dict, nb: int, key: str, fraction: float = VECTOR_FRACTION) -> float:
+    """Seconds per step and disk of a block of nb vectors: the timed figure of that block
+    size, else the nearest timed one scaled by w(nb) / w(nb_timed)."""
+    if str(int(nb)) in explicit:
+        return explicit[str(int(nb))][key]
+    near = min((int(b) for b in explicit), key=lambda b: (abs(b - int(nb)), b))
+    return explicit[str(near)][key] * block_weight(nb, fraction) / block_weight(near, fraction)
+
+
+@dataclass
+class CostModel:
+    """Seconds of each kind of work of the study on one machine (module docstring).
+
+    ``explicit`` maps a block size nb (as a string) to the seconds per step and disk at
+    ``n_step`` disks: ``undamped`` (eps = 0), ``damped`` (eps > 0) and ``record`` (what a
+    recorded step costs on top). Crank-Nicolson: ``cn_step`` s per step (a block of
+    ``cn_nb``) and ``cn_factor`` s per factorisation, both at ``n_step`` disks. FIRE:
+    ``fire_iteration`` s per iteration and disk. Moduli: ``moduli_direct`` s at
+    ``moduli_n`` disks, ``moduli_iterative`` s per disk. Every value is finite and >= 0.
+    """
+
+    n_step: int
+    explicit: dict[str, dict[str, float]]
+    cn_nb: int
+    cn_step: float
+    cn_factor: float
+    fire_n: int
+    fire_iteration: float
+    moduli_n: int
+    moduli_direct: float
+    moduli_iterative: float
+    task_fixed: float
+    task_per_disk: float
+    startup: float
+    analysis_fixed: float
+    analysis_per_value: float
+    speed: float = 1.0
+    fire_iterations_measured: int = 0
+    explicit_exponent: float = EXPLICIT_EXPONENT
+    cn_step_exponent: float = CN_STEP_EXPONENT
+    cn_factor_exponent: float = CN_FACTOR_EXPONENT
+    vector_fraction: float = VECTOR_FRACTION
+    moduli_direct_exponent: float = MODULI_DIRECT_EXPONENT
+    moduli_direct_max: int = MODULI_DIRECT_MAX
+    fire_iterations_prefactor: float = FIRE_ITERATIONS_PREFACTOR
+    fire_iterations_exponent: float = FIRE_ITERATIONS_EXPONENT
+    threads: int = 1
+    machine: str = ""
+    created: str = ""
+    version: str = __version__
+    measure_seconds: float = 0.0
+    notes: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.validate()
+
+    # ----------------------------------------------------------------- validation
+    def validate(self) -> CostModel:
+        """InputError unless every size is an integer >= 1 and every cost a finite number
+        >= 0 (the exponents and ``speed`` > 0), with timings for at least one block size."""
+        for name in ("n_step", "cn_nb", "fire_n", "moduli_n", "moduli_direct_max", "threads"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InputError(f"cost model: {name} = {v!r}: must be an integer >= 1")
+        for name in ("cn_step", "cn_factor", "fire_iteration", "moduli_direct",
+                     "moduli_iterative", "task_fixed", "task_per_disk", "startup",
+                     "analysis_fixed", "analysis_per_value", "measure_seconds"):
+            _number(name, getattr(self, name))
+        for name in ("speed", "explicit_exponent", "cn_step_exponent", "cn_factor_exponent",
+                     "moduli_direct_exponent", "fire_iterations_prefactor",
+                     "fire_iterations_exponent"):
+            _number(name, getattr(self, name), positive=True)
+        _number("vector_fraction", self.vector_fraction)
+        if not isinstance(self.explicit, dict) or not self.explicit:
+            raise InputError("cost model: explicit: needs the step costs of at least one "
+                             "block size")
+        for nb, row in self.explicit.items():
+            if not (isinstance(nb, str) and nb.isdigit() and int(nb) >= 1):
+                raise InputError(f"cost model: explicit block size {nb!r}: must be an "
+                                 "integer >= 1 (written as a string)")
+            if not isinstance(row, dict) or set(row) != {"undamped", "damped", "record"}:
+                raise InputError(f"cost model: explicit[{nb!r}] must hold exactly "
+                                 "undamped, damped and record")
+            for key, v in row.items():
+                _number(f"explicit[{nb!r}].{key}", v)
+        return self
+
+    # -------------------------------------------------------------------- the model
+    def _explicit_per_disk(self, nb: int, key: str) -> float:
+        return _per_disk(self.explicit, nb, key, self.vector_fraction)
+
+    def _explicit_scale(self, n: float) -> float:
+        return float(n) * (float(n) / self.n_step) ** (self.explicit_exponent - 1.0)
+
+    def explicit_step(self, n: float, nb: int, eps: float) -> float:
+        """Seconds of one velocity-Verlet step of a block of nb vectors on n disks."""
+        key = "damped" if eps > 0 else "undamped"
+        return self._explicit_per_disk(nb, key) * self._explicit_scale(n)
+
+    def explicit_record(self, n: float, nb: int) -> float:
+        """Seconds a recorded step costs on top of a plain one."""
+        return self._explicit_per_disk(nb, "record") * self._explicit_scale(n)
+
+    def explicit_seconds(self, n: float, nb: int, eps: float, n_steps: float,
+                         n_records: float) -> float:
+        """A velocity-Verlet run: ``n_steps`` steps of which ``n_records`` are recorded."""
+        return (float(n_steps) * self.explicit_step(n, nb, eps)
+                + float(n_records) * self.explicit_record(n, nb))
+
+    def implicit_step(self, n: float, nb: int) -> float:
+        """Seconds of one Crank-Nicolson step (recorded) of a block of nb vectors."""
+        w = block_weight(nb, self.vector_fraction) / block_weight(self.cn_nb,
+                                                                  self.vector_fraction)
+        return self.cn_step * (float(n) / self.n_step) ** self.cn_step_exponent * w
+
+    def factorisation(self, n: float) -> float:
+        """Seconds of the sparse Cholesky factorisation of S on n disks."""
+        return self.cn_factor * (float(n) / self.n_step) ** self.cn_factor_exponent
+
+    def implicit_seconds(self, n: float, nb: int, n_steps: float) -> float:
+        """A Crank-Nicolson run: its factorisation and ``n_steps`` recorded steps."""
+        return self.factorisation(n) + float(n_steps) * self.implicit_step(n, nb)
+
+    def fire_iterations(self, n: float) -> float:
+        """FIRE iterations to jam n disks (phi = 0.9, max |F| < 1e-9)."""
+        return self.fire_iterations_prefactor * float(n) ** self.fire_iterations_exponent
+
+    def pack_seconds(self, n: float) -> float:
+        """Making one packing of n disks by FIRE."""
+        return self.fire_iterations(n) * float(n) * self.fire_iteration
+
+    def moduli_seconds(self, n: float) -> float:
+        """The elastic moduli of one packing of n disks."""
+        if n <= self.moduli_direct_max:
+            return self.moduli_direct * (float(n) / self.moduli_n) ** self.moduli_direct_exponent
+        return self.moduli_iterative * float(n)
+
+    def task_overhead(self, n: float) -> float:
+        """A task's set-up and output around its work, on n disks."""
+        return self.task_fixed + self.task_per_disk * float(n)
+
+    def analysis_seconds(self, n_values: float) -> float:
+        """Analysis, figures and report of runs holding ``n_values`` recorded values."""
+        return self.analysis_fixed + self.analysis_per_value * float(n_values)
+
+    # ---------------------------------------------------------------------- storage
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        return {"format": COSTS_FORMAT, "format_version": COSTS_FORMAT_VERSION, **d}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> CostModel:
+        """The model of :meth:`to_dict`; InputError for another format, a missing or an
+        unknown field, or a value :meth:`validate` refuses."""
+        if not isinstance(d, dict):
+            raise InputError("cost model: not a JSON object")
+        if d.get("format") != COSTS_FORMAT:
+            raise InputError(f"cost model: format {d.get('format')!r}: expected {COSTS_FORMAT!r}")
+        if d.get("format_version") != COSTS_FORMAT_VERSION:
+            raise InputError(f"cost model: format_version {d.get('format_version')!r}: this "
+                             f"version reads {COSTS_FORMAT_VERSION}")
+        body = {k: v for k, v in d.items() if k not in ("format", "format_version")}
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(body) - set(fields))
+        if unknown:
+            raise InputError(f"cost model: unknown field(s) {unknown}")
+        missing = sorted(n for n, f in fields.items() if n not in body
+                         and f.default is dataclasses.MISSING
+                         and f.default_factory is dataclasses.MISSING)
+        if missing:
+            raise InputError(f"cost model: missing field(s) {missing}")
+        return cls(**body)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1)
+
+    @classmethod
+    def from_json(cls, text: str) -> CostModel:
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"cost model: not valid JSON ({exc})") from None
+        return cls.from_dict(d)
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the model to ``path`` atomically."""
+        with atomic_path(path) as tmp:
+            tmp.write_text(self.to_json() + "\n")
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> CostModel:
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except OSError as exc:
+            raise InputError(f"cost model {str(p)!r} cannot be read "
+                             f"({exc.strerror or exc})") from None
+        try:
+            return cls.from_json(text)
+        except InputError as exc:
+            raise InputError(f"{str(p)!r}: {exc}") from None
+
+
+# ------------------------------------------------------------------- measurement
+def _per_call(run: Callable[[int], object], min_time: float, repeats: int = 3) -> float:
+    """Seconds per unit of ``run(n)`` (n units of work): the median of ``repeats`` timings
+    of ~min_time / repeats seconds each, after one warm-up call."""
+    run(1)
+    n = 1
+    while True:
+        t0 = time.perf_counter()
+        run(n)
+        wall = time.perf_counter() - t0
+        if wall >= min_time / repeats or n >= 1 << 20:
+            break
+        n = max(2 * n, int(n * 1.2 * min_time / repeats / max(wall, 1e-6)))
+    times = [wall / n]
+    for _ in range(repeats - 1):
+        t0 = time.perf_counter()
+        run(n)
+        times.append((time.perf_counter() - t0) / n)
+    return sorted(times)[len(times) // 2]
+
+
+def _block(packing, nb: int):
+    from granular_sound.dynamics.waves import as_modes, mode_block
+
+    modes = as_modes([(1 + i // 4, "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
+    return modes, *mode_block(packing.box, modes)
+
+
+def _step_costs(packing, op, nb: int, min_time: float) -> dict[str, float]:
+    """Seconds per step and disk of velocity Verlet: undamped, damped, and a record."""
+    from granular_sound.dynamics.backends import NumbaBackend
+    from granular_sound.dynamics.simulation import Integrator
+    from granular_sound.dynamics.waves import initial_velocities
+
+    _, k, e = _block(packing, nb)
+    r0 = packing.positions[op.active]
+    v0 = initial_velocities(r0, k, e)
+    out = {}
+    for key, eps, every in (("undamped", 0.0, 1 << 40), ("damped", MEASURE_EPS, 1 << 40),
+                            ("recorded", MEASURE_EPS, 1)):
+        integ = Integrator(op, r0, eps, 0.05, k, False, NumbaBackend())
+        state, _ = integ.start(v0)
+        out[key] = _per_call(lambda n, i=integ, s=state, ev=every: i.advance(s, n, ev),
+                             min_time) / op.n
+    return {"undamped": out["undamped"], "damped": out["damped"],
+            "record": max(out["recorded"] - out["damped"], 0.0)}
+
+
+def _implicit_costs(packing, op, nb: int, min_time: float) -> tuple[float, float]:
+    """(seconds of the factorisation, seconds per recorded step) of Crank-Nicolson."""
+    from granular_sound.dynamics.implicit import CrankNicolson
+    from granular_sound.dynamics.waves import initial_velocities
+
+    _, k, e = _block(packing, nb)
+    r0 = packing.positions[op.active]
+    t0 = time.perf_counter()
+    cn = CrankNicolson(op, r0, MEASURE_EPS, 2.0, k)
+    factor = time.perf_counter() - t0
+    state, _ = cn.start(initial_velocities(r0, k, e))
+    return factor, _per_call(lambda n: cn.advance(state, n, 1), min_time)
+
+
+def _task_seconds(packing, folder: Path, nb: int) -> float:
+    """Wall seconds of a task with (almost) no steps: load the packing file, simulate
+    4 recorded steps of a block of nb vectors, write the run file."""
+    from granular_sound.dynamics.simulation import simulate
+    from granular_sound.io.formats import save_packing
+    from granular_sound.io.loading import load_packing
+
+    path = folder / f"p{packing.n}.h5"
+    save_packing(path, packing)
+    modes, _, _ = _block(packing, nb)
+    t0 = time.perf_counter()
+    p, st = load_packing(path, allow_relax=False)
+    simulate(p, st, eps=MEASURE_EPS, modes=modes, t_max=0.2, dt=0.05, sample_every=1,
+             out=folder / f"r{packing.n}.nc", progress=False, overwrite=True)
+    return time.perf_counter() - t0
+
+
+def _load_io() -> None:
+    """Import what a run file's writing needs (xarray, h5netcdf, and the array modules
+    xarray probes when it first builds a Dataset)."""
+    import numpy as np
+    import xarray as xr
+
+    xr.Dataset({"x": ("t", np.zeros(2))}).copy(deep=True)
+
+
+def _machine() -> str:
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} CPUs, {platform.system()} {platform.machine()}"
+
+
+def measure_costs(nb: int = 4, threads: int = 1, min_time: float = 0.15) -> CostModel:
+    """Time the study's kernels here and return the :class:`CostModel` (a few seconds).
+
+    A FIRE packing of FIRE_N disks (timed per iteration and disk; its direct moduli timed),
+    tiled to 2^13 disks for velocity Verlet (a block of ``nb`` vectors, eps = 0 and
+    MEASURE_EPS, plain and recorded steps: ``min_time`` seconds each) and Crank-Nicolson
+    (factorisation, recorded steps of a block of ``nb``), and two tasks without steps (the
+    set-up of every task at both sizes). Runs on ``threads`` numba threads (a worker of the
+    study's local cluster runs one)."""
+    import tempfile
+
+    import numba
+
+    from granular_sound.jamming.packing import analyse, make_packing
+    from granular_sound.operators.contact_operator import build_operator
+    from granular_sound.statics.elasticity import moduli
+
+    if isinstance(nb, bool) or not isinstance(nb, int) or nb < 1:
+        raise InputError(f"nb = {nb!r}: must be an integer >= 1")
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise InputError(f"threads = {threads!r}: must be an integer >= 1")
+    if not (isinstance(min_time, int | float) and math.isfinite(min_time) and min_time > 0):
+        raise InputError(f"min_time = {min_time!r}: must be a number > 0 (s)")
+    start = time.perf_counter()
+    old_threads = numba.get_num_threads()
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    try:
+        make_packing(64, MEASURE_SEED)  # loads FIRE's kernels: not part of an iteration
+        t0 = time.perf_counter()
+        base = make_packing(FIRE_N, MEASURE_SEED)
+        fire_wall = time.perf_counter() - t0
+        iterations = int(base.metadata["iterations"])
+        base_state = analyse(base)
+        moduli(base, base_state, method="direct")  # warm-up
+        t0 = time.perf_counter()
+        moduli(base, base_state, method="direct")
+        t_moduli = time.perf_counter() - t0
+        big = base.tiled(*STEP_TILES)
+        op = build_operator(big, analyse(big), reorder=True)
+        explicit = {str(nb): _step_costs(big, op, nb, min_time)}
+        factor, cn_step = _implicit_costs(big, op, nb, min_time)
+        with tempfile.TemporaryDirectory(prefix="costs-") as tmp:
+            folder = Path(tmp)
+            _load_io()  # a worker imports these once, not per task
+            t_small = _task_seconds(base, folder, nb)
+            t_big = _task_seconds(big, folder, nb)
+    finally:
+        numba.set_num_threads(old_threads)
+    steps = 4 * (explicit[str(nb)]["damped"] + explicit[str(nb)]["record"])
+    t_small -= steps * base.n
+    t_big -= steps * big.n
+    per_disk = max((t_big - t_small) / (big.n - base.n), 0.0)
+    fixed = max(t_small - per_disk * base.n, 0.0)
+    speed = _per_disk(explicit, 4, "damped", VECTOR_FRACTION) / REFERENCE["explicit_damped_nb4"]
+    return CostModel(
+        n_step=int(op.n), explicit=explicit, cn_nb=nb, cn_step=cn_step, cn_factor=factor,
+        fire_n=FIRE_N, fire_iteration=fire_wall / (iterations * FIRE_N),
+        fire_iterations_measured=iterations, moduli_n=int(base.n), moduli_direct=t_moduli,
+        moduli_iterative=REFERENCE["moduli_iterative"] * speed, task_fixed=fixed,
+        task_per_disk=per_disk, startup=REFERENCE["startup"] * speed,
+        analysis_fixed=REFERENCE["analysis_fixed"] * speed,
+        analysis_per_value=REFERENCE["analysis_per_value"] * speed, speed=speed,
+        threads=threads, machine=_machine(),
+        created=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        measure_seconds=time.perf_counter() - start,
+        notes={"load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None},
+    )
+
+
+_MEASURED: dict[tuple, CostModel] = {}
+
+
+def study_costs(root: str | os.PathLike, nb: int = 4,
+                echo: Callable[[str], None] | None = None) -> CostModel:
+    """The cost model of the study folder ``root``: read from its ``costs.json`` if there,
+    else measured (once per process and block size nb), written there atomically and
+    announced through ``echo``. A file that cannot be read is refused (InputError): remove
+    it to measure again."""
+    say = echo or (lambda _msg: None)
+    path = Path(root) / COSTS_NAME
+    if path.exists():
+        return CostModel.load(path)
+    key = (int(nb), 1)
+    if key not in _MEASURED:
+        _MEASURED[key] = measure_costs(nb=nb)
+    model = _MEASURED[key]
+    model.save(path)
+    say(f"cost model: measured in {model.measure_seconds:.1f} s, written to {path}")
+    return model
+
+
+# --------------------------------------------------------------------- projection
+def schedule(jobs: list[tuple[str, float, tuple]], workers: int) -> dict[str, tuple]:
+    """{key: (start, end)} of ``jobs`` (key, seconds, dependency keys) run by ``workers``
+    workers, each taking the earliest-submitted job whose dependencies are done (the order
+    in which the study submits its tasks to Dask)."""
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise InputError(f"workers = {workers!r}: must be an integer >= 1")
+    free = [0.0] * workers
+    done: dict[str, tuple] = {}
+    pending = list(jobs)
+    while pending:
+        t = heapq.heappop(free)
+        i = next((j for j, (_, _, deps) in enumerate(pending)
+                  if all(d in done and done[d][1] <= t for d in deps)), None)
+        if i is None:
+            later = [done[d][1] for _, _, deps in pending for d in deps
+                     if d in done and done[d][1] > t]
+            if not later:
+                raise ValueError("jobs whose dependencies never finish")
+            heapq.heappush(free, min(later))
+            continue
+        key, seconds, _ = pending.pop(i)
+        done[key] = (t, t + float(seconds))
+        heapq.heappush(free, t + float(seconds))
+    return done
+
+
+def _block_plan(cfg: StudyConfig, lx: float, v_l: float, v_t: float, model: CostModel,
+                block_steps: Callable) -> list[dict]:
+    """Every (eps, wave index) block as the study runs it: integrator, step, records."""
+    c = cfg.to_dict()
+    nb = len(cfg.pols) * len(cfg.dirs)
+    plan = []
+    for eps in cfg.eps:
+        for k in cfg.k_indices:
+            t_max, sample_dt = block_times(c, k, lx, v_l, v_t)
+            period_l = lx / (v_l * k)
+            dt, every, scheme = block_steps(c, eps, t_max, sample_dt, period_l, model)
+            intervals = max(1, int(math.floor(t_max / (every * dt) * (1 + 1e-12))))
+            n_steps = intervals * every
+            if scheme == "crank-nicolson":
+                work = model.implicit_seconds(cfg.n, nb, n_steps)
+            else:
+                work = model.explicit_seconds(cfg.n, nb, eps, n_steps, intervals)
+            plan.append({"eps": float(eps), "k_index": int(k), "integrator": scheme,
+                         "dt": float(dt), "sample_every": int(every), "n_steps": n_steps,
+                         "n_records": intervals + 1, "t_max": intervals * every * dt,
+                         "seconds": work + model.task_overhead(cfg.n)})
+    return plan
+
+
+def _fig1_seconds(cfg: StudyConfig, model: CostModel, timestep: Callable, v_t: float
+                  ) -> tuple:
+    """(seconds, bytes) of the Fig. 1 task: its packing and one T wave with snapshots."""
+    lx = box_length(cfg.fig1_n, cfg.phi, cfg.size_ratio, cfg.fraction_large)
+    k = 2 * math.pi * cfg.fig1_k_index / lx
+    period = 2 * math.pi / (v_t * k)
+    dt = timestep(cfg.to_dict(), cfg.fig1_eps)
+    every = max(1, int(round(min(period / 40, 1.0) / dt)))
+    n_steps = math.ceil(8 * period / dt)
+    seconds = (model.pack_seconds(cfg.fig1_n) + model.task_overhead(cfg.fig1_n)
+               + model.explicit_seconds(cfg.fig1_n, 1, cfg.fig1_eps, n_steps, n_steps // every))
+    nbytes = max(packing_bytes(cfg.fig1_n), run_bytes(cfg.fig1_n, 1, n_steps / every + 1, 4))
+    return seconds, nbytes
+
+
+def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
+             timestep: Callable, workers: int | None = None, v_l: float = V_L_ESTIMATE,
+             v_t: float = 0.30, measure: bool = False,
+             background_load: float | None = None) -> dict:
+    """The projected wall time and peak memory of the study ``cfg`` run by a local cluster
+    of ``workers`` one-thread workers (default: the CPU count), stage by stage; nothing is
+    run. ``block_steps`` and ``timestep`` are the study's own rules
+    (``study.tasks.block_steps``, ``study.tasks.study_timestep``: this module sits below
+    the task graph); sound speeds ``v_l``, ``v_t`` stand in for the moduli not yet known.
+    ``measure``: the study will measure its model first (adds its seconds).
+    ``background_load``: the other work on the machine (runnable processes, e.g. the load
+    average before the estimate), for ``total_seconds_loaded``: with R processes wanting
+    the C cores, each gets min(1, C / R) of one, so the tasks take max(1, (load + workers)
+    / C) times longer and the start-up and analysis max(1, (load + 1) / C) (a model
+    measured on a loaded machine is of short bursts, which the scheduler serves first).
+
+    Returns a JSON-ready dict: ``total_seconds`` (the machine's cores to the study alone),
+    ``total_seconds_loaded`` (at ``background_load``; None without it),
+    ``peak_memory_bytes`` (every process of
+    the study together), ``peak_process_bytes`` (its largest process),
+    ``memory_available_bytes``, ``fits_in_memory``, ``stages`` (name,
+    tasks, ``seconds`` of work summed over its tasks, ``start_seconds`` / ``end_seconds``
+    of the stage in the projected schedule, ``peak_memory_bytes``), ``blocks`` (per
+    eps x wave index: integrator, dt, steps, records, seconds per sample) and the model."""
+    from granular_sound.dynamics.implicit import factor_bytes_estimate
+
+    cfg.validate(memory=False)
+    w = (os.cpu_count() or 1) if workers is None else workers
+    if isinstance(w, bool) or not isinstance(w, int) or w < 1:
+        raise InputError(f"workers = {workers!r}: must be an integer >= 1")
+    n = cfg.n
+    nb = len(cfg.pols) * len(cfg.dirs)
+    lx = box_length(n, cfg.phi, cfg.size_ratio, cfg.fraction_large)
+    plan = _block_plan(cfg, lx, v_l, v_t, model, block_steps)
+    jobs, stage_of, nbytes = [], {}, {}
+    mkeys = tuple(f"moduli-{s}" for s in range(cfg.samples))
+    direct = n <= model.moduli_direct_max
+    for s in range(cfg.samples):
+        jobs.append((f"pack-{s}", model.pack_seconds(n) + model.task_overhead(n), ()))
+        stage_of[f"pack-{s}"], nbytes[f"pack-{s}"] = "pack", packing_bytes(n)
+        jobs.append((mkeys[s], model.moduli_seconds(n) + model.task_overhead(n),
+                     (f"pack-{s}",)))
+        stage_of[mkeys[s]], nbytes[mkeys[s]] = "moduli", moduli_bytes(n, direct)
+    for s in range(cfg.samples):
+        for b in plan:
+            key = f"sim-{s}-{b['eps']:g}-{b['k_index']}"
+            jobs.append((key, b["seconds"], (f"pack-{s}", *mkeys)))
+            stage_of[key] = f"simulate ({b['integrator']})"
+            nbytes[key] = run_bytes(n, nb, b["n_records"])
+            if b["integrator"] == "crank-nicolson":
+                nbytes[key] += factor_bytes_estimate(n) + matrices_bytes(n)
+    if cfg.fig1:
+        fig1_s, fig1_b = _fig1_seconds(cfg, model, timestep, v_t)
+        jobs.append(("fig1", fig1_s, ()))
+        stage_of["fig1"], nbytes["fig1"] = "fig1", fig1_b
+    times = schedule(jobs, w)
+    setup = model.startup + (model.measure_seconds if measure else 0.0)
+    makespan = max(end for _, end in times.values())
+    _, analysis_b = cfg.memory_estimate(lx)
+    values = cfg.samples * nb * 8 * sum(b["n_records"] for b in plan)
+    analysis_s = model.analysis_seconds(values)
+    total = setup + makespan + analysis_s
+    cores = os.cpu_count() or 1
+    loaded = None
+    if background_load is not None:
+        load = _number("background_load", background_load)
+        loaded = ((setup + analysis_s) * max(1.0, (load + 1) / cores)
+                  + makespan * max(1.0, (load + w) / cores))
+    processes = (w + 1) * PROCESS_BYTES
+
+    def peak(keys) -> float:
+        """Most bytes of these tasks running at once (tasks start and end in the schedule)."""
+        events = sorted((times[k][e], -1 if e else 1, k) for k in keys for e in (0, 1))
+        now = best = 0.0
+        for _, sign, k in events:
+            now += sign * nbytes[k]
+            best = max(best, now)
+        return best
+
+    names = ["pack", "moduli", "simulate (verlet)", "simulate (crank-nicolson)", "fig1"]
+    stages = [{"name": "start-up", "tasks": 0, "seconds": setup, "start_seconds": 0.0,
+               "end_seconds": setup, "peak_memory_bytes": processes}]
+    for name in names:
+        keys = [k for k, _, _ in jobs if stage_of[k] == name]
+        if not keys:
+            continue
+        stages.append({
+            "name": name, "tasks": len(keys),
+            "seconds": sum(times[k][1] - times[k][0] for k in keys),
+            "start_seconds": setup + min(times[k][0] for k in keys),
+            "end_seconds": setup + max(times[k][1] for k in keys),
+            "peak_memory_bytes": processes + peak(keys)})
+    stages.append({"name": "analysis + figures", "tasks": 1, "seconds": analysis_s,
+                   "start_seconds": setup + makespan, "end_seconds": total,
+                   "peak_memory_bytes": PROCESS_BYTES + analysis_b})
+    peak_all = max(processes + peak([k for k, _, _ in jobs]), PROCESS_BYTES + analysis_b)
+    peak_process = PROCESS_BYTES + max(max(nbytes.values()), analysis_b)
+    have, source = available_memory()
+    return {
+        "preset": cfg.preset, "n": n, "samples": cfg.samples, "workers": w,
+        "threads_per_worker": model.threads, "total_seconds": total,
+        "total_seconds_loaded": loaded, "background_load": background_load, "cores": cores,
+        "peak_memory_bytes": peak_all, "peak_process_bytes": peak_process,
+        "memory_available_bytes": have,
+        "memory_source": source, "fits_in_memory": have is None or peak_all <= have,
+        "stages": stages, "blocks": plan, "v_l": v_l, "v_t": v_t,
+        "cost_model": model.to_dict(),
+    }
+
+
+def _duration(s: float) -> str:
+    if s < 120:
+        return f"{s:.0f} s"
+    if s < 7200:
+        return f"{s / 60:.1f} min"
+    if s < 2 * 86400:
+        return f"{s / 3600:.1f} h"
+    return f"{s / 86400:.1f} days"
+
+
+def format_estimate(est: dict) -> str:
+    """The estimate as a Markdown table, one row per stage, and its totals."""
+    m = est["cost_model"]
+    lines = [f"study {est['preset']} (N = {est['n']}, {est['samples']} samples): projected "
+             f"on {est['workers']} workers of {est['threads_per_worker']} thread",
+             "",
+             "| stage | tasks | work (worker-s) | window (s) | peak memory |",
+             "|---|---|---|---|---|"]
+    for st in est["stages"]:
+        lines.append(f"| {st['name']} | {st['tasks']} | {st['seconds']:.4g} | "
+                     f"{st['start_seconds']:.4g}-{st['end_seconds']:.4g} | "
+                     f"{format_bytes(st['peak_memory_bytes'])} |")
+    implicit = [b for b in est["blocks"] if b["integrator"] == "crank-nicolson"]
+    by_eps: dict[float, list[int]] = {}
+    for b in implicit:
+        by_eps.setdefault(b["eps"], []).append(b["k_index"])
+    where = "; ".join(f"eps {e:g}: k {', '.join(map(str, ks))}" for e, ks in by_eps.items())
+    have = est["memory_available_bytes"]
+    fits = "" if est["fits_in_memory"] else " (does NOT fit)"
+    lines += ["",
+              f"blocks (eps x wave index): {len(est['blocks']) - len(implicit)} velocity "
+              f"Verlet, {len(implicit)} Crank-Nicolson" + (f" ({where})" if where else ""),
+              f"total: {_duration(est['total_seconds'])} ({est['total_seconds']:.4g} s) with "
+              f"the {est['cores']} cores to the study"
+              + (f", {_duration(est['total_seconds_loaded'])} if the load "
+                 f"{est['background_load']:.2g} of other work goes on"
+                 if est["total_seconds_loaded"] is not None else "") + "; "
+              f"peak memory {format_bytes(est['peak_memory_bytes'])}{fits}"
+              + (f" of {format_bytes(have)} ({est['memory_source']})" if have else "")
+              + f", largest process {format_bytes(est['peak_process_bytes'])}",
+              f"cost model: {m['machine']}, {m['created']}, measured at N = {m['n_step']} "
+              f"(speed {m['speed']:.3g}x the reference)"]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # pragma: no cover - a check of the extrapolation, by hand
+    import argparse
+
+    ap = argparse.ArgumentParser(description="the cost model's extrapolation against the "
+                                 "kernels timed at larger N")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[15, 16], help="log2 N (tiles "
+                    f"of the {FIRE_N}-disk packing)")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--nb", type=int, default=4)
+    args = ap.parse_args()
+    import numba
+
+    from granular_sound.jamming.packing import analyse, make_packing
+    from granular_sound.operators.contact_operator import build_operator
+
+    model = measure_costs(nb=args.nb, threads=args.threads)
+    print(f"# measured in {model.measure_seconds:.1f} s at N = {model.n_step}, "
+          f"{args.threads} threads; speed {model.speed:.3g}")
+    print("| N | explicit damped (ms) model / timed | record (ms) | CN step (ms) | "
+          "factorisation (s) |")
+    print("|---|---|---|---|---|")
+    numba.set_num_threads(args.threads)
+    base = make_packing(FIRE_N, MEASURE_SEED)
+    for log2n in args.sizes:
+        tiles = (1 << log2n) // FIRE_N
+        tx = 1 << (int(math.log2(tiles)) // 2)
+        big = base.tiled(tx, tiles // tx)
+        op = build_operator(big, analyse(big), reorder=True)
+        row = _step_costs(big, op, args.nb, 0.3)
+        factor, cn = _implicit_costs(big, op, args.nb, 0.3)
+        print(f"| 2^{log2n} | {1e3 * model.explicit_step(op.n, args.nb, 1):.3g} / "
+              f"{1e3 * row['damped'] * op.n:.3g} | "
+              f"{1e3 * model.explicit_record(op.n, args.nb):.3g} / "
+              f"{1e3 * row['record'] * op.n:.3g} | "
+              f"{1e3 * model.implicit_step(op.n, args.nb):.3g} / {1e3 * cn:.3g} | "
+              f"{model.factorisation(op.n):.3g} / {factor:.3g} |", flush=True)
+    for log2n in (18, 21):
+        nn = 2**log2n
+        print(f"| 2^{log2n} (model only) | {1e3 * model.explicit_step(nn, args.nb, 1):.3g} | "
+              f"{1e3 * model.explicit_record(nn, args.nb):.3g} | "
+              f"{1e3 * model.implicit_step(nn, args.nb):.3g} | "
+              f"{model.factorisation(nn):.3g} |")

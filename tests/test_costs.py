@@ -1,0 +1,311 @@
+"""The study's cost model (study/costs.py): its arithmetic, the integrator it chooses, the
+estimate of ``reproduce --estimate``, and the model a study folder keeps."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+
+from granular_sound.cli.main import main
+from granular_sound.dynamics.implicit import choose_integrator
+from granular_sound.errors import InputError
+from granular_sound.study import costs as costs_mod
+from granular_sound.study.config import StudyConfig, preset
+from granular_sound.study.costs import COSTS_NAME, CostModel, estimate, schedule
+from granular_sound.study.tasks import block_steps, study_timestep
+
+
+def hand_model(**kw) -> CostModel:
+    """Round numbers, so every projection below can be worked out by hand."""
+    base = dict(n_step=1000, explicit={"4": {"undamped": 1e-8, "damped": 2e-8, "record": 5e-8}},
+                cn_nb=4, cn_step=0.01, cn_factor=0.1, fire_n=1000, fire_iteration=1e-8,
+                moduli_n=1000, moduli_direct=0.5, moduli_iterative=1e-4, task_fixed=0.5,
+                task_per_disk=1e-6, startup=10.0, analysis_fixed=20.0,
+                analysis_per_value=1e-7)
+    return CostModel(**{**base, **kw})
+
+
+def mini_config(**kw) -> StudyConfig:
+    base = dict(n=64, samples=1, eps=[0.0, 0.5], k_indices=[1, 2], t_min=40.0, t_cap=40.0,
+                periods=1.0, samples_per_period=8, fig1=False)
+    return StudyConfig(**{**base, **kw}).validate()
+
+
+# ------------------------------------------------------------------- the arithmetic
+def test_explicit_steps_and_records_on_hand_numbers():
+    m = hand_model()
+    assert m.explicit_step(1000, 4, 0.0) == pytest.approx(1e-5, rel=1e-12)
+    assert m.explicit_step(1000, 4, 0.2) == pytest.approx(2e-5, rel=1e-12)
+    # N^1.05: 32 times the disks cost 32 * 32^0.05 = 37.46 times the step
+    assert m.explicit_step(32000, 4, 0.2) == pytest.approx(2e-5 * 32**1.05, rel=1e-12)
+    # w(nb) = 1 + 0.4 (nb - 1): a lone vector 1 / 2.2 of a block of four, eight 3.8 / 2.2
+    assert m.explicit_step(1000, 1, 0.2) == pytest.approx(2e-5 / 2.2, rel=1e-12)
+    assert m.explicit_step(1000, 8, 0.0) == pytest.approx(1e-5 * 3.8 / 2.2, rel=1e-12)
+    # 100 steps of which 10 recorded: 100 x 1e-5 + 10 x 5e-5
+    assert m.explicit_seconds(1000, 4, 0.0, 100, 10) == pytest.approx(1.5e-3, rel=1e-12)
+
+
+def test_implicit_fire_moduli_and_analysis_on_hand_numbers():
+    m = hand_model()
+    assert m.implicit_step(8000, 4) == pytest.approx(0.01 * 8**1.2, rel=1e-12)
+    assert m.implicit_step(1000, 1) == pytest.approx(0.01 / 2.2, rel=1e-12)
+    assert m.factorisation(4000) == pytest.approx(0.1 * 8.0, rel=1e-12)  # 4^1.5
+    assert m.implicit_seconds(4000, 4, 100) == pytest.approx(0.8 + 100 * 0.01 * 4**1.2)
+    assert m.fire_iterations(2**18) == pytest.approx(29.8 * 2**(18 * 0.556), rel=1e-12)
+    assert m.pack_seconds(1000) == pytest.approx(29.8 * 1000**0.556 * 1000 * 1e-8)
+    assert m.moduli_seconds(4000) == pytest.approx(0.5 * 8.0, rel=1e-12)  # direct, N^1.5
+    assert m.moduli_seconds(200_000) == pytest.approx(20.0, rel=1e-12)  # AMG-CG, linear
+    assert m.task_overhead(2000) == pytest.approx(0.502, rel=1e-12)
+    assert m.analysis_seconds(1e6) == pytest.approx(20.1, rel=1e-12)
+
+
+def test_json_round_trip_and_refusals(tmp_path):
+    m = hand_model(notes={"load_average": 1.5})
+    again = CostModel.from_json(m.to_json())
+    assert again == m
+    path = m.save(tmp_path / COSTS_NAME)
+    assert CostModel.load(path) == m
+    d = m.to_dict()
+    for bad, match in (({**d, "cn_step": -1.0}, "cn_step"),
+                       ({**d, "speed": 0.0}, "speed"),
+                       ({**d, "extra": 1}, "unknown"),
+                       ({k: v for k, v in d.items() if k != "cn_factor"}, "missing"),
+                       ({**d, "format": "other"}, "format"),
+                       ({**d, "explicit": {"4": {"damped": 1e-8}}}, "explicit"),
+                       ({**d, "n_step": 10.5}, "n_step")):
+        with pytest.raises(InputError, match=match):
+            CostModel.from_dict(bad)
+    (tmp_path / "nan.json").write_text(m.to_json().replace('"cn_step": 0.01', '"cn_step": NaN'))
+    with pytest.raises(InputError, match="cn_step"):
+        CostModel.load(tmp_path / "nan.json")
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(InputError, match="broken.json"):
+        CostModel.load(tmp_path / "broken.json")
+
+
+# ------------------------------------------------------------------ the choice
+def test_choose_integrator_takes_whichever_path_the_model_makes_cheaper():
+    n, n_exp, n_imp = 1000, 10_000, 1000
+    # explicit: 10000 x 2e-5 + 1000 records x 5e-5 = 0.25 s (damped, every 10th recorded)
+    explicit = hand_model().explicit_seconds(n, 4, 0.2, n_exp, n_exp // 10)
+    assert explicit == pytest.approx(0.25)
+    # implicit: factor + 1000 steps x cn_step; just below and just above the explicit run
+    cheap = hand_model(cn_step=2.4e-4, cn_factor=0.009)  # 0.249 s
+    dear = hand_model(cn_step=2.4e-4, cn_factor=0.011)  # 0.251 s
+    kw = dict(nb=4, eps=0.2, sample_every=10)
+    assert choose_integrator(n, n_exp, n_imp, cheap, **kw) == "crank-nicolson"
+    assert choose_integrator(n, n_exp, n_imp, dear, **kw) == "verlet"
+    # the records count: recording every step makes the explicit run 0.7 s
+    assert choose_integrator(n, n_exp, n_imp, hand_model(cn_step=6e-4, cn_factor=0.05),
+                             nb=4, eps=0.2, sample_every=1) == "crank-nicolson"
+    # without a model: the fixed constants (at 2^18 the factorisation = 9000 explicit steps,
+    # an implicit step 50): 9000 + 50 x 200 < 20000 < 9000 + 50 x 230
+    assert choose_integrator(2**18, 20_000, 200) == "crank-nicolson"
+    assert choose_integrator(2**18, 20_000, 230) == "verlet"
+
+
+def test_block_steps_follows_the_model():
+    cfg = preset("tiny").to_dict() | {"integrator": "auto"}
+    args = (cfg, 0.2, 600.0, 0.5, 100.0)
+    assert block_steps(*args, hand_model(cn_step=1e-9, cn_factor=0.0))[2] == "crank-nicolson"
+    assert block_steps(*args, hand_model(cn_step=1.0))[2] == "verlet"
+    dt, every, scheme = block_steps(*args, hand_model(cn_step=1e-9, cn_factor=0.0))
+    assert every == 1 and dt == block_steps(cfg | {"integrator": "crank-nicolson"},
+                                            *args[1:])[0]
+
+
+# ------------------------------------------------------------------ the projection
+def test_schedule_of_hand_jobs():
+    jobs = [("a", 3.0, ()), ("b", 1.0, ()), ("c", 2.0, ("a",)), ("d", 1.0, ())]
+    t = schedule(jobs, 2)
+    # b ends at 1, d (ready) takes that worker before c (waiting for a) can start
+    assert t == {"a": (0.0, 3.0), "b": (0.0, 1.0), "d": (1.0, 2.0), "c": (3.0, 5.0)}
+    assert schedule(jobs, 1) == {"a": (0.0, 3.0), "b": (3.0, 4.0), "c": (4.0, 6.0),
+                                 "d": (6.0, 7.0)}  # one worker: in submission order
+    with pytest.raises(InputError, match="workers"):
+        schedule(jobs, 0)
+
+
+def test_estimate_adds_up_on_a_hand_model():
+    cfg = mini_config(samples=2)
+    m = hand_model()
+    est = estimate(cfg, m, block_steps=block_steps, timestep=study_timestep, workers=1)
+    names = [s["name"] for s in est["stages"]]
+    assert names[0] == "start-up" and names[-1] == "analysis + figures"
+    assert {"pack", "moduli"} <= set(names)
+    stage = {s["name"]: s for s in est["stages"]}
+    assert stage["pack"]["seconds"] == pytest.approx(2 * (m.pack_seconds(64) + 0.5 + 64e-6))
+    assert stage["moduli"]["seconds"] == pytest.approx(
+        2 * (m.moduli_seconds(64) + m.task_overhead(64)))
+    sims = [s for s in est["stages"] if s["name"].startswith("simulate")]
+    assert sum(s["tasks"] for s in sims) == 2 * 2 * 2  # samples x eps x wave indices
+    assert sum(s["seconds"] for s in sims) == pytest.approx(
+        2 * sum(b["seconds"] for b in est["blocks"]))
+    values = 2 * 4 * 8 * sum(b["n_records"] for b in est["blocks"])
+    assert stage["analysis + figures"]["seconds"] == pytest.approx(m.analysis_seconds(values))
+    # one worker: the tasks run back to back
+    work = sum(s["seconds"] for s in est["stages"] if s["name"] not in
+               ("start-up", "analysis + figures"))
+    assert est["total_seconds"] == pytest.approx(10.0 + work + m.analysis_seconds(values))
+    two = estimate(cfg, m, block_steps=block_steps, timestep=study_timestep, workers=2)
+    assert two["total_seconds"] < est["total_seconds"]
+    assert two["peak_memory_bytes"] > est["peak_memory_bytes"]  # one more process
+    assert est["total_seconds_loaded"] is None
+    # other work of load 3 on C cores: the one-process stages run (3 + 1) / C times
+    # longer, the tasks of two workers (3 + 2) / C times (never faster than alone)
+    loaded = estimate(cfg, m, block_steps=block_steps, timestep=study_timestep, workers=2,
+                      background_load=3.0)
+    c = loaded["cores"]
+    alone = 10.0 + m.analysis_seconds(values)
+    assert loaded["total_seconds_loaded"] == pytest.approx(
+        alone * max(1, 4 / c) + (two["total_seconds"] - alone) * max(1, 5 / c))
+    json.dumps(est)  # JSON-ready
+
+
+def test_estimate_command_json_runs_in_seconds_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "never"
+    t0 = time.perf_counter()
+    code = main(["reproduce", "--preset", "tiny", "--estimate", "--json", "--out", str(out)])
+    wall = time.perf_counter() - t0
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    est = json.loads(captured.out)
+    assert wall < 45.0  # it times the kernels for a few seconds; no study runs
+    assert not out.exists()
+    assert isinstance(est["total_seconds"], float) and 0 < est["total_seconds"] < 3600
+    assert isinstance(est["peak_memory_bytes"], float) and est["peak_memory_bytes"] > 1e8
+    if est["background_load"] is not None:  # the load average, where the system has one
+        assert est["total_seconds_loaded"] >= est["total_seconds"]
+    assert est["peak_memory_bytes"] == max(s["peak_memory_bytes"] for s in est["stages"])
+    for s in est["stages"]:
+        assert {"name", "tasks", "seconds", "start_seconds", "end_seconds",
+                "peak_memory_bytes"} <= set(s)
+        assert 0 <= s["start_seconds"] <= s["end_seconds"] <= est["total_seconds"] + 1e-9
+    assert est["stages"][-1]["end_seconds"] == pytest.approx(est["total_seconds"])
+    assert len(est["blocks"]) == 3 * 5  # eps x wave indices of tiny
+    m = CostModel.from_dict(est["cost_model"])  # the measured model, valid
+    assert m.n_step > 4000 and m.measure_seconds < 40
+    assert 1e-9 < m.explicit["4"]["damped"] < 1e-6  # s per step and disk (ns to us)
+    assert m.fire_iterations_measured > 500
+
+
+def test_estimate_refuses_bad_input_before_any_work(tmp_path, capsys, monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("measured before the input was checked")
+
+    monkeypatch.setattr(costs_mod, "measure_costs", boom)
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text(mini_config().to_toml().replace("samples = 1", "samples = 0"))
+    for args in (["--json"], ["--estimate", "--dump-config"],
+                 ["--estimate", "--workers", "0"], ["--estimate", "--backend", "jax"],
+                 ["--estimate", "--scheduler", "tcp://127.0.0.1:1"],
+                 ["--estimate", "--config", str(bad_toml)],
+                 ["--estimate", "--preset", "huge"]):
+        code = main(["reproduce", *args, "--out", str(tmp_path / "st")])
+        err = capsys.readouterr().err
+        assert code == 2 and err.strip().count("\n") == 0 and err.startswith("error: "), \
+            (args, err)
+    assert not (tmp_path / "st").exists()
+
+
+def test_estimate_uses_the_study_folders_model(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(costs_mod, "measure_costs", lambda **k: pytest.fail("measured"))
+    hand_model(startup=123.0).save(tmp_path / COSTS_NAME)
+    cfg = tmp_path / "mini.toml"
+    cfg.write_text(mini_config().to_toml())
+    code = main(["reproduce", "--config", str(cfg), "--estimate", "--json", "--out",
+                 str(tmp_path), "--workers", "2"])
+    est = json.loads(capsys.readouterr().out)
+    assert code == 0 and est["workers"] == 2
+    assert est["stages"][0]["seconds"] == 123.0  # the stored start-up, nothing measured
+    assert est["cost_model"] == hand_model(startup=123.0).to_dict()
+
+
+# ------------------------------------------------------------ the study folder's model
+@pytest.fixture
+def no_outputs(monkeypatch):
+    """The study without its analysis and figures (not what these tests are about)."""
+    import granular_sound.study.report as report
+
+    monkeypatch.setattr(report, "write_outputs", lambda *a, **k: {})
+
+
+def _schemes(root, cfg):
+    import xarray as xr
+
+    from granular_sound.study.layout import run_path
+
+    out = {}
+    for eps in cfg.eps:
+        for k in cfg.k_indices:
+            with xr.open_dataset(run_path(root, 0, eps, k), engine="h5netcdf") as ds:
+                out[(eps, k)] = ds.attrs["scheme"]
+    return out
+
+
+def test_study_measures_once_stores_and_reuses_its_model(tmp_path, monkeypatch, no_outputs):
+    from granular_sound.study.layout import run_path
+    from granular_sound.study.tasks import reproduce
+
+    calls = []
+    cheap_cn = hand_model(cn_step=1e-9, cn_factor=0.0)
+
+    def measured(**kw):
+        calls.append(kw)
+        return cheap_cn
+
+    monkeypatch.setattr(costs_mod, "measure_costs", measured)
+    monkeypatch.setattr(costs_mod, "_MEASURED", {})
+    cfg = mini_config()
+    root = tmp_path / "st"
+    msgs = []
+    reproduce(cfg, root, scheduler="synchronous", progress=False, echo=msgs.append)
+    assert len(calls) == 1 and calls[0] == {"nb": 4}
+    stored = root / COSTS_NAME
+    assert CostModel.load(stored) == cheap_cn
+    assert set(_schemes(root, cfg).values()) == {"crank-nicolson"}  # as the model says
+    # resume after a lost run: the stored model, not a new measurement, decides
+    before = stored.read_text()
+    run_path(root, 0, 0.5, 2).unlink()
+    monkeypatch.setattr(costs_mod, "measure_costs", lambda **k: pytest.fail("re-measured"))
+    monkeypatch.setattr(costs_mod, "_MEASURED", {})
+    reproduce(cfg, root, scheduler="synchronous", progress=False, echo=msgs.append)
+    assert stored.read_text() == before
+    assert _schemes(root, cfg)[(0.5, 2)] == "crank-nicolson"
+    assert sum("cost model: measured" in m and str(stored) in m for m in msgs) == 1
+
+
+def test_stored_model_decides_every_block(tmp_path, no_outputs):
+    """A model that makes the implicit step dear gives Verlet everywhere, read from the
+    folder (a study resumed on another machine keeps the choices of the first)."""
+    from granular_sound.study.tasks import reproduce
+
+    cfg = mini_config()
+    root = tmp_path / "st"
+    root.mkdir()
+    hand_model(cn_step=10.0).save(root / COSTS_NAME)
+    reproduce(cfg, root, scheduler="synchronous", progress=False, echo=lambda s: None)
+    assert set(_schemes(root, cfg).values()) == {"verlet"}
+
+
+def test_unreadable_stored_model_is_refused(tmp_path, no_outputs):
+    from granular_sound.study.tasks import reproduce
+
+    root = tmp_path / "st"
+    root.mkdir()
+    (root / COSTS_NAME).write_text("{}")
+    with pytest.raises(InputError, match=COSTS_NAME):
+        reproduce(mini_config(), root, scheduler="synchronous", progress=False,
+                  echo=lambda s: None)
+
+
+def test_fixed_integrator_needs_no_model(tmp_path, monkeypatch, no_outputs):
+    from granular_sound.study.tasks import reproduce
+
+    monkeypatch.setattr(costs_mod, "measure_costs", lambda **k: pytest.fail("measured"))
+    root = tmp_path / "st"
+    reproduce(mini_config(integrator="verlet"), root, scheduler="synchronous",
+              progress=False, echo=lambda s: None)
+    assert not (root / COSTS_NAME).exists()
