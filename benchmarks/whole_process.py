@@ -64,8 +64,9 @@ HERE = Path(__file__).resolve().parent
 AMPLITUDE = 1e-3
 
 
-def packing_files(packing, order: str, seed: int, workdir: Path) -> tuple[Path, Path, int]:
-    """(extended XYZ, LAMMPS data file, N) of ``packing`` with its rows in ``order``."""
+def packing_files(packing, order: str, seed: int, workdir: Path,
+                  lammps: bool = True) -> tuple[Path, Path | None, int]:
+    """(extended XYZ, LAMMPS data file or None, N) of ``packing`` with its rows in ``order``."""
     import numpy as np
 
     sys.path.insert(0, str(HERE))
@@ -82,6 +83,8 @@ def packing_files(packing, order: str, seed: int, workdir: Path) -> tuple[Path, 
         raise ValueError(f"order {order!r}: accepted are morton, random")
     xyz = workdir / f"packing_{order}.xyz"
     write_xyz(xyz, packing.reordered(perm))
+    if not lammps:
+        return xyz, None, packing.n
     again = load_configuration(xyz)  # LAMMPS gets exactly the numbers ours reads
     _, _, v0 = wave(again)
     data = workdir / f"packing_{order}.data"
@@ -305,7 +308,8 @@ def main(argv=None) -> int:
             wd = (a.keep if a.keep else Path(tmp)) / f"n2e{log2n}"
             wd.mkdir(parents=True, exist_ok=True)
             packing = get_packing(log2n, a.base_n, a.cache)
-            files = {o: packing_files(packing, o, a.seed, wd) for o in a.orders}
+            files = {o: packing_files(packing, o, a.seed, wd, not a.profile)
+                     for o in a.orders}
             del packing
             times = {}
             turn = 0
