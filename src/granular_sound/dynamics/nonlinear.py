@@ -102,7 +102,9 @@ from granular_sound.dynamics.simulation import (
     estimate_bounds,
     fitted_timestep,
     open_run,
+    prior_run,
     record_count,
+    run_outputs,
     validate_run_parameters,
 )
 from granular_sound.dynamics.waves import (
@@ -114,7 +116,7 @@ from granular_sound.dynamics.waves import (
 )
 from granular_sound.errors import InputError, IntegrationDiverged, NotInEquilibrium, OutputExists
 from granular_sound.geometry.box import Box
-from granular_sound.io.atomic import atomic_path, check_output
+from granular_sound.io.atomic import atomic_path
 from granular_sound.jamming.forces import displacement, harmonic_pair
 from granular_sound.jamming.jit import serial_and_parallel
 from granular_sound.jamming.neighbors import build_neighbor_list, fitted_skin
@@ -751,38 +753,9 @@ def simulate_nonlinear(
     if chunk_steps is not None and (not isinstance(chunk_steps, numbers.Integral)
                                     or chunk_steps < 1):
         raise InputError(f"chunk_steps = {chunk_steps!r}: must be an integer >= 1")
-    out_path = Path(out) if out is not None else None
-    ckpt_path = (Path(checkpoint) if checkpoint is not None else
-                 (out_path.with_name(out_path.name + ".ckpt") if out_path is not None else None))
-    inputs = [packing_path] if packing_path else []
-    if out_path is not None:
-        try:
-            check_output(out_path, overwrite=overwrite or resume, inputs=inputs, kind="run")
-        except OutputExists:
-            raise OutputExists(out_path, f"output {str(out_path)!r} exists", resumable=True) \
-                from None
-    if ckpt_path is not None:
-        try:
-            check_output(ckpt_path, overwrite=overwrite or resume, inputs=inputs,
-                         kind="checkpoint")
-        except OutputExists:
-            raise OutputExists(ckpt_path, f"checkpoint {str(ckpt_path)!r} exists (a run was "
-                               "interrupted)", resumable=True) from None
-        if out_path is not None and ckpt_path.resolve() == out_path.resolve():
-            raise InputError(f"checkpoint {str(ckpt_path)!r} is the run file itself")
-    prior_params, prior_fp, prior_kind = None, None, None
-    if resume and ckpt_path is not None and ckpt_path.exists():
-        prior_params, prior_fp = _read_checkpoint_params(ckpt_path)
-        prior_kind = "checkpoint"
-    elif resume and out_path is not None and out_path.exists():
-        try:
-            with xr.open_dataset(out_path, engine="h5netcdf") as old:
-                prior_fp = str(old.attrs.get("run_fingerprint", ""))
-                prior_params = json.loads(old.attrs.get("run_parameters", "{}"))
-                prior_kind = "run file" if int(old.attrs.get("complete", 0)) else None
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cannot resume from {str(out_path)!r}: it cannot be read "
-                             f"({exc})") from exc
+    out_path, ckpt_path = run_outputs(out, checkpoint, overwrite, resume, packing_path)
+    prior_params, prior_fp, prior_kind = prior_run(resume, out_path, ckpt_path,
+                                                   _read_checkpoint_params)
     if prior_params is not None and prior_kind is not None:
         dt = prior_params.get("dt") if dt is None else dt
         sample_every = prior_params.get("sample_every") if sample_every is None else sample_every

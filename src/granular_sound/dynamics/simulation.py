@@ -571,6 +571,56 @@ def _save_checkpoint(path: Path, state: StepState, backend, records, n_done, sna
                 s.create_dataset("v", data=v)
 
 
+def run_outputs(out, checkpoint, overwrite: bool, resume: bool, packing_path: str = ""
+                ) -> tuple[Path | None, Path | None]:
+    """(run file, checkpoint) paths of a run, checked by the write policy before any work:
+    an existing file is refused unless ``overwrite`` or ``resume``, either one being the
+    packing file ``packing_path`` always, and a checkpoint that is the run file itself. The
+    checkpoint defaults to ``out + ".ckpt"`` when ``out`` is given."""
+    out_path = Path(out) if out is not None else None
+    ckpt_path = (Path(checkpoint) if checkpoint is not None else
+                 (out_path.with_name(out_path.name + ".ckpt") if out_path is not None else None))
+    inputs = [packing_path] if packing_path else []
+    if out_path is not None:
+        try:
+            check_output(out_path, overwrite=overwrite or resume, inputs=inputs, kind="run")
+        except OutputExists:
+            raise OutputExists(out_path, f"output {str(out_path)!r} exists", resumable=True) \
+                from None
+    if ckpt_path is not None:
+        try:
+            check_output(ckpt_path, overwrite=overwrite or resume, inputs=inputs,
+                         kind="checkpoint")
+        except OutputExists:
+            raise OutputExists(ckpt_path, f"checkpoint {str(ckpt_path)!r} exists (a run was "
+                               "interrupted)", resumable=True) from None
+        if out_path is not None and ckpt_path.resolve() == out_path.resolve():
+            raise InputError(f"checkpoint {str(ckpt_path)!r} is the run file itself")
+    return out_path, ckpt_path
+
+
+def prior_run(resume: bool, out_path: Path | None, ckpt_path: Path | None,
+              read_checkpoint: Callable[[Path], tuple[dict, str]]) -> tuple:
+    """What a resume continues from: (parameters, fingerprint, "checkpoint" | "run file" |
+    None) of the checkpoint (read by ``read_checkpoint``), else of a complete run file;
+    (None, None, None) without ``resume`` or either file."""
+    if resume and ckpt_path is not None and ckpt_path.exists():
+        params, fp = read_checkpoint(ckpt_path)
+        return params, fp, "checkpoint"
+    if resume and out_path is not None and out_path.exists():
+        try:
+            with xr.open_dataset(out_path, engine="h5netcdf") as old:
+                if old.attrs.get("format") != RUN_FORMAT:
+                    raise InputError(f"{str(out_path)!r} is not a granular-sound run file")
+                fp = str(old.attrs.get("run_fingerprint", ""))
+                params = json.loads(old.attrs.get("run_parameters", "{}"))
+                return params, fp, ("run file" if int(old.attrs.get("complete", 0)) else None)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot resume from {str(out_path)!r}: it cannot be read "
+                             f"({exc})") from exc
+    return None, None, None
+
+
 def _read_checkpoint_params(path: Path) -> tuple[dict, str]:
     try:
         with h5py.File(path, "r") as f:
@@ -795,41 +845,10 @@ def simulate(
     if chunk_steps is not None and (not isinstance(chunk_steps, numbers.Integral)
                                     or chunk_steps < 1):
         raise InputError(f"chunk_steps = {chunk_steps!r}: must be an integer >= 1")
-    out_path = Path(out) if out is not None else None
-    ckpt_path = (Path(checkpoint) if checkpoint is not None else
-                 (out_path.with_name(out_path.name + ".ckpt") if out_path is not None else None))
-    inputs = [packing_path] if packing_path else []
-    if out_path is not None:
-        try:
-            check_output(out_path, overwrite=overwrite or resume, inputs=inputs, kind="run")
-        except OutputExists:
-            raise OutputExists(out_path, f"output {str(out_path)!r} exists", resumable=True) \
-                from None
-    if ckpt_path is not None:
-        try:
-            check_output(ckpt_path, overwrite=overwrite or resume, inputs=inputs,
-                         kind="checkpoint")
-        except OutputExists:
-            raise OutputExists(ckpt_path, f"checkpoint {str(ckpt_path)!r} exists (a run was "
-                               "interrupted)", resumable=True) from None
-        if out_path is not None and ckpt_path.resolve() == out_path.resolve():
-            raise InputError(f"checkpoint {str(ckpt_path)!r} is the run file itself")
+    out_path, ckpt_path = run_outputs(out, checkpoint, overwrite, resume, packing_path)
     # what a resume continues from: the checkpoint, else a finished run file
-    prior_params, prior_fp, prior_kind = None, None, None
-    if resume and ckpt_path is not None and ckpt_path.exists():
-        prior_params, prior_fp = _read_checkpoint_params(ckpt_path)
-        prior_kind = "checkpoint"
-    elif resume and out_path is not None and out_path.exists():
-        try:
-            with xr.open_dataset(out_path, engine="h5netcdf") as old:
-                if old.attrs.get("format") != RUN_FORMAT:
-                    raise InputError(f"{str(out_path)!r} is not a granular-sound run file")
-                prior_fp = str(old.attrs.get("run_fingerprint", ""))
-                prior_params = json.loads(old.attrs.get("run_parameters", "{}"))
-                prior_kind = "run file" if int(old.attrs.get("complete", 0)) else None
-        except (OSError, ValueError) as exc:
-            raise InputError(f"cannot resume from {str(out_path)!r}: it cannot be read "
-                             f"({exc})") from exc
+    prior_params, prior_fp, prior_kind = prior_run(resume, out_path, ckpt_path,
+                                                   _read_checkpoint_params)
     if prior_params is not None and prior_kind is not None:
         # NOTE: an unspecified dt / sample_every takes the stored value, so a resume does
         # not depend on recomputing the default bit for bit.
@@ -911,6 +930,7 @@ def simulate(
         integ = Integrator(op, r0, eps, dt, k, fixed_positions, be)
     nb = len(modes)
     meta = packing.metadata
+    spp_default = steps_per_period or (STEPS_PER_PERIOD if implicit else VERLET_STEPS_PER_PERIOD)
     ctx = {
         "modes": modes, "k": k, "box": packing.box, "sample_every": sample_every, "dt": dt,
         "n_steps": n_steps, "t_max": float(t_max), "eps": float(eps),
@@ -922,8 +942,7 @@ def simulate(
         "fingerprint": fingerprint, "scheme": integrator, "integrator": description,
         "positions_all": packing.positions, "diameters": packing.diameters,
         "omega_c": omega_c,
-        "dt_rule": (f"accuracy: {steps_per_period or (STEPS_PER_PERIOD if implicit else VERLET_STEPS_PER_PERIOD):g}"
-                    " steps per period of the carried frequency"
+        "dt_rule": (f"accuracy: {spp_default:g} steps per period of the carried frequency"
                     + ("" if implicit else f", <= {STABILITY_FRACTION:g} dt_limit")
                     if fit_dt else "given"),
     }
