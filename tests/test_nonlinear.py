@@ -265,6 +265,20 @@ def test_run_file_reads_in_the_analysis(packing256, tmp_path):
     assert bool(an.fit_ok.values.any())
 
 
+def test_analysis_refuses_to_average_linear_with_nonlinear_runs(packing256, tmp_path):
+    from granular_sound.dynamics.simulation import simulate
+
+    p, st = packing256
+    nl, lin = tmp_path / "nl.nc", tmp_path / "lin.nc"
+    simulate_nonlinear(p, st, 0.2, [(1, "L", "x")], 40.0, dt=0.08, sample_every=5,
+                       amplitude=1e-3, out=nl, progress=False)
+    simulate(p, st, 0.2, [(1, "L", "y")], 40.0, dt=0.08, sample_every=5, out=lin,
+             progress=False)
+    with pytest.raises(InputError, match="differ in their dynamics"):
+        analyze_runs([nl, lin])
+    assert bool(analyze_runs([lin])[0].fit_ok.values.all())
+
+
 def test_cli_nonlinear(packing256, tmp_path):
     p, _ = packing256
     pk = tmp_path / "p.h5"

@@ -325,6 +325,13 @@ def check_compatible(runs: list[RunRecord]) -> None:
         raise InputError("no run files given; accepted: one or more run files")
     ref = runs[0]
     for run in runs[1:]:
+        # linear runs (no attribute) and nonlinear ones (dynamics.nonlinear) never average
+        a, b = ref.attrs.get("dynamics", "linear"), run.attrs.get("dynamics", "linear")
+        if a != b:
+            raise InputError(
+                f"runs differ in their dynamics: {a} in {ref.path} but {b} in {run.path} "
+                "(a nonlinear run's VAF depends on its amplitude); accepted: runs of one "
+                "kind, analysed apart")
         for key in ("kt", "etat"):  # runs with rotations (dynamics.rotations); absent: 0
             a, b = ref.attrs.get(key, 0.0), run.attrs.get(key, 0.0)
             if not _same(a, b):
