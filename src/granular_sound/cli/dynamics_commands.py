@@ -58,7 +58,8 @@ def simulate(
     out: Annotated[Path, typer.Option("--out", help="run file (netCDF, docs/FORMATS.md)")],
     eps: float = typer.Option(..., "--eps", help="inelasticity eps = eta_n/sqrt(m k_n) >= 0"),
     k_index: str = typer.Option(..., "--k-index", help="k indices n >= 1, k = 2 pi n/L (1,2,..)"),
-    pol: str = typer.Option("L,T", "--pol", help="polarisations: L, T or L,T"),
+    pol: str = typer.Option("L,T", "--pol", help="polarisations: L, T, L,T; R (rotational) "
+                            "with --kt or --etat"),
     direction: str = typer.Option("x", "--dir", help="axes of k: x, y or x,y"),
     t_max: float = typer.Option(..., "--t-max", help="duration (t0): a whole number of record "
                                 "intervals (sample_every x dt; a refusal names the nearest)"),
