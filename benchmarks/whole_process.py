@@ -5,9 +5,9 @@ come, each process timed by the wall clock from its start to its exit (start-up,
 reading the file, set-up, the steps, the records, the output). LAMMPS is not a dependency of
 the project; install it apart and pass its environment as ``--prefix``::
 
-    python -m venv /tmp/lmpvenv && /tmp/lmpvenv/bin/pip install "lammps[mpi]"
-    python benchmarks/whole_process.py --prefix /tmp/lmpvenv                 # 2^16
-    python benchmarks/whole_process.py --prefix /tmp/lmpvenv --sizes 16 21   # and 2^21
+    python -m venv lmpvenv && lmpvenv/bin/pip install "lammps[mpi]"
+    python benchmarks/whole_process.py --prefix lmpvenv                 # 2^16
+    python benchmarks/whole_process.py --prefix lmpvenv --sizes 16 21   # and 2^21
 
 The packing is bench_dynamics.py's (a jammed 1024-disk packing tiled to N = 2^log2n,
 cached under benchmarks/.cache), its rows either in Morton order or shuffled (a seeded
