@@ -510,3 +510,25 @@ def test_killed_pack_leaves_the_old_file_or_a_whole_new_one(tmp_path):
     proc.wait()
     if out.read_bytes() != b"old":
         assert load_configuration(out).n == 256
+
+
+def test_simulate_reads_its_packing_file_once(packing_file, tmp_path, capsys, monkeypatch):
+    import granular_sound.io.loading as loading
+
+    reads = []
+    real = loading.load_configuration
+
+    def counting(path):
+        reads.append(str(path))
+        return real(path)
+
+    import granular_sound.io.formats as formats
+
+    # the command's own import (from io.formats) and load_packing's (io.loading)
+    monkeypatch.setattr(formats, "load_configuration", counting)
+    monkeypatch.setattr(loading, "load_configuration", counting)
+    code, _, err = cli(["simulate", packing_file, "--eps", "0.1", "--k-index", "1", "--pol",
+                        "T", "--t-max", "5", "--out", tmp_path / "r.nc", "--no-progress"],
+                       capsys)
+    assert code == 0, err
+    assert reads == [str(packing_file)]

@@ -146,7 +146,7 @@ def simulate(
     def echo(msg: str) -> None:
         typer.echo(msg, err=True)
 
-    pk, state = load_packing(packing, echo=echo)
+    pk, state = load_packing(packing, echo=echo, configuration=config)
     try:
         ds = run_simulation(pk, state, eps, modes, t_max, dt=dt, sample_every=sample_every,
                             amplitude=amplitude, fixed_positions=fixed_positions,
@@ -196,7 +196,7 @@ def _simulate_rotating(packing: Path, out: Path, eps, k_index, pol, direction, t
     def echo(msg: str) -> None:
         typer.echo(msg, err=True)
 
-    pk, state = load_packing(packing, echo=echo)
+    pk, state = load_packing(packing, echo=echo, configuration=config)
     ds = simulate_frictional(pk, state, eps, modes, t_max, kt or 0.0, etat or 0.0, dt=dt,
                              sample_every=sample_every, amplitude=amplitude,
                              fixed_positions=fixed_positions, exclude_rattlers=not keep_rattlers,
@@ -250,7 +250,7 @@ def _simulate_nonlinear(packing, out, eps, k_index, pol, direction, t_max, dt, s
     def echo(msg: str) -> None:
         typer.echo(msg, err=True)
 
-    pk, state = load_packing(packing, echo=echo)
+    pk, state = load_packing(packing, echo=echo, configuration=config)
     try:
         ds = simulate_nonlinear(pk, state, eps, modes, t_max, dt=dt, sample_every=sample_every,
                                 amplitude=amplitude, exclude_rattlers=not keep_rattlers,

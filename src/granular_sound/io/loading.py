@@ -18,18 +18,20 @@ def load_packing(
     tolerance: float = 1e-9,
     allow_relax: bool = True,
     echo: Callable[[str], None] | None = None,
+    configuration: Packing | None = None,
 ) -> tuple[Packing, PackingState]:
     """A packing in mechanical equilibrium (max |F_i|/m < tolerance) and its state.
 
     A configuration above the tolerance is relaxed by FIRE (``allow_relax``) or refused
     with :class:`~granular_sound.errors.NotInEquilibrium`; either way ``echo`` is told its
-    max force. A non-finite max force is always refused.
+    max force. A non-finite max force is always refused. ``configuration``: the file's
+    content already read by :func:`load_configuration` (not read again).
     """
     if isinstance(tolerance, bool) or not isinstance(tolerance, numbers.Real) \
             or not (math.isfinite(tolerance) and tolerance > 0):
         shown = tolerance.item() if hasattr(tolerance, "item") else tolerance
         raise InputError(f"tolerance = {shown!r}: must be a finite number > 0")
-    packing = load_configuration(path)
+    packing = configuration if configuration is not None else load_configuration(path)
     state = analyse(packing)
     # NOTE: "not (f < tol)", so that a NaN or infinite force fails the check
     if not (state.max_force < tolerance):
