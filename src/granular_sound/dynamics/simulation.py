@@ -33,19 +33,22 @@ Lanczos iteration (40 matrix-free products from a fixed random start, determinis
 The stability limit dt_lim is the largest dt for which the scalar version of the scheme,
 x'' = -lambda x - beta x', is stable for every (lambda, beta) = s (lambda_max, beta_max),
 0 < s <= 1, and for (lambda_max, 0), (0, beta_max): it is 2/omega_max at eps = 0 and 1/beta
-for a purely damped mode. A dt above dt_lim is refused. The default is
+for a purely damped mode. A dt above dt_lim is refused. The default step is chosen by
+accuracy on the frequency the block carries, Omega_c = max over its columns of
+sqrt(v0.D v0 / v0.v0) (``implicit.carried_frequency``):
 
-    dt = min(0.1 * 2/omega_max, 0.25 * dt_lim), rounded down to 3 significant digits,
+    dt = min(2 pi / (120 Omega_c), 0.4 dt_lim), rounded down to 3 significant digits
 
-i.e. omega_max dt = 0.2 at small eps: the phase error of a mode of frequency Omega after
-time t is ~ Omega t (Omega dt)^2 / 24 (2e-4 at Omega = 1 after one period; the VAFs of
-ref1024 at dt = 0.083 are within 3e-4 of the exact ones up to t = 150). At eps = 0 the
-energy E = E~ + dt^2/8 |D q|^2 oscillates by at most (omega_max dt)^2/4 = 1e-2 relative
-(measured 2e-4 - 5e-4: the excited low-k energy leaks only slowly to high frequencies) and
-does not drift: E~ is conserved to 3e-14 relative over 1e5 steps (tests/test_dynamics.py).
-A relative energy error of 1e-8 in E itself would need omega_max dt ~ 2e-4, i.e. 1000
-times more steps, and buys nothing for the VAFs. The default
-``sample_every`` puts the Nyquist frequency of the records at twice omega_max:
+(``accurate_verlet_timestep``). The analysis maps the fitted pole of one mode back to
+Eq. (1) exactly; what is left is the spread of the band around Omega_c, whose mapped Gamma
+this scheme gets low by at most VERLET_GAMMA_ERROR (Omega_c dt)^2 = 1e-3 at 120 steps
+per period (docs/PHYSICS.md); the bound 0.4 dt_lim keeps the high-frequency part of a
+long wave accurate too (tests/test_step_accuracy.py, BENCHMARKS.md 4c). The older rule
+dt = min(0.1 * 2/omega_max, 0.25 * dt_lim) (:func:`default_timestep`, omega_max dt = 0.2)
+is recorded beside it (``dt_default``). At eps = 0 the energy E = E~ + dt^2/8 |D q|^2
+oscillates by at most (omega_max dt)^2/4 relative and does not drift: E~ is conserved to
+round-off over 1e5 steps (tests/test_dynamics.py). The default ``sample_every`` puts the
+Nyquist frequency of the records at twice omega_max:
 sample_every = max(1, floor(pi / (2 omega_max dt))).
 
 A run ends on t_max exactly, on its last record (one uniform grid of records, as the
