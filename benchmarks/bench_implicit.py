@@ -20,6 +20,7 @@ import math
 import time
 from pathlib import Path
 
+import psutil
 from bench_dynamics import get_packing, time_steps
 
 from granular_sound.dynamics.implicit import STEPS_PER_PERIOD, CrankNicolson
@@ -68,12 +69,15 @@ def main() -> None:
             modes = as_modes([(1, "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
             k, e = mode_block(packing.box, modes)
             v0 = initial_velocities(r0, k, e)
+            rss0 = psutil.Process().memory_info().rss
             t0 = time.perf_counter()
             cn = CrankNicolson(op, r0, args.eps, dt_cn, k, solver=args.solver)
             t_fact = time.perf_counter() - t0
             lu = cn.lu
+            # SuperLU: its factors' arrays; CHOLMOD: what the process holds after factorising
             fact_mib = ((lu.L.data.nbytes + lu.U.data.nbytes + lu.L.indices.nbytes
-                         + lu.U.indices.nbytes) / 2**20 if hasattr(lu, "L") else float("nan"))
+                         + lu.U.indices.nbytes) / 2**20 if hasattr(lu, "L")
+                        else (psutil.Process().memory_info().rss - rss0) / 2**20)
             n_probe = 20
             t0 = time.perf_counter()
             cn.run(v0, n_probe, 1)  # a record every step, as the study's implicit blocks

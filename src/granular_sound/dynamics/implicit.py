@@ -105,11 +105,16 @@ def choose_integrator(n: int, n_explicit: int, n_implicit: int, costs=None, *, n
     return "crank-nicolson" if implicit < int(n_explicit) else "verlet"
 
 
-def factor_bytes_estimate(n_active: int) -> int:
-    """Rough bytes of the SuperLU factors of S for n active disks (a 2D contact network
-    under a minimum-degree ordering: ~n log2 n fill), for the memory check before work."""
+def factor_bytes_estimate(n_active: int, solver: str | None = None) -> int:
+    """Bytes the factorisation of S needs for n active disks, for the memory check before
+    work: c n2 log2(n2) + 32 MiB with n2 = 2 n (the fill of a 2D contact network under a
+    fill-reducing ordering). CHOLMOD (the default solver): c = 90 B, against what it holds
+    after factorising 47, 155, 513 MiB at N = 2^14, 2^16, 2^18 (estimate 74, 223, 885 MiB;
+    ``benchmarks/bench_implicit.py``), the margin for the factorisation's own peak; 8.3 GB
+    at 2^21. SuperLU (minimum degree, no supernodes): c = 360 B."""
     n2 = 2 * max(int(n_active), 2)
-    return int(12 * 30 * n2 * np.log2(n2))
+    c = 360 if (solver or default_solver()) == "superlu" else 90
+    return int(c * n2 * np.log2(n2)) + 32 * 2**20
 
 
 SOLVERS = ("cholmod", "superlu")
