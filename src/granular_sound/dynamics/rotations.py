@@ -81,12 +81,12 @@ from granular_sound.dynamics.simulation import (
     _Progress,
     _run_dataset,
     _write_run,
-    accurate_verlet_timestep,
     default_sample_every,
     fitted_timestep,
     position_start,
     record_count,
     validate_run_parameters,
+    verlet_step,
 )
 from granular_sound.dynamics.waves import (
     DEFAULT_AMPLITUDE,
@@ -518,15 +518,7 @@ def simulate_frictional(
     omega_c = rotational_carried_frequency(rop, float(kt),
                                            rotational_initial_velocities(r0, k, pols, 1.0))
     fit_dt = dt is None
-    if dt is None:
-        dt = accurate_verlet_timestep(lim, omega_c, steps_per_period or VERLET_STEPS_PER_PERIOD)
-    elif dt >= lim:
-        raise InputError(
-            f"dt = {float(dt)!r} is above the stability limit {lim:.5g} t0 of the integrator "
-            f"with rotations for this packing (omega_max = {bounds.omega_max:.5g}, "
-            f"2/omega_max = {2 / bounds.omega_max:.5g}, beta_max = {bounds.beta_max:.4g}); "
-            f"default dt would be {bounds.dt_default:.4g}")
-    dt = float(dt)
+    dt = verlet_step(dt, bounds, omega_c, steps_per_period, "integrator with rotations")
     if sample_every is None:
         sample_every = default_sample_every(dt, bounds.omega_max)
     sample_every = int(sample_every)

@@ -135,6 +135,7 @@ __all__ = [
     "record_count",
     "fitted_timestep",
     "accurate_verlet_timestep",
+    "verlet_step",
     "STABILITY_FRACTION",
     "VERLET_STEPS_PER_PERIOD",
     "VERLET_GAMMA_ERROR",
@@ -295,6 +296,23 @@ def accurate_verlet_timestep(dt_limit: float, omega: float,
     if not (math.isfinite(dt_limit) and dt_limit > 0):
         raise InputError(f"stability limit {dt_limit!r}: must be a finite number > 0")
     return _floor_sig(min(accurate, STABILITY_FRACTION * dt_limit))
+
+
+def verlet_step(dt: float | None, bounds: SpectralBounds, omega_c: float,
+                steps_per_period: float | None = None, what: str = "integrator") -> float:
+    """The velocity-Verlet step of a run: ``dt`` if given (refused at or above the
+    stability limit of ``bounds``, with the numbers), else :func:`accurate_verlet_timestep`
+    on the carried frequency ``omega_c``. ``what`` names the integrator in the message."""
+    lim = bounds.dt_limit
+    if dt is None:
+        return accurate_verlet_timestep(lim, omega_c, steps_per_period or VERLET_STEPS_PER_PERIOD)
+    if dt >= lim:
+        raise InputError(
+            f"dt = {float(dt)!r} is above the stability limit {lim:.5g} t0 of the {what} for "
+            f"this packing (omega_max = {bounds.omega_max:.5g}, 2/omega_max = "
+            f"{2 / bounds.omega_max:.5g}, beta_max = {bounds.beta_max:.4g}); default dt "
+            f"would be {bounds.dt_default:.4g}")
+    return float(dt)
 
 
 def default_sample_every(dt: float, omega_max: float) -> int:
@@ -880,14 +898,8 @@ def simulate(
         check_memory(factor_bytes_estimate(op.n), f"the sparse factorisation of the implicit "
                      f"step for {op.n} active disks")
         lim = math.inf
-    elif dt is None:
-        dt = accurate_verlet_timestep(lim, omega_c, steps_per_period or VERLET_STEPS_PER_PERIOD)
-    elif dt >= lim:
-        raise InputError(
-            f"dt = {float(dt)!r} is above the stability limit {lim:.5g} t0 of the integrator for "
-            f"this packing (omega_max = {bounds.omega_max:.5g}, 2/omega_max = "
-            f"{2 / bounds.omega_max:.5g}, beta_max = {bounds.beta_max:.4g}); default dt "
-            f"would be {bounds.dt_default:.4g}")
+    else:
+        dt = verlet_step(dt, bounds, omega_c, steps_per_period)
     dt = float(dt)
     if sample_every is None:
         sample_every = default_sample_every(dt, bounds.omega_max)

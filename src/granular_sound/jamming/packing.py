@@ -220,8 +220,22 @@ def make_packing(
             f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
             f"(max |F| = {result.max_force:.3e}); raise max_iterations"
         )
-    order = morton_order(result.positions, box)
-    packing = Packing(result.positions[order], diam[order], box)
+    packing = _sorted_packing(
+        result.positions, diam, box, t0, seed, n, phi, size_ratio, fraction_large,
+        aspect_ratio, tolerance, max_iterations, fire_params, result.iterations,
+        result.neighbor_builds, result.max_force, "FIRE 2.0 (semi-implicit Euler)")
+    if backend != "numba":
+        packing.metadata["fire_backend"] = str(backend)
+    return packing
+
+
+def _sorted_packing(positions, diam, box, t0, seed, n, phi, size_ratio, fraction_large,
+                    aspect_ratio, tolerance, max_iterations, fire_params, iterations,
+                    neighbor_builds, max_force, minimizer, **extra) -> Packing:
+    """The minimised disks in Morton order, with the metadata every packing carries (the
+    parameters, the minimiser and its counts, the version) and ``extra``."""
+    order = morton_order(positions, box)
+    packing = Packing(positions[order], diam[order], box)
     packing.metadata.update(
         seed=int(seed),
         n=int(n),
@@ -231,16 +245,15 @@ def make_packing(
         aspect_ratio=float(aspect_ratio),
         tolerance=float(tolerance),
         max_iterations=int(max_iterations),
-        iterations=int(result.iterations),
-        neighbor_builds=int(result.neighbor_builds),
-        fire_max_force=float(result.max_force),
+        iterations=int(iterations),
+        neighbor_builds=int(neighbor_builds),
+        fire_max_force=float(max_force),
         wall_time=float(time.perf_counter() - t0),
-        minimizer="FIRE 2.0 (semi-implicit Euler)",
+        minimizer=minimizer,
         fire_params=json.dumps(dataclasses.asdict(fire_params or FireParams())),
+        **extra,
         version=__version__,
     )
-    if backend != "numba":
-        packing.metadata["fire_backend"] = str(backend)
     return packing
 
 
@@ -257,24 +270,12 @@ def _newton_packing(pos, diam, box, t0, seed, n, phi, size_ratio, fraction_large
             f"{result.max_force:.3e}, {result.fire_iterations} FIRE iterations, "
             f"{result.newton_steps} Newton steps); raise max_iterations"
         )
-    order = morton_order(result.positions, box)
-    packing = Packing(result.positions[order], diam[order], box)
-    packing.metadata.update(
-        seed=int(seed),
-        n=int(n),
-        phi=float(phi),
-        size_ratio=float(size_ratio),
-        fraction_large=float(fraction_large),
-        aspect_ratio=float(aspect_ratio),
-        tolerance=float(tolerance),
-        max_iterations=int(max_iterations),
-        iterations=int(result.fire_iterations),
-        neighbor_builds=int(result.neighbor_builds),
-        fire_max_force=float(result.max_force),
-        wall_time=float(time.perf_counter() - t0),
-        minimizer="FIRE 2.0 (semi-implicit Euler), then Newton (CHOLMOD, trust region)",
+    return _sorted_packing(
+        result.positions, diam, box, t0, seed, n, phi, size_ratio, fraction_large,
+        aspect_ratio, tolerance, max_iterations, fire_params, result.fire_iterations,
+        result.neighbor_builds, result.max_force,
+        "FIRE 2.0 (semi-implicit Euler), then Newton (CHOLMOD, trust region)",
         minimizer_name="newton",
-        fire_params=json.dumps(dataclasses.asdict(fire_params or FireParams())),
         newton_params=json.dumps(dataclasses.asdict(newton_params)),
         fire_iterations=int(result.fire_iterations),
         fire_fallbacks=int(result.fire_fallbacks),
@@ -282,10 +283,7 @@ def _newton_packing(pos, diam, box, t0, seed, n, phi, size_ratio, fraction_large
         newton_rejected_steps=int(result.rejected_steps),
         factorizations=int(result.factorizations),
         failed_factorizations=int(result.failed_factorizations),
-        pcg_iterations=int(result.pcg_iterations),
-        version=__version__,
-    )
-    return packing
+        pcg_iterations=int(result.pcg_iterations))
 
 
 def relax(packing: Packing, tolerance: float = 1e-9, max_iterations: int = 2_000_000,
