@@ -3,8 +3,9 @@
     python benchmarks/bench_implicit.py --sizes 14 16 18 --blocks 1 4
 
 For each N (a jammed packing tiled to 2^log2n disks, as bench_dynamics makes them) and
-block size nb, it times in one run: the SuperLU factorisation of S = I + hB/2 + h^2 D/4
-and its peak memory (the factor's bytes), one implicit step, and one explicit fused step.
+block size nb, it times in one run: the factorisation of S = I + hB/2 + h^2 D/4 (CHOLMOD,
+or SuperLU with ``--solver superlu``) and the memory it holds, one implicit step and the
+solve inside it, and one explicit fused step.
 It then prices the lowest wave index of a study block (t_max = 8 transverse periods at
 v_T = 0.3): Verlet at the study's step (``study.tasks.block_steps``: 120 steps per L period,
 at most 0.4 of the stability limit of the bounds lambda_max(D) <= 8, lambda_max(B) <= 8 eps)
@@ -20,6 +21,7 @@ import math
 import time
 from pathlib import Path
 
+import numpy as np
 import psutil
 from bench_dynamics import get_packing, time_steps
 
@@ -49,9 +51,9 @@ def main() -> None:
         raise SystemExit(f"--sizes {args.sizes}: accepted are 10 ... 22")
 
     print("| N | nb | solver | factorisation (s) | factor (MiB) | implicit step (ms) "
-          "| explicit step (ms) | k_min | Verlet steps | CN steps (dt) | Verlet (s) "
+          "| its solve (ms) | explicit step (ms) | k_min | Verlet steps | CN steps (dt) | Verlet (s) "
           "| CN incl. factor (s) | CN gain |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for log2n in args.sizes:
         packing = get_packing(log2n, args.base_n, args.cache)
         state = analyse(packing)
@@ -73,7 +75,7 @@ def main() -> None:
             t0 = time.perf_counter()
             cn = CrankNicolson(op, r0, args.eps, dt_cn, k, solver=args.solver)
             t_fact = time.perf_counter() - t0
-            lu = cn.lu
+            lu = getattr(cn.lu, "_f", cn.lu)  # the solver's own object
             # SuperLU: its factors' arrays; CHOLMOD: what the process holds after factorising
             fact_mib = ((lu.L.data.nbytes + lu.U.data.nbytes + lu.L.indices.nbytes
                          + lu.U.indices.nbytes) / 2**20 if hasattr(lu, "L")
@@ -82,11 +84,17 @@ def main() -> None:
             t0 = time.perf_counter()
             cn.run(v0, n_probe, 1)  # a record every step, as the study's implicit blocks
             t_imp = (time.perf_counter() - t0) / n_probe
+            rhs = np.ascontiguousarray(v0.reshape(-1, nb))
+            out = np.empty_like(rhs)
+            t0 = time.perf_counter()
+            for _ in range(n_probe):
+                cn.lu.solve_into(rhs, out)
+            t_solve = (time.perf_counter() - t0) / n_probe
             t_exp = time_steps(op, packing, nb, args.eps, args.min_time, parallel=True)
             cost_v = n_verlet * t_exp
             cost_cn = t_fact + n_cn * t_imp
             print(f"| 2^{log2n} | {nb} | {cn.solver} | {t_fact:.2f} | {fact_mib:.0f} | "
-                  f"{1e3 * t_imp:.2f} | {1e3 * t_exp:.3f} | {k_min:.4g} | {n_verlet} | "
+                  f"{1e3 * t_imp:.2f} | {1e3 * t_solve:.2f} | {1e3 * t_exp:.3f} | {k_min:.4g} | {n_verlet} | "
                   f"{n_cn} ({dt_cn:.3g}) | "
                   f"{cost_v:.1f} | {cost_cn:.1f} | {cost_v / cost_cn:.1f}x |", flush=True)
         del op

@@ -32,6 +32,8 @@ from scipy.sparse.linalg import splu
 
 from granular_sound.dynamics import kernels
 from granular_sound.dynamics.backends import get_backend
+from granular_sound.dynamics.contact_law import _P_POW
+from granular_sound.dynamics.implicit_kernels import cn_products, cn_update
 from granular_sound.dynamics.state import StepState
 from granular_sound.errors import ComputationError, InputError
 from granular_sound.operators.contact_operator import ContactOperator
@@ -143,6 +145,26 @@ class _Cholmod:
         self._f.solve(b, x)
         return x
 
+    def solve_into(self, b: np.ndarray, x: np.ndarray) -> None:
+        """x = S^-1 b for C-contiguous b, x [2n, nb] (x written in place)."""
+        self._f.solve(b, x)
+
+
+class _SuperLU:
+    """S = L U by SuperLU (scipy) without pivoting, S being symmetric positive definite:
+    a symmetric ordering, 30x faster to factor and 8x faster to solve than partial pivoting
+    at N = 2^14. ``solve(b)``, ``solve_into(b, x)`` as ``_Cholmod``."""
+
+    def __init__(self, s: sp.csr_matrix):
+        self._f = splu(s.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options={"SymmetricMode": True})
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self._f.solve(np.asarray(b, dtype=np.float64))
+
+    def solve_into(self, b: np.ndarray, x: np.ndarray) -> None:
+        x[...] = self._f.solve(b)
+
 
 class CrankNicolson:
     """The trapezoidal-rule propagator of Eq. (1) on one contact operator.
@@ -162,12 +184,14 @@ class CrankNicolson:
             raise InputError(f"eps = {eps!r}: must be a finite number >= 0")
         self.op, self.eps, self.dt = op, float(eps), float(dt)
         self.k = np.ascontiguousarray(np.atleast_2d(k), dtype=np.float64)
+        self._kx = np.ascontiguousarray(self.k[:, 0])
+        self._ky = np.ascontiguousarray(self.k[:, 1])
         self.fixed = bool(fixed_positions)
         self.backend = get_backend("numba")
         self.r0 = np.ascontiguousarray(positions, dtype=np.float64)
         pattern = BlockPattern.of(op)
-        # the products D q, B v of every step are the matrix-free kernels of the explicit
-        # integrator (products.force_block); the sparse D and B only build S
+        # the products D q, D v, B v of every step are matrix-free
+        # (``implicit_kernels.cn_products``); the sparse D and B only build S
         self.data = self.backend.prepare(op, self.r0)
         h = self.dt
         eye = sp.identity(2 * op.n, format="csr")
@@ -180,49 +204,57 @@ class CrankNicolson:
             if self.solver == "cholmod":
                 self.lu = _Cholmod(eye + c)
             else:
-                # S is symmetric positive definite: no pivoting, a symmetric ordering (30x
-                # faster to factor, 8x faster to solve than partial pivoting at N = 2^14)
-                self.lu = splu((eye + c).tocsc(), permc_spec="MMD_AT_PLUS_A",
-                               diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+                self.lu = _SuperLU(eye + c)
         except (RuntimeError, ValueError) as exc:  # a factor that is not positive definite
             raise ComputationError(f"the factorisation of S = I + h B/2 + h^2 D/4 failed "
                                    f"(dt = {h}): {exc}") from exc
 
-    def _force(self, q: np.ndarray, v: np.ndarray, eta: float) -> np.ndarray:
-        """-(D q) - eta (B / eta_n) v [2n, nb] for q, v [2n, nb] (one contact pass)."""
+    def _buffers(self, nb: int) -> None:
+        """Work arrays of a block of nb vectors: the solve's output (then v_m), the right
+        side, B v, the phase table of the records and the kernels' partial sums."""
+        if getattr(self, "_nb", None) == nb:
+            return
         n = self.op.n
-        nb = q.shape[1]
-        out = self.backend.force(self.data, eta, np.ascontiguousarray(q).reshape(n, 2, nb),
-                                 np.ascontiguousarray(v).reshape(n, 2, nb))
-        return out.reshape(2 * n, nb)
+        self._nb = nb
+        self._x = np.zeros((n, 2, nb))
+        self._rhs = np.zeros((n, 2, nb))
+        self._bv = np.zeros((n, 2, nb))
+        self._ph = self.backend.phases(self.data, self.k)
+        self._part = np.empty((kernels.n_chunks(n), kernels.N_REC_FIELDS, nb))
+        self._sums = np.empty((kernels.N_REC_FIELDS, nb))
+        self._pw = np.empty(nb)
+        self._key = None
+        self._parallel = kernels.use_parallel(n)
 
-    def _record(self, q, v, dq, bv, diss) -> np.ndarray:
-        """One record [8, nb] of the state q, v [2n, nb] with its products dq = D q and
-        bv = B v, and the work ``diss`` [nb]."""
-        n = self.op.n
-        nb = q.shape[1]
-        q3 = np.ascontiguousarray(q.reshape(n, 2, nb))
-        v3 = np.ascontiguousarray(v.reshape(n, 2, nb))
-        u = self.backend.fourier(self.r0, q3, v3, self.k, self.fixed)
+    def _pass(self, q, v, with_work: bool, rec: bool) -> np.ndarray:
+        """``implicit_kernels.cn_products`` of the state (q, v): rhs and B v into the work
+        arrays; returns the sums [8, nb] (v_m.B v from the v_m in ``_x`` if
+        ``with_work``)."""
+        d = self.data
+        cn_products(d.offsets, d.neighbors, d.nx, d.ny, d.a, self.eps, self.dt, q, v,
+                    self._x, self._rhs, self._bv, self._ph[0], self._ph[1], self._kx,
+                    self._ky, self.fixed, with_work, rec, self._parallel, self._part,
+                    self._sums)
+        return self._sums
+
+    def _record(self, sums: np.ndarray, diss: np.ndarray) -> np.ndarray:
+        """One record [8, nb] (``kernels.REC_FIELDS``) from the sums of a recording pass."""
+        from granular_sound.dynamics.contact_law import (_P_F2, _P_KE, _P_PE, _P_UXI,
+                                                         _P_UXR, _P_UYI, _P_UYR)
+
         kn = np.linalg.norm(self.k, axis=1)
         khx, khy = self.k[:, 0] / kn, self.k[:, 1] / kn
-        ul = u[0] * khx + u[1] * khy
-        ut = -u[0] * khy + u[1] * khx
-        force = -dq - bv
-        rec = np.empty((kernels.N_REC_FIELDS, nb))
-        rec[kernels.REC_UL_RE], rec[kernels.REC_UL_IM] = ul.real, ul.imag
-        rec[kernels.REC_UT_RE], rec[kernels.REC_UT_IM] = ut.real, ut.imag
-        rec[kernels.REC_KE] = 0.5 * np.einsum("ib,ib->b", v, v)
-        rec[kernels.REC_PE] = 0.5 * np.einsum("ib,ib->b", q, dq)
-        rec[kernels.REC_F2] = np.einsum("ib,ib->b", force, force)
+        uxr, uxi, uyr, uyi = sums[_P_UXR], sums[_P_UXI], sums[_P_UYR], sums[_P_UYI]
+        rec = np.empty((kernels.N_REC_FIELDS, sums.shape[1]))
+        rec[kernels.REC_UL_RE] = uxr * khx + uyr * khy
+        rec[kernels.REC_UL_IM] = uxi * khx + uyi * khy
+        rec[kernels.REC_UT_RE] = -uxr * khy + uyr * khx
+        rec[kernels.REC_UT_IM] = -uxi * khy + uyi * khx
+        rec[kernels.REC_KE] = sums[_P_KE]
+        rec[kernels.REC_PE] = sums[_P_PE]
+        rec[kernels.REC_F2] = sums[_P_F2]
         rec[kernels.REC_W] = diss
         return rec
-
-    def _products(self, q, v) -> tuple[np.ndarray, np.ndarray]:
-        """(D q, B v), each [2n, nb]."""
-        dq = -self._force(q, np.zeros_like(v), 0.0)
-        bv = -self._force(np.zeros_like(q), v, self.eps) if self.eps > 0 else np.zeros_like(v)
-        return dq, bv
 
     # -------------------------------------------- the integrator protocol of simulate()
     name = "crank-nicolson"
@@ -231,46 +263,60 @@ class CrankNicolson:
         """The state after step 0 (q = 0, v = v0 [n, 2, nb]) and the record of t = 0."""
         v0 = np.asarray(v0, dtype=np.float64)
         nb = v0.shape[2]
-        v = v0.reshape(2 * self.op.n, nb).copy()
+        self._buffers(nb)
+        v = np.ascontiguousarray(v0).copy()
         q = np.zeros_like(v)
-        state = StepState(0, q.reshape(v0.shape), v.reshape(v0.shape), np.zeros((1, 2, nb)),
-                          np.zeros(nb), np.zeros(nb))
-        return state, self._record(q, v, *self._products(q, v), state.diss)
+        state = StepState(0, q, v, np.zeros((1, 2, nb)), np.zeros(nb), np.zeros(nb))
+        rec = self._record(self._pass(q, v, False, True), state.diss)
+        self._key = (state, 0, q, v)
+        return state, rec
 
     def advance(self, state: StepState, n_steps: int, sample_every: int,
                 snap_step: int = -1):
         """Advance ``state`` (q = state.q, v = state.vp, work = state.diss) in place by
         ``n_steps``; returns (records of the sampled steps in (step, step + n_steps], index
-        of the first of them, (q, v) at ``snap_step`` or None), as ``Integrator.advance``."""
+        of the first of them, (q, v) at ``snap_step`` or None), as ``Integrator.advance``.
+
+        Per step: one solve with S, ``cn_update`` and one contact pass (``cn_products``,
+        which also gives the next step's right side). A call that does not continue the
+        state of the previous one (a resumed state) starts with the pass of its state."""
         n = self.op.n
         nb = state.q.shape[2]
-        q = state.q.reshape(2 * n, nb)
-        v = state.vp.reshape(2 * n, nb)
+        self._buffers(nb)
+        state.q = np.ascontiguousarray(state.q, dtype=np.float64)
+        state.vp = np.ascontiguousarray(state.vp, dtype=np.float64)
+        if not self._continues(state):
+            self._pass(state.q, state.vp, False, False)
         s = int(sample_every)
         first = state.step // s + 1
-        recs, snap = [], None
+        last = (state.step + int(n_steps)) // s
+        records = np.zeros((max(0, last - first + 1), kernels.N_REC_FIELDS, nb))
+        snap = None
         h = self.dt
-        zeros = np.zeros_like(v)
-        bv = -self._force(zeros, v, self.eps) if self.eps > 0 else zeros
+        damped = self.eps > 0
+        q = state.q
         for p in range(state.step + 1, state.step + int(n_steps) + 1):
-            # R v - h D q = v - D (h q + h^2/4 v) - (h/2) B v: one contact pass
-            v_new = self.lu.solve(v + self._force(h * q + (0.25 * h * h) * v, (0.5 * h) * v,
-                                                  self.eps))
-            vm = 0.5 * (v + v_new)
-            q += h * vm
-            bv_new = -self._force(zeros, v_new, self.eps) if self.eps > 0 else zeros
-            # E_p - E_{p+1} = h vm.B vm exactly, with B vm = (B v_p + B v_{p+1}) / 2
-            state.diss += h * np.einsum("ib,ib->b", vm, 0.5 * (bv + bv_new))
-            v[:] = v_new
-            bv = bv_new
-            if p % s == 0:
-                dq = -self._force(q, zeros, 0.0)
-                recs.append(self._record(q, v, dq, bv, state.diss))
+            self.lu.solve_into(self._rhs.reshape(2 * n, nb), self._x.reshape(2 * n, nb))
+            v, x = state.vp, self._x
+            cn_update(h, q, v, x, self._bv, damped, self._parallel, self._part, self._pw)
+            state.vp, self._x = x, v  # v_{p+1}; the work array holds v_m
+            rec = p % s == 0
+            sums = self._pass(q, state.vp, damped, rec)
+            if damped:
+                state.diss += (0.5 * h) * (self._pw + sums[_P_POW])
+            if rec:
+                records[p // s - first] = self._record(sums, state.diss)
             if p == snap_step:
-                snap = (q.reshape(n, 2, nb).copy(), v.reshape(n, 2, nb).copy())
+                snap = (q.copy(), state.vp.copy())
         state.step += int(n_steps)
-        records = np.array(recs) if recs else np.zeros((0, kernels.N_REC_FIELDS, nb))
+        self._key = (state, state.step, state.q, state.vp)
         return records, first, snap
+
+    def _continues(self, state: StepState) -> bool:
+        """Whether the work arrays hold the products of ``state`` as the last call left it."""
+        key = self._key
+        return (key is not None and key[0] is state and key[1] == state.step
+                and key[2] is state.q and key[3] is state.vp)
 
     def run(self, v0: np.ndarray, n_steps: int, sample_every: int) -> np.ndarray:
         """Records [n_steps // sample_every + 1, 8, nb] from q = 0, v = v0 [n, 2, nb]."""

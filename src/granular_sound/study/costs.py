@@ -26,7 +26,7 @@ sparse LU of a 2D network) and VECTOR_FRACTION = 0.4 (each vector added to a blo
 0.45-0.53 of a lone one explicitly from nb = 1 to 4, 0.43 from 4 to 8, 0.33-0.57
 implicitly). The explicit step is the fused kernel of ``dynamics.kernels`` (``r``: what
 the recording kernel's Fourier sums and energies add to a step); the Crank-Nicolson step
-is one CHOLMOD solve with nb right-hand sides, its contact passes and a record, as the
+is one CHOLMOD solve with nb right-hand sides, its one contact pass and a record, as the
 study runs it (a record every step); the factorisation includes the assembly of S; a
 task's set-up is loading the packing file, its contacts, the operator, the spectral bounds
 and writing the run file; V is the number of recorded values of all runs.
