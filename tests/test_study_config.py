@@ -97,3 +97,44 @@ def test_auto_integrator_takes_the_implicit_step_only_where_it_pays():
     assert (dt, every, scheme) == (0.164, 3, "verlet")
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 10.0)  # 12 steps per t0: accuracy
     assert (dt, every, scheme) == (0.0833, 6, "verlet")
+
+
+def test_minimizer_field(tmp_path, capsys, monkeypatch):
+    """The packings' minimiser: FIRE by default, the names ``pack --minimizer`` accepts, a
+    bad one refused in one line naming it and the accepted names, recorded in the TOML and
+    passed to make_packing by the pack task."""
+    from granular_sound.jamming.packing import MINIMIZERS
+    from granular_sound.study import config, tasks
+
+    assert config.MINIMIZERS == MINIMIZERS
+    assert StudyConfig().minimizer == "fire"
+    assert all(cfg.minimizer == "fire" for cfg in PRESETS.values())
+    cfg = StudyConfig.from_dict({"minimizer": "newton"})
+    assert cfg.minimizer == "newton" and 'minimizer = "newton"' in cfg.to_toml()
+    path = tmp_path / "c.toml"
+    path.write_text(cfg.to_toml())
+    assert StudyConfig.from_toml(path) == cfg
+    for line, match in [('minimizer = "lbfgs"', "minimizer = 'lbfgs': accepted are fire, "
+                         "newton"),
+                        ("minimizer = 1", "minimizer = 1: must be of type str"),
+                        ('minimizer = "newton"\nbackend = "jax"', "numba backend only")]:
+        path.write_text(line + "\n")
+        with pytest.raises(InputError, match=match):
+            StudyConfig.from_toml(path)
+        code = main(["reproduce", "--config", str(path), "--out", str(tmp_path / "st")])
+        err = capsys.readouterr().err
+        assert code == 2 and err.count("\n") == 1 and "minimizer" in err
+        assert not (tmp_path / "st").exists()
+
+    seen = {}
+
+    def fake_make_packing(*args, **kwargs):
+        seen.update(kwargs)
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr("granular_sound.jamming.packing.make_packing", fake_make_packing)
+    for name in MINIMIZERS:
+        c = StudyConfig(n=64, k_indices=[1], minimizer=name).validate(memory=False).to_dict()
+        with pytest.raises(RuntimeError, match="stop"):
+            tasks.task_pack(c, 0, str(tmp_path / "p.h5"))
+        assert seen["minimizer"] == name

@@ -32,6 +32,10 @@ from granular_sound.resources import (
 V_L_BOUND = 1.5
 V_T_LOWER = 0.2
 
+#: the packings' minimisers (``pack --minimizer``): jamming.packing.MINIMIZERS, not imported
+#: here (it loads the kernels)
+MINIMIZERS = ("fire", "newton")
+
 
 def _k_indices(n: int, phi: float, count: int, k_max: float = 2.93) -> list[int]:
     """Log-spaced integer wave indices from 1 to the one nearest k = k_max, plus the index
@@ -55,6 +59,8 @@ class StudyConfig:
     size_ratio: float = 1.4
     fraction_large: float = 0.5
     tolerance: float = 1e-9
+    # FIRE alone (the paper's protocol) or FIRE with a Newton finish (jamming.newton)
+    minimizer: str = "fire"
     eps: list[float] = field(default_factory=lambda: [0.0, 0.2, 1.0])
     k_indices: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 14])
     pols: list[str] = field(default_factory=lambda: ["L", "T"])
@@ -103,6 +109,8 @@ class StudyConfig:
         need(self.size_ratio >= 1, f"size_ratio = {self.size_ratio!r}: must be >= 1")
         need(0 <= self.fraction_large <= 1, f"fraction_large = {self.fraction_large!r}: [0, 1]")
         need(self.tolerance > 0, f"tolerance = {self.tolerance!r}: must be > 0")
+        need(self.minimizer in MINIMIZERS, f"minimizer = {self.minimizer!r}: accepted are "
+             f"{', '.join(MINIMIZERS)}")
         need(isinstance(self.fig1_n, int) and not isinstance(self.fig1_n, bool)
              and self.fig1_n >= 16, f"fig1_n = {self.fig1_n!r}: must be an integer >= 16")
         need(len(self.eps) > 0 and all(isinstance(e, (int, float)) and e >= 0 for e in self.eps),
@@ -127,6 +135,9 @@ class StudyConfig:
              f"samples_per_period = {self.samples_per_period!r}: must be >= 8")
         need(self.backend in ("numba", "jax"),
              f"backend = {self.backend!r}: accepted backends are numba and jax")
+        need(self.minimizer != "newton" or self.backend == "numba",
+             f"minimizer = 'newton' runs FIRE on the numba backend only, not backend = "
+             f"{self.backend!r}")
         need(self.dt >= 0, f"dt = {self.dt!r}: must be >= 0 (0: automatic)")
         need(self.integrator in ("verlet", "crank-nicolson", "auto"),
              f"integrator = {self.integrator!r}: accepted are verlet, crank-nicolson, auto")

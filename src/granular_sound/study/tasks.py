@@ -71,7 +71,7 @@ def _no_worker_client():
 
 
 def task_pack(cfg: dict, s: int, out: str, threads: int | None = None) -> str:
-    """Make and save sample ``s`` (skipped if its file exists)."""
+    """Make and save sample ``s`` (skipped if its file exists), by ``cfg["minimizer"]``."""
     if Path(out).exists():
         return out
     _limit_threads(threads)
@@ -80,7 +80,8 @@ def task_pack(cfg: dict, s: int, out: str, threads: int | None = None) -> str:
 
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     p = make_packing(cfg["n"], cfg["seed"] + s, cfg["phi"], cfg["size_ratio"],
-                     cfg["fraction_large"], 1.0, cfg["tolerance"], backend=cfg["backend"])
+                     cfg["fraction_large"], 1.0, cfg["tolerance"], backend=cfg["backend"],
+                     minimizer=cfg.get("minimizer", "fire"))
     save_packing(out, p)
     return out
 
