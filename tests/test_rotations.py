@@ -24,7 +24,7 @@ from granular_sound.dynamics.rotations import (
     simulate_frictional,
 )
 from granular_sound.dynamics.simulation import simulate
-from granular_sound.errors import InputError
+from granular_sound.errors import InputError, OutputExists
 from granular_sound.jamming.crystal import triangular_crystal
 from granular_sound.jamming.packing import analyse
 from granular_sound.operators.frictional import (
@@ -290,7 +290,7 @@ def test_cli_simulate_with_rotations(crystal, tmp_path, capsys):
     assert list(got.pol.values) == ["L", "R"] and got.attrs["etat"] == ETAT
     assert np.array_equal(got.u_r_real.values, ref.u_r_real.values)
     for bad, name in ((["--kt", "-1"], "--kt"), (["--etat", "nan"], "--etat"),
-                      (["--kt", "1", "--resume"], "--resume"),
+                      (["--kt", "1", "--backend", "jax"], "--backend"),
                       (["--kt", "1", "--integrator", "crank-nicolson"], "--integrator")):
         assert main([*args, "--overwrite", *bad]) == 2
         err = capsys.readouterr().err.strip()
@@ -330,3 +330,41 @@ def test_records_do_not_depend_on_the_thread_count(ref1024_dir):
     for var in ("u_l_real", "u_r_imag", "kinetic_energy", "potential_energy",
                 "dissipated_energy"):
         assert np.array_equal(many[var].values, one[var].values), var
+
+
+def test_interrupted_run_resumes_bit_for_bit_with_snapshots(packing256, tmp_path):
+    # stopped by an observer after 60 steps (a checkpoint on the way out), then resumed:
+    # the same records and snapshots as one uninterrupted run; the snapshots hold the
+    # rotations, and the run at t = 0 starts from the wave itself
+    p, st = packing256
+    modes = [(1, "L", "x"), (1, "R", "y")]
+    kw = dict(dt=0.05, sample_every=4, snapshot_times=[0.0, 3.0, 8.0])
+    ref = simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, out=tmp_path / "ref.nc", **kw)
+    out = tmp_path / "run.nc"
+
+    def stop(info):
+        if info["step"] >= 60:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, out=out, chunk_steps=20,
+                            checkpoint_interval=0.0, observer=stop, **kw)
+    assert (tmp_path / "run.nc.ckpt").exists()
+    done = simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, out=out, resume=True, **kw)
+    assert not (tmp_path / "run.nc.ckpt").exists()
+    for name in ("u_l_real", "u_r_imag", "kinetic_energy", "potential_energy",
+                 "dissipated_energy", "snapshot_velocities", "snapshot_angles",
+                 "snapshot_spins"):
+        np.testing.assert_array_equal(done[name].values, ref[name].values, err_msg=name)
+    assert list(done.snapshot_time.values) == pytest.approx([0.0, 3.0, 8.0])
+    spins = done.snapshot_spins.values  # [snapshot, mode, particle]
+    assert np.abs(spins[0, 0]).max() == 0.0  # the L wave starts without rotation
+    assert np.abs(spins[0, 1]).max() == pytest.approx(AMP, rel=1e-3)  # R: |A| rad/t0
+    assert np.abs(spins[0, 1]).max() <= AMP
+    assert np.abs(done.snapshot_angles.values[0]).max() == 0.0  # q(0) = 0
+    assert np.abs(done.snapshot_angles.values[2, 1]).max() > 0.0
+    # a different run is refused before any work, and a finished one is not redone
+    with pytest.raises(OutputExists, match="different run"):
+        simulate_frictional(p, st, 0.3, modes, 8.0, 2 * KT, ETAT, out=out, resume=True, **kw)
+    again = simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, out=out, resume=True, **kw)
+    np.testing.assert_array_equal(again.u_r_real.values, ref.u_r_real.values)

@@ -109,12 +109,12 @@ def simulate(
         raise InputError("--skin: only with --nonlinear (the linear runs keep their contacts)")
     if kt is not None or etat is not None:
         unsupported = [name for name, given in (
-            ("--resume", resume), ("--snapshot-times", bool(snapshot_times.strip())),
-            ("--integrator", integrator != "verlet"), ("--backend", backend != "numba"),
-            ("--chunk-steps", chunk_steps is not None)) if given]
+            ("--integrator", integrator != "verlet"), ("--backend", backend != "numba"))
+            if given]
         _simulate_rotating(packing, out, eps, k_index, pol, direction, t_max, dt,
                            sample_every, amplitude, fixed_positions, overwrite, keep_rattlers,
-                           not no_progress, kt, etat, steps_per_period, unsupported)
+                           not no_progress, kt, etat, steps_per_period, unsupported, resume,
+                           snapshot_times, checkpoint_interval, chunk_steps)
         return
     from granular_sound.dynamics.backends import get_backend
     from granular_sound.dynamics.schemes import check_scheme
@@ -167,7 +167,8 @@ def simulate(
 
 def _simulate_rotating(packing: Path, out: Path, eps, k_index, pol, direction, t_max, dt,
                        sample_every, amplitude, fixed_positions, overwrite, keep_rattlers,
-                       progress, kt, etat, steps_per_period, unsupported) -> None:
+                       progress, kt, etat, steps_per_period, unsupported, resume,
+                       snapshot_times, checkpoint_interval, chunk_steps) -> None:
     """``simulate --kt/--etat``: frictional disks with rotations (``dynamics.rotations``)."""
     import math
 
@@ -182,13 +183,17 @@ def _simulate_rotating(packing: Path, out: Path, eps, k_index, pol, direction, t
             raise InputError(f"{name} {v!r}: must be a finite number >= 0")
     if unsupported:
         raise InputError(f"{unsupported[0]}: not available with rotations (--kt, --etat): "
-                         "one explicit velocity-Verlet run on the CPU, without checkpoints")
+                         "explicit velocity-Verlet runs on the CPU")
     modes = rotational_mode_product(_ints(k_index, "--k-index"), _split(pol, "--pol"),
                                     _split(direction, "--dir"))
-    validate_run_parameters(eps, t_max, dt, sample_every, amplitude)
+    snaps = _floats(snapshot_times, "--snapshot-times") if snapshot_times.strip() else []
+    validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snaps)
     if steps_per_period is not None and not steps_per_period >= 4:
         raise InputError(f"--steps-per-period {steps_per_period!r}: must be a number >= 4")
-    check_outputs([("--out", out, "run")], inputs=[packing], overwrite=overwrite)
+    if checkpoint_interval < 0:
+        raise InputError(f"--checkpoint-interval {checkpoint_interval!r}: must be >= 0 (s)")
+    check_outputs([("--out", out, "run")], inputs=[packing], overwrite=overwrite or resume,
+                  resumable=True)
     config = load_configuration(packing)
     for m in modes:
         check_mode(m, config.box, config.n)
@@ -197,11 +202,19 @@ def _simulate_rotating(packing: Path, out: Path, eps, k_index, pol, direction, t
         typer.echo(msg, err=True)
 
     pk, state = load_packing(packing, echo=echo, configuration=config)
-    ds = simulate_frictional(pk, state, eps, modes, t_max, kt or 0.0, etat or 0.0, dt=dt,
-                             sample_every=sample_every, amplitude=amplitude,
-                             fixed_positions=fixed_positions, exclude_rattlers=not keep_rattlers,
-                             out=out, overwrite=overwrite, steps_per_period=steps_per_period,
-                             progress=progress, packing_path=str(packing), echo=echo)
+    try:
+        ds = simulate_frictional(pk, state, eps, modes, t_max, kt or 0.0, etat or 0.0, dt=dt,
+                                 sample_every=sample_every, amplitude=amplitude,
+                                 fixed_positions=fixed_positions,
+                                 exclude_rattlers=not keep_rattlers, out=out,
+                                 overwrite=overwrite, steps_per_period=steps_per_period,
+                                 progress=progress, packing_path=str(packing), echo=echo,
+                                 resume=resume, snapshot_times=snaps,
+                                 checkpoint_interval=checkpoint_interval,
+                                 chunk_steps=chunk_steps)
+    except KeyboardInterrupt:
+        echo("interrupted: rerun the same command with --resume to continue")
+        raise typer.Exit(130) from None
     a = ds.attrs
     typer.echo(f"wrote {out}: {ds.sizes['mode']} modes, {ds.sizes['time']} records, eps = "
                f"{a['eps']:g}, k_t/k_n = {a['kt']:g}, eta_t/eta_n = {a['etat']:g}, dt = "

@@ -32,7 +32,16 @@ from scipy.sparse.linalg import splu
 
 from granular_sound.dynamics import kernels
 from granular_sound.dynamics.backends import get_backend
-from granular_sound.dynamics.contact_law import _P_POW
+from granular_sound.dynamics.contact_law import (
+    _P_F2,
+    _P_KE,
+    _P_PE,
+    _P_POW,
+    _P_UXI,
+    _P_UXR,
+    _P_UYI,
+    _P_UYR,
+)
 from granular_sound.dynamics.implicit_kernels import cn_products, cn_update
 from granular_sound.dynamics.state import StepState
 from granular_sound.errors import ComputationError, InputError
@@ -239,9 +248,6 @@ class CrankNicolson:
 
     def _record(self, sums: np.ndarray, diss: np.ndarray) -> np.ndarray:
         """One record [8, nb] (``kernels.REC_FIELDS``) from the sums of a recording pass."""
-        from granular_sound.dynamics.contact_law import (_P_F2, _P_KE, _P_PE, _P_UXI,
-                                                         _P_UXR, _P_UYI, _P_UYR)
-
         kn = np.linalg.norm(self.k, axis=1)
         khx, khy = self.k[:, 0] / kn, self.k[:, 1] / kn
         uxr, uxi, uyr, uyi = sums[_P_UXR], sums[_P_UXI], sums[_P_UYR], sums[_P_UYI]

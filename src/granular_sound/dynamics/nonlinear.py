@@ -88,13 +88,13 @@ import xarray as xr
 from numba import njit, prange
 
 from granular_sound.dynamics import kernels
+from granular_sound.dynamics.driver import _Progress
 from granular_sound.dynamics.implicit import carried_frequency
 from granular_sound.dynamics.simulation import (
     STABILITY_FRACTION,
     VERLET_STEPS_PER_PERIOD,
     _differences,
     _fingerprint,
-    _Progress,
     _run_dataset,
     _write_run,
     accurate_verlet_timestep,

@@ -56,7 +56,8 @@ At k_t = eta_t = 0 the rotations carry no force and L and T runs give the record
 tangential force (k_t > 0, or eta_t > 0 with eps > 0). The run file is that of
 ``simulation.simulate`` (docs/FORMATS.md) with pol "R" allowed, the variables
 ``u_r_real``, ``u_r_imag`` [mode, time] and the attributes ``rotations`` = 1, ``kt``,
-``etat``, ``lever``, ``inertia``; no checkpoints (a run restarts from t = 0).
+``etat``, ``lever``, ``inertia``; checkpoints, resume, progress and snapshots come from
+the driver every integrator shares (``driver.drive``), snapshots with the angles and spins.
 """
 
 from __future__ import annotations
@@ -64,27 +65,32 @@ from __future__ import annotations
 import json
 import numbers
 import os
-import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import xarray as xr
 from numba import njit, prange
 
 from granular_sound.dynamics import kernels
+from granular_sound.dynamics.driver import RunBuffers, drive
 from granular_sound.dynamics.simulation import (
     VERLET_STEPS_PER_PERIOD,
     SpectralBounds,
+    _differences,
     _fingerprint,
-    _Progress,
+    _load_checkpoint,
+    _read_checkpoint_params,
     _run_dataset,
+    _save_checkpoint,
     _write_run,
     default_sample_every,
     fitted_timestep,
+    open_run,
     position_start,
+    prior_run,
     record_count,
+    run_outputs,
     validate_run_parameters,
     verlet_step,
 )
@@ -94,8 +100,7 @@ from granular_sound.dynamics.waves import (
     check_mode,
     unit_vectors,
 )
-from granular_sound.errors import InputError, IntegrationDiverged, OutputExists
-from granular_sound.io.atomic import check_output
+from granular_sound.errors import InputError, OutputExists
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.operators.frictional import (
     RotationalOperator,
@@ -415,19 +420,37 @@ class FrictionalIntegrator:
             vp[...] = v0 + h * a0
         return RotationalState(0, q, vp, w, np.zeros(nb), pow0), rec0
 
-    def advance(self, state: RotationalState, n_steps: int,
-                sample_every: int) -> tuple[np.ndarray, int]:
+    def restore(self, step: int, q, vp, w, diss, pow_prev) -> RotationalState:
+        """The state of a checkpoint (``RotationalState`` fields), written into this
+        integrator's force blocks."""
+        nb = self.nb
+        qv = self.qx[:, :, :nb]
+        qv[...] = q
+        vpv = self.vx[:, :, nb:] if self.damped else np.zeros_like(qv)
+        if self.damped:
+            vpv[...] = vp
+        return RotationalState(int(step), qv, vpv, np.array(w, dtype=np.float64),
+                               np.array(diss, dtype=np.float64),
+                               np.array(pow_prev, dtype=np.float64))
+
+    def advance(self, state: RotationalState, n_steps: int, sample_every: int,
+                snap_step: int = -1) -> tuple[np.ndarray, int, tuple | None]:
+        """Run ``n_steps`` steps; returns (records [n_rec, N_REC_FIELDS, nb] of the sampled
+        steps in (step, step + n_steps], index of the first of them, (q_p, v_p) [n, 3, nb]
+        at ``snap_step`` or None), the protocol of ``driver.drive``."""
         h, hh = self.dt, 0.5 * self.dt
         recs = []
-        first = -1
+        first = state.step // sample_every + 1
+        snap = None
         for _ in range(int(n_steps)):
             p = state.step + 1
             fd, fb = self._forces()
             rec_step = p % sample_every == 0
-            if rec_step:  # q_p before the update; fx holds its forces until the next pass
+            want = rec_step or p == snap_step  # v_p is formed on these steps only
+            if want:  # q_p before the update; fx holds its forces until the next pass
                 q_p = state.q.copy()
                 force = fd if fb is None else fd + fb
-            _update(self.fx, self.inv_mass2, h, self.nb, self.damped, rec_step, self.qx,
+            _update(self.fx, self.inv_mass2, h, self.nb, self.damped, want, self.qx,
                     self.vx, state.w, self.v_rec, self.pw_part)
             if fb is not None:
                 pw = self.pw_part.sum(axis=0)  # a fixed order over the chunks
@@ -436,12 +459,12 @@ class FrictionalIntegrator:
             if rec_step:
                 rec = self.record(q_p, self.v_rec, fd, force)
                 rec[kernels.REC_W] = state.diss
-                if first < 0:
-                    first = p // sample_every
                 recs.append(rec)
+            if p == snap_step:
+                snap = (q_p, self.v_rec.copy())
             state.step = p
         out = np.array(recs) if recs else np.zeros((0, N_REC_FIELDS, self.nb))
-        return out, first
+        return out, first, snap
 
 
 # ------------------------------------------------------------------------------ driver
@@ -475,6 +498,11 @@ def simulate_frictional(
     observer: Callable[[dict], None] | None = None,
     packing_path: str = "",
     echo: Callable[[str], None] | None = None,
+    checkpoint: str | os.PathLike | None = None,
+    resume: bool = False,
+    checkpoint_interval: float = 300.0,
+    chunk_steps: int | None = None,
+    snapshot_times: Sequence[float] = (),
 ) -> xr.Dataset:
     """Integrate M q'' = -D q - B q' with rotations for a block of standing waves L, T, R.
 
@@ -483,12 +511,17 @@ def simulate_frictional(
     ``waves.Mode`` or (k_index, pol, direction) tuples with pol L, T or R, one block. dt,
     sample_every, t_max, amplitude (d0/t0 for L and T, rad/t0 for R), ``fixed_positions``,
     ``exclude_rattlers``, ``out`` (the run file, written atomically; an existing one is
-    refused unless ``overwrite``) as in ``simulation.simulate``; no checkpoints.
-    ``observer(info)`` after every chunk of steps (step, n_steps, time, wall).
+    refused unless ``overwrite`` or ``resume``), ``checkpoint`` (default ``out + ".ckpt"``),
+    ``resume``, ``checkpoint_interval``, ``chunk_steps`` and ``snapshot_times`` as in
+    ``simulation.simulate``: a resumed run gives the same records bit for bit. Snapshots
+    hold q, v of the translations (``snapshot_positions``, ``snapshot_velocities``) and the
+    angle and angular velocity of every disk (``snapshot_angles``,
+    ``snapshot_spins``, rad and rad/t0). ``observer(info)`` after every chunk of steps
+    (step, n_steps, time, wall).
     Returns the run as an ``xarray.Dataset`` (the content of the run file).
     """
     say = echo or (lambda _msg: None)
-    validate_run_parameters(eps, t_max, dt, sample_every, amplitude)
+    validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snapshot_times)
     check_friction(kt, etat)
     _check_lever(lever)
     modes = as_rotational_modes(modes)
@@ -498,13 +531,16 @@ def simulate_frictional(
     if steps_per_period is not None and not (isinstance(steps_per_period, numbers.Real)
                                              and steps_per_period >= 4):
         raise InputError(f"steps per period = {steps_per_period!r}: must be a number >= 4")
-    out_path = Path(out) if out is not None else None
-    if out_path is not None:
-        inputs = [packing_path] if packing_path else []
-        try:
-            check_output(out_path, overwrite=overwrite, inputs=inputs, kind="run")
-        except OutputExists:
-            raise OutputExists(out_path, f"output {str(out_path)!r} exists") from None
+    if chunk_steps is not None and (not isinstance(chunk_steps, numbers.Integral)
+                                    or chunk_steps < 1):
+        raise InputError(f"chunk_steps = {chunk_steps!r}: must be an integer >= 1")
+    out_path, ckpt_path = run_outputs(out, checkpoint, overwrite, resume, packing_path)
+    prior_params, prior_fp, prior_kind = prior_run(resume, out_path, ckpt_path,
+                                                   _read_checkpoint_params)
+    if prior_params is not None and prior_kind is not None:
+        # an unspecified dt / sample_every takes the stored value (as simulate does)
+        dt = prior_params.get("dt") if dt is None else dt
+        sample_every = prior_params.get("sample_every") if sample_every is None else sample_every
 
     st = state if state is not None else analyse(packing)
     rop = build_rotational_operator(packing, st, exclude_rattlers=exclude_rattlers,
@@ -524,14 +560,16 @@ def simulate_frictional(
     sample_every = int(sample_every)
     interval = sample_every * dt
     nb = len(modes)
+    n_snapshots = len(set(snapshot_times))
     # NOTE: three components and a doubled block where damped: as 3 times the modes
-    check_memory(run_bytes(packing.n, 3 * nb, t_max / interval + 1),
+    check_memory(run_bytes(packing.n, 3 * nb, t_max / interval + 1, n_snapshots),
                  f"a run with rotations of {nb} modes on {packing.n} disks to t_max = "
                  f"{float(t_max):g} ({t_max / interval + 1:.3g} records of {interval:.4g} t0)")
     if fit_dt:
         dt = fitted_timestep(t_max, dt, sample_every)
     n_records = record_count(t_max, dt, sample_every)
     n_steps = (n_records - 1) * sample_every
+    snap_steps = sorted({min(int(round(t / dt)), n_steps) for t in snapshot_times})
     params = {
         "packing_id": packing.identity,
         "eps": float(eps),
@@ -545,41 +583,33 @@ def simulate_frictional(
         "modes": [[m.k_index, m.pol, m.direction] for m in modes],
         "fixed_positions": bool(fixed_positions),
         "exclude_rattlers": bool(exclude_rattlers),
-        "snapshot_steps": [],
+        "snapshot_steps": snap_steps,
         "integrator": INTEGRATOR,
     }
     fingerprint = _fingerprint(params)
+    if prior_fp is not None and prior_kind is not None and prior_fp != fingerprint:
+        where = ckpt_path if prior_kind == "checkpoint" else out_path
+        raise OutputExists(where, f"{prior_kind} {str(where)!r} is from a different run "
+                           f"({_differences(prior_params, params)})")
+    if prior_kind == "run file":
+        say(f"{out_path}: the run is already complete")
+        return open_run(out_path)
     integ = FrictionalIntegrator(rop, r0, eps, kt, etat, dt, k, fixed_positions)
-    v0 = rotational_initial_velocities(r0, k, pols, amplitude)
-    sstate, rec0 = integ.start(v0)
     records = np.zeros((n_records, N_REC_FIELDS, nb))
-    records[0] = rec0
-    n_done = 1
+    if prior_kind == "checkpoint":
+        sstate, old, snapshots = _load_checkpoint(ckpt_path, _CheckpointHost(integ))
+        records[:len(old)] = old
+        buf = RunBuffers(records, len(old), snapshots)
+        say(f"resuming from {ckpt_path} at step {sstate.step} of {n_steps}")
+    else:
+        v0 = rotational_initial_velocities(r0, k, pols, amplitude)
+        sstate, records[0] = integ.start(v0)
+        buf = RunBuffers(records, 1, [(0, np.zeros_like(v0), v0.copy())] if 0 in snap_steps
+                         else [])
     fitted = ", by accuracy, fitted to t_max" if fit_dt else ""
     say(f"eps = {eps:g}, k_t/k_n = {kt:g}, eta_t/eta_n = {etat:g}, verlet with rotations, "
         f"{nb} modes, N_active = {rop.n}, dt = {dt:.5g}{fitted} (limit {lim:.4g}, "
         f"omega_max = {bounds.omega_max:.4g}), {n_steps} steps, record every {sample_every}")
-    bar = _Progress(progress, n_steps, f"eps={eps:g} kt={kt:g} nb={nb}")
-    chunk = max(sample_every, 256 // sample_every * sample_every)
-    try:
-        while sstate.step < n_steps:
-            n = min(chunk, n_steps - sstate.step)
-            t0 = time.perf_counter()
-            recs, first = integ.advance(sstate, n, sample_every)
-            wall = time.perf_counter() - t0
-            if len(recs):
-                records[first:first + len(recs)] = recs
-                n_done = first + len(recs)
-                if not np.isfinite(recs[-1, kernels.REC_KE]).all():
-                    raise IntegrationDiverged(
-                        f"the integration with rotations diverged at step {sstate.step} "
-                        f"(dt = {dt:.4g}, estimated limit {lim:.4g}): use a smaller dt")
-            bar.update(sstate.step)
-            if observer is not None:
-                observer({"step": sstate.step, "n_steps": n_steps, "time": sstate.step * dt,
-                          "wall": wall})
-    finally:
-        bar.close()
     ctx = {
         "modes": modes, "k": k, "box": packing.box, "sample_every": sample_every, "dt": dt,
         "n_steps": n_steps, "t_max": float(t_max), "eps": float(eps),
@@ -593,13 +623,66 @@ def simulate_frictional(
         "dt_rule": (f"accuracy: {steps_per_period or VERLET_STEPS_PER_PERIOD:g} steps per "
                     "period of the carried frequency, <= 0.4 dt_limit" if fit_dt else "given"),
     }
-    ds = _run_dataset(records[:, :kernels.N_REC_FIELDS], n_done, ctx, [], True, sstate.step)
+
+    def dataset(complete: bool) -> xr.Dataset:
+        return _frictional_dataset(buf, ctx, complete, sstate.step, params, kt, etat, eps,
+                                   lever)
+
+    def save_checkpoint() -> None:
+        _save_checkpoint(ckpt_path, sstate, _CheckpointHost(integ), records, buf.n_done,
+                         buf.snapshots, params, fingerprint)
+        if out_path is not None:
+            _write_run(dataset(False), out_path)
+
+    drive(integ, sstate, buf, n_steps=n_steps, sample_every=sample_every, dt=dt,
+          snap_steps=snap_steps, chunk_steps=chunk_steps,
+          checkpoint_interval=checkpoint_interval,
+          save_checkpoint=save_checkpoint if ckpt_path is not None else None,
+          progress=progress, label=f"eps={eps:g} kt={kt:g} nb={nb}", observer=observer,
+          diverged=lambda step: (f"the integration with rotations diverged at step {step} "
+                                 f"(dt = {dt:.4g}, estimated limit {lim:.4g}): use a "
+                                 "smaller dt"), say=say)
+    ds = dataset(True)
+    if out_path is not None:
+        _write_run(ds, out_path)
+    if ckpt_path is not None and ckpt_path.exists():
+        ckpt_path.unlink()
+    return ds
+
+
+class _CheckpointHost:
+    """The backend face the checkpoint helpers of ``simulation`` use (``new_state``,
+    ``to_host``), for a frictional run: states are restored into the integrator's blocks."""
+
+    def __init__(self, integ: FrictionalIntegrator):
+        self.new_state = integ.restore
+
+    @staticmethod
+    def to_host(x):
+        return np.asarray(x)
+
+
+def _frictional_dataset(buf, ctx: dict, complete: bool, steps_done: int, params: dict, kt,
+                        etat, eps, lever) -> xr.Dataset:
+    """The run file of a frictional run: the frictionless variables of ``_run_dataset``
+    (snapshots from the translations), u_R, and the rotations of the snapshots."""
+    n_done = buf.n_done
+    snaps = sorted(buf.snapshots, key=lambda x: x[0])
+    ds = _run_dataset(buf.records[:, :kernels.N_REC_FIELDS], n_done, ctx,
+                      [(st, q[:, :2], v[:, :2]) for st, q, v in snaps], complete, steps_done)
     dims = ("mode", "time")
-    ds["u_r_real"] = (dims, np.ascontiguousarray(records[:n_done, REC_UR_RE, :].T))
-    ds["u_r_imag"] = (dims, np.ascontiguousarray(records[:n_done, REC_UR_IM, :].T))
+    ds["u_r_real"] = (dims, np.ascontiguousarray(buf.records[:n_done, REC_UR_RE, :].T))
+    ds["u_r_imag"] = (dims, np.ascontiguousarray(buf.records[:n_done, REC_UR_IM, :].T))
+    if snaps:
+        nb = buf.records.shape[2]
+        angles = np.zeros((len(snaps), nb, ctx["n_total"]))
+        spins = np.zeros((len(snaps), nb, ctx["n_total"]))
+        for s, (_, q, v) in enumerate(snaps):
+            angles[s][:, ctx["active"]] = q[:, 2].T
+            spins[s][:, ctx["active"]] = v[:, 2].T
+        ds["snapshot_angles"] = (("snapshot", "mode", "particle"), angles)
+        ds["snapshot_spins"] = (("snapshot", "mode", "particle"), spins)
     ds.attrs.update(rotations=1, kt=float(kt), etat=float(etat), eta_t=float(etat) * float(eps),
                     lever=lever, inertia="I_i = m a_i^2 / 2, m = 1", version=__version__,
                     run_parameters=json.dumps(params, sort_keys=True))
-    if out_path is not None:
-        _write_run(ds, out_path)
     return ds
