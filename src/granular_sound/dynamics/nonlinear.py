@@ -93,7 +93,6 @@ from granular_sound.dynamics.implicit import carried_frequency
 from granular_sound.dynamics.simulation import (
     STABILITY_FRACTION,
     VERLET_STEPS_PER_PERIOD,
-    _differences,
     _fingerprint,
     _run_dataset,
     _write_run,
@@ -102,9 +101,8 @@ from granular_sound.dynamics.simulation import (
     estimate_bounds,
     fitted_timestep,
     open_run,
-    prior_run,
+    plan_outputs,
     record_count,
-    run_outputs,
     validate_run_parameters,
 )
 from granular_sound.dynamics.waves import (
@@ -114,7 +112,7 @@ from granular_sound.dynamics.waves import (
     initial_velocities,
     mode_block,
 )
-from granular_sound.errors import InputError, IntegrationDiverged, NotInEquilibrium, OutputExists
+from granular_sound.errors import InputError, IntegrationDiverged, NotInEquilibrium
 from granular_sound.geometry.box import Box
 from granular_sound.io.atomic import atomic_path
 from granular_sound.jamming.forces import displacement, harmonic_pair
@@ -750,15 +748,10 @@ def simulate_nonlinear(
     modes = as_modes(modes)
     for m in modes:
         check_mode(m, packing.box, packing.n)
-    if chunk_steps is not None and (not isinstance(chunk_steps, numbers.Integral)
-                                    or chunk_steps < 1):
-        raise InputError(f"chunk_steps = {chunk_steps!r}: must be an integer >= 1")
-    out_path, ckpt_path = run_outputs(out, checkpoint, overwrite, resume, packing_path)
-    prior_params, prior_fp, prior_kind = prior_run(resume, out_path, ckpt_path,
-                                                   _read_checkpoint_params)
-    if prior_params is not None and prior_kind is not None:
-        dt = prior_params.get("dt") if dt is None else dt
-        sample_every = prior_params.get("sample_every") if sample_every is None else sample_every
+    prior, dt, sample_every = plan_outputs(out, checkpoint, overwrite, resume, packing_path,
+                                           dt, sample_every, chunk_steps,
+                                           _read_checkpoint_params)
+    out_path, ckpt_path = prior.out_path, prior.ckpt_path
 
     st = state if state is not None else analyse(packing)
     op = build_operator(packing, st, exclude_rattlers=exclude_rattlers, reorder=True)
@@ -821,12 +814,7 @@ def simulate_nonlinear(
         "integrator": NONLINEAR_INTEGRATOR,
     }
     fingerprint = _fingerprint(params)
-    if prior_fp is not None and prior_kind is not None and prior_fp != fingerprint:
-        where = ckpt_path if prior_kind == "checkpoint" else out_path
-        raise OutputExists(where, f"{prior_kind} {str(where)!r} is from a different run "
-                           f"({_differences(prior_params, params)})")
-    if prior_kind == "run file":
-        say(f"{out_path}: the run is already complete")
+    if prior.check(params, fingerprint, say):
         return open_run(out_path)
 
     trajs = [NonlinearTrajectory(r0, diam, box, eps, dt, k[b], skin, external)
@@ -839,7 +827,7 @@ def simulate_nonlinear(
         rec_b[b][0] = tr.start(np.ascontiguousarray(v0_all[:, :, b]))
     step = 0
     n_done = 1
-    if prior_kind == "checkpoint":
+    if prior.kind == "checkpoint":
         step, old = _load_checkpoint(ckpt_path, trajs)
         n_done = len(old)
         for b in range(nb):

@@ -77,20 +77,17 @@ from granular_sound.dynamics.driver import RunBuffers, drive
 from granular_sound.dynamics.simulation import (
     VERLET_STEPS_PER_PERIOD,
     SpectralBounds,
-    _differences,
     _fingerprint,
     _load_checkpoint,
-    _read_checkpoint_params,
     _run_dataset,
     _save_checkpoint,
     _write_run,
     default_sample_every,
     fitted_timestep,
     open_run,
+    plan_outputs,
     position_start,
-    prior_run,
     record_count,
-    run_outputs,
     validate_run_parameters,
     verlet_step,
 )
@@ -100,7 +97,7 @@ from granular_sound.dynamics.waves import (
     check_mode,
     unit_vectors,
 )
-from granular_sound.errors import InputError, OutputExists
+from granular_sound.errors import InputError
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 from granular_sound.operators.frictional import (
     RotationalOperator,
@@ -531,16 +528,9 @@ def simulate_frictional(
     if steps_per_period is not None and not (isinstance(steps_per_period, numbers.Real)
                                              and steps_per_period >= 4):
         raise InputError(f"steps per period = {steps_per_period!r}: must be a number >= 4")
-    if chunk_steps is not None and (not isinstance(chunk_steps, numbers.Integral)
-                                    or chunk_steps < 1):
-        raise InputError(f"chunk_steps = {chunk_steps!r}: must be an integer >= 1")
-    out_path, ckpt_path = run_outputs(out, checkpoint, overwrite, resume, packing_path)
-    prior_params, prior_fp, prior_kind = prior_run(resume, out_path, ckpt_path,
-                                                   _read_checkpoint_params)
-    if prior_params is not None and prior_kind is not None:
-        # an unspecified dt / sample_every takes the stored value (as simulate does)
-        dt = prior_params.get("dt") if dt is None else dt
-        sample_every = prior_params.get("sample_every") if sample_every is None else sample_every
+    prior, dt, sample_every = plan_outputs(out, checkpoint, overwrite, resume, packing_path,
+                                           dt, sample_every, chunk_steps)
+    out_path, ckpt_path = prior.out_path, prior.ckpt_path
 
     st = state if state is not None else analyse(packing)
     rop = build_rotational_operator(packing, st, exclude_rattlers=exclude_rattlers,
@@ -587,16 +577,11 @@ def simulate_frictional(
         "integrator": INTEGRATOR,
     }
     fingerprint = _fingerprint(params)
-    if prior_fp is not None and prior_kind is not None and prior_fp != fingerprint:
-        where = ckpt_path if prior_kind == "checkpoint" else out_path
-        raise OutputExists(where, f"{prior_kind} {str(where)!r} is from a different run "
-                           f"({_differences(prior_params, params)})")
-    if prior_kind == "run file":
-        say(f"{out_path}: the run is already complete")
+    if prior.check(params, fingerprint, say):
         return open_run(out_path)
     integ = FrictionalIntegrator(rop, r0, eps, kt, etat, dt, k, fixed_positions)
     records = np.zeros((n_records, N_REC_FIELDS, nb))
-    if prior_kind == "checkpoint":
+    if prior.kind == "checkpoint":
         sstate, old, snapshots = _load_checkpoint(ckpt_path, _CheckpointHost(integ))
         records[:len(old)] = old
         buf = RunBuffers(records, len(old), snapshots)

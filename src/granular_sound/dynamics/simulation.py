@@ -637,6 +637,49 @@ def prior_run(resume: bool, out_path: Path | None, ckpt_path: Path | None,
     return None, None, None
 
 
+@dataclass
+class Prior:
+    """The outputs of a run and what a resume continues from (``plan_outputs``)."""
+
+    out_path: Path | None
+    ckpt_path: Path | None
+    params: dict | None
+    fingerprint: str | None
+    kind: str | None  # "checkpoint", "run file" (complete) or None
+
+    def check(self, params: dict, fingerprint: str, say: Callable[[str], None]) -> bool:
+        """Refuse a checkpoint or run file of a different run (OutputExists, naming the
+        differing parameters); True if the run file is already complete."""
+        if self.fingerprint is not None and self.kind is not None \
+                and self.fingerprint != fingerprint:
+            where = self.ckpt_path if self.kind == "checkpoint" else self.out_path
+            raise OutputExists(where, f"{self.kind} {str(where)!r} is from a different run "
+                               f"({_differences(self.params, params)})")
+        if self.kind == "run file":
+            say(f"{self.out_path}: the run is already complete")
+            return True
+        return False
+
+
+def plan_outputs(out, checkpoint, overwrite: bool, resume: bool, packing_path: str,
+                 dt, sample_every, chunk_steps,
+                 read_checkpoint: Callable[[Path], tuple[dict, str]] | None = None) -> tuple:
+    """Before any work: ``chunk_steps`` checked, the outputs by the write policy
+    (``run_outputs``) and what a resume continues from (``prior_run``). Returns
+    (``Prior``, dt, sample_every): an unspecified dt / sample_every takes the stored
+    value, so a resume does not depend on recomputing the default bit for bit."""
+    if chunk_steps is not None and (not isinstance(chunk_steps, numbers.Integral)
+                                    or chunk_steps < 1):
+        raise InputError(f"chunk_steps = {chunk_steps!r}: must be an integer >= 1")
+    out_path, ckpt_path = run_outputs(out, checkpoint, overwrite, resume, packing_path)
+    params, fp, kind = prior_run(resume, out_path, ckpt_path,
+                                 read_checkpoint or _read_checkpoint_params)
+    if params is not None and kind is not None:
+        dt = params.get("dt") if dt is None else dt
+        sample_every = params.get("sample_every") if sample_every is None else sample_every
+    return Prior(out_path, ckpt_path, params, fp, kind), dt, sample_every
+
+
 def _read_checkpoint_params(path: Path) -> tuple[dict, str]:
     try:
         with h5py.File(path, "r") as f:
@@ -717,18 +760,9 @@ def simulate(
     modes = as_modes(modes)
     for m in modes:
         check_mode(m, packing.box, packing.n)
-    if chunk_steps is not None and (not isinstance(chunk_steps, numbers.Integral)
-                                    or chunk_steps < 1):
-        raise InputError(f"chunk_steps = {chunk_steps!r}: must be an integer >= 1")
-    out_path, ckpt_path = run_outputs(out, checkpoint, overwrite, resume, packing_path)
-    # what a resume continues from: the checkpoint, else a finished run file
-    prior_params, prior_fp, prior_kind = prior_run(resume, out_path, ckpt_path,
-                                                   _read_checkpoint_params)
-    if prior_params is not None and prior_kind is not None:
-        # NOTE: an unspecified dt / sample_every takes the stored value, so a resume does
-        # not depend on recomputing the default bit for bit.
-        dt = prior_params.get("dt") if dt is None else dt
-        sample_every = prior_params.get("sample_every") if sample_every is None else sample_every
+    prior, dt, sample_every = plan_outputs(out, checkpoint, overwrite, resume, packing_path,
+                                           dt, sample_every, chunk_steps)
+    out_path, ckpt_path = prior.out_path, prior.ckpt_path
 
     st = state if state is not None else analyse(packing)
     # NOTE: the disks in Morton order whatever the file's order (a packing made here already
@@ -784,12 +818,7 @@ def simulate(
         "integrator": description,
     }
     fingerprint = _fingerprint(params)
-    if prior_fp is not None and prior_kind is not None and prior_fp != fingerprint:
-        where = ckpt_path if prior_kind == "checkpoint" else out_path
-        raise OutputExists(where, f"{prior_kind} {str(where)!r} is from a different run "
-                           f"({_differences(prior_params, params)})")
-    if prior_kind == "run file":
-        say(f"{out_path}: the run is already complete")
+    if prior.check(params, fingerprint, say):
         return open_run(out_path)
 
     active = op.active
@@ -816,7 +845,7 @@ def simulate(
                     if fit_dt else "given"),
     }
     records = np.zeros((n_records, kernels.N_REC_FIELDS, nb))
-    if prior_kind == "checkpoint":
+    if prior.kind == "checkpoint":
         sstate, old, snapshots = _load_checkpoint(ckpt_path, be)
         n_done = len(old)
         records[:n_done] = old
