@@ -152,6 +152,19 @@ def _products_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv,
                 part[c, _P_UYI, b] -= vy * sn
 
 
+@njit(inline="always", fastmath=False)
+def _products_any(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c, ph_s, kx,
+                  ky, fixed, part, with_work, rec, damped):
+    """``_products_chunk`` with ``damped`` made a literal (the undamped copy compiles
+    without the damping arithmetic)."""
+    if damped:
+        _products_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c,
+                        ph_s, kx, ky, fixed, part, with_work, rec, True)
+    else:
+        _products_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c,
+                        ph_s, kx, ky, fixed, part, with_work, rec, False)
+
+
 @njit(parallel=True, cache=True, fastmath=False)
 def cn_products(offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c, ph_s, kx, ky,
                 fixed, with_work, rec, parallel, part, out):
@@ -168,20 +181,12 @@ def cn_products(offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c, 
     damped = eta != 0.0
     if parallel:
         for c in prange(nchunk):
-            if damped:
-                _products_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv,
-                                ph_c, ph_s, kx, ky, fixed, part, with_work, rec, True)
-            else:
-                _products_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv,
-                                ph_c, ph_s, kx, ky, fixed, part, with_work, rec, False)
+            _products_any(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c,
+                          ph_s, kx, ky, fixed, part, with_work, rec, damped)
     else:
         for c in range(nchunk):
-            if damped:
-                _products_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv,
-                                ph_c, ph_s, kx, ky, fixed, part, with_work, rec, True)
-            else:
-                _products_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv,
-                                ph_c, ph_s, kx, ky, fixed, part, with_work, rec, False)
+            _products_any(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c,
+                          ph_s, kx, ky, fixed, part, with_work, rec, damped)
     for f in range(N_PART_FIELDS):
         for b in range(nb):
             s = 0.0
