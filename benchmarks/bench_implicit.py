@@ -51,8 +51,8 @@ def main() -> None:
         raise SystemExit(f"--sizes {args.sizes}: accepted are 10 ... 22")
 
     print("| N | nb | solver | factorisation (s) | factor (MiB) | implicit step (ms) "
-          "| its solve (ms) | explicit step (ms) | k_min | Verlet steps | CN steps (dt) | Verlet (s) "
-          "| CN incl. factor (s) | CN gain |")
+          "| its solve (ms) | explicit step (ms) | k_min | Verlet steps | CN steps (dt) "
+          "| Verlet (s) | CN incl. factor (s) | CN gain |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for log2n in args.sizes:
         packing = get_packing(log2n, args.base_n, args.cache)
@@ -94,7 +94,8 @@ def main() -> None:
             cost_v = n_verlet * t_exp
             cost_cn = t_fact + n_cn * t_imp
             print(f"| 2^{log2n} | {nb} | {cn.solver} | {t_fact:.2f} | {fact_mib:.0f} | "
-                  f"{1e3 * t_imp:.2f} | {1e3 * t_solve:.2f} | {1e3 * t_exp:.3f} | {k_min:.4g} | {n_verlet} | "
+                  f"{1e3 * t_imp:.2f} | {1e3 * t_solve:.2f} | {1e3 * t_exp:.3f} | "
+                  f"{k_min:.4g} | {n_verlet} | "
                   f"{n_cn} ({dt_cn:.3g}) | "
                   f"{cost_v:.1f} | {cost_cn:.1f} | {cost_v / cost_cn:.1f}x |", flush=True)
         del op
