@@ -138,3 +138,45 @@ def test_minimizer_field(tmp_path, capsys, monkeypatch):
         with pytest.raises(RuntimeError, match="stop"):
             tasks.task_pack(c, 0, str(tmp_path / "p.h5"))
         assert seen["minimizer"] == name
+
+
+def test_nonlinear_field_and_block(tmp_path, packing256):
+    """``nonlinear = true``: refused with the integrator, backend or fixed positions it cannot
+    run, recorded in the TOML; a block of the study is then the nonlinear run itself (velocity
+    Verlet even where "auto" would take Crank-Nicolson), the same records as
+    ``simulate_nonlinear`` called directly."""
+    import numpy as np
+    import xarray as xr
+
+    from granular_sound.dynamics.nonlinear import simulate_nonlinear
+    from granular_sound.dynamics.waves import Mode
+    from granular_sound.io.formats import save_packing
+    from granular_sound.study import tasks
+
+    assert StudyConfig().nonlinear is False
+    cfg = StudyConfig.from_dict({"nonlinear": True, "skin": 0.2})
+    assert "nonlinear = true" in cfg.to_toml()
+    for bad, match in [({"integrator": "crank-nicolson"}, "Verlet only"),
+                       ({"backend": "jax"}, "numba backend only"),
+                       ({"fixed_positions": True}, "moving positions"),
+                       ({"skin": 0.0}, r"skin = 0.0: must be a number in \(0, 1\]")]:
+        with pytest.raises(InputError, match=match):
+            StudyConfig.from_dict({"nonlinear": True, **bad}).validate(memory=False)
+    p, st = packing256
+    src = tmp_path / "p.h5"
+    save_packing(src, p, st)
+    c = StudyConfig(n=256, k_indices=[1], eps=[1.0], pols=["T"], dirs=["x"], nonlinear=True,
+                    skin=0.2, t_cap=60.0, t_min=40.0).validate(memory=False).to_dict()
+    mods = [{"v_l": 0.78, "v_t": 0.30}]
+    dt, every, integ = tasks.block_steps({**c, "integrator": "crank-nicolson"}, 1.0, 60.0,
+                                         1.0, 20.0)
+    assert integ == "verlet"  # whatever the integrator asked for
+    out = tmp_path / "b.nc"
+    tasks._simulate_block(str(src), mods, 1.0, 1, c, str(out))
+    with xr.open_dataset(out, engine="h5netcdf") as ds:
+        got = ds.load()
+    assert got.attrs["dynamics"] == "nonlinear" and got.attrs["skin"] == 0.2
+    ref = simulate_nonlinear(p, st, 1.0, [Mode(1, "T", "x")], float(got.time.values[-1]),
+                             dt=float(got.attrs["dt"]), sample_every=int(got.attrs["sample_every"]),
+                             amplitude=c["amplitude"], progress=False, skin=0.2)
+    np.testing.assert_array_equal(got.u_t_real.values, ref.u_t_real.values)

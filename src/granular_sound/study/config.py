@@ -79,6 +79,10 @@ class StudyConfig:
     # frictional disks with rotations (dynamics.rotations): k_t / k_n and eta_t / eta_n
     kt: float = 0.0
     etat: float = 0.0
+    # the full contact law, contacts opening and closing (dynamics.nonlinear), with the
+    # Verlet skin of its neighbour lists (d0); the Fig. 1 run stays linear
+    nonlinear: bool = False
+    skin: float = 0.1
     fig1: bool = True  # the N = 2048 snapshot figure (Fig. 1)
     fig1_n: int = 2048
     fig1_k_index: int = 2
@@ -142,6 +146,19 @@ class StudyConfig:
         need(self.integrator in ("verlet", "crank-nicolson", "auto"),
              f"integrator = {self.integrator!r}: accepted are verlet, crank-nicolson, auto")
         need(self.model in ("paper", "dho"), f"model = {self.model!r}: accepted: paper, dho")
+        need(isinstance(self.nonlinear, bool),
+             f"nonlinear = {self.nonlinear!r}: accepted are true and false")
+        need(isinstance(self.skin, (int, float)) and not isinstance(self.skin, bool)
+             and 0 < self.skin <= 1, f"skin = {self.skin!r}: must be a number in (0, 1] (d0)")
+        if self.nonlinear:
+            # NOTE: the nonlinear integrator is explicit, on the CPU, with moving positions
+            need(self.integrator in ("verlet", "auto"),
+                 f"integrator = {self.integrator!r}: nonlinear = true runs velocity Verlet "
+                 "only; accepted: verlet, auto")
+            need(self.backend == "numba", f"backend = {self.backend!r}: nonlinear = true "
+                 "runs on the numba backend only")
+            need(not self.fixed_positions, "fixed_positions = true: nonlinear = true "
+                 "transforms at the moving positions r_i(0) + u_i(t) only")
         need(self.fig1_eps >= 0, f"fig1_eps = {self.fig1_eps!r}: must be >= 0")
         for name in ("kt", "etat"):
             v = getattr(self, name)

@@ -163,11 +163,19 @@ def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: in
     # other): the same steps as the rule "floor(t_max / interval)" of earlier versions
     t_max = max(1, int(math.floor(t_max / (every * dt) * (1 + 1e-12)))) * (every * dt)
     modes = [Mode(k_index, pol, d) for pol in cfg["pols"] for d in cfg["dirs"]]
+    ckpt = str(out) + ".ckpt"
+    if cfg.get("nonlinear"):
+        from granular_sound.dynamics.nonlinear import simulate_nonlinear
+
+        simulate_nonlinear(packing, state, eps, modes, t_max, dt=dt, sample_every=every,
+                           amplitude=cfg["amplitude"], out=out, checkpoint=ckpt,
+                           resume=Path(ckpt).exists(), progress=False,
+                           packing_path=packing_file, skin=cfg.get("skin", 0.1))
+        return out
     simulate(packing, state, eps=eps, modes=modes, t_max=t_max, dt=dt, sample_every=every,
              amplitude=cfg["amplitude"], fixed_positions=cfg["fixed_positions"],
              out=out, progress=False, packing_path=packing_file, backend=cfg["backend"],
-             checkpoint=str(out) + ".ckpt", resume=Path(str(out) + ".ckpt").exists(),
-             integrator=integrator)
+             checkpoint=ckpt, resume=Path(ckpt).exists(), integrator=integrator)
     return out
 
 
@@ -181,7 +189,8 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
     Crank-Nicolson's ``implicit.STEPS_PER_PERIOD`` steps per period, unbounded (A-stable),
     recording every step (Nyquist at STEPS_PER_PERIOD / 2 times Omega_L: the block's whole
     spectrum). ``cfg["dt"]`` > 0
-    fixes Verlet's step. ``cfg["integrator"] = "auto"`` takes the cheaper by
+    fixes Verlet's step; ``cfg["nonlinear"]`` takes Verlet always. ``cfg["integrator"] =
+    "auto"`` takes the cheaper by
     ``dynamics.implicit.choose_integrator`` with the cost model ``costs`` (the study's
     measured ``study.costs.CostModel``; None: choose_integrator's fixed model): a function
     of N, the step counts and the model's numbers, so every sample of the block chooses
@@ -202,6 +211,8 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
     every = max(1, int(round(sample_dt / dt)))
     dt_cn = accurate_timestep(omega_l, STEPS_PER_PERIOD)
     choice = cfg.get("integrator", "verlet")
+    if cfg.get("nonlinear"):  # the full contact law: explicit steps only
+        choice = "verlet"
     if choice == "auto":
         choice = choose_integrator(cfg["n"], math.ceil(t_max / dt), math.ceil(t_max / dt_cn),
                                    costs, nb=len(cfg["pols"]) * len(cfg["dirs"]), eps=eps,
