@@ -76,9 +76,6 @@ import json
 import math
 import numbers
 import os
-import signal
-import threading
-import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
@@ -88,7 +85,7 @@ import xarray as xr
 from numba import njit, prange
 
 from granular_sound.dynamics import kernels
-from granular_sound.dynamics.driver import _Progress
+from granular_sound.dynamics.driver import RunBuffers, drive
 from granular_sound.dynamics.implicit import carried_frequency
 from granular_sound.dynamics.simulation import (
     STABILITY_FRACTION,
@@ -679,6 +676,24 @@ def _load_checkpoint(path: Path, trajs) -> tuple[int, np.ndarray]:
 
 
 # ------------------------------------------------------------------ the driver
+class _Block:
+    """The trajectories of one nonlinear block behind ``driver.drive``'s protocol: it is the
+    integrator and its own state (``step``); ``advance`` runs every trajectory and returns
+    the records of the sampled steps it wrote into their arrays ``rec_b`` [b][n_rec, F]."""
+
+    def __init__(self, trajs: list, rec_b: list, step: int):
+        self.trajs, self.rec_b, self.step = trajs, rec_b, int(step)
+
+    def advance(self, state, n_steps: int, sample_every: int, snap_step: int = -1):
+        first = self.step // sample_every + 1
+        for b, tr in enumerate(self.trajs):
+            tr.advance(n_steps, sample_every, self.rec_b[b])
+        self.step += int(n_steps)
+        last = self.step // sample_every
+        recs = np.stack([r[first:last + 1] for r in self.rec_b], axis=2)
+        return recs, first, None
+
+
 def simulate_nonlinear(
     packing: Packing,
     state: PackingState | None,
@@ -885,49 +900,22 @@ def simulate_nonlinear(
         if out_path is not None:
             _write_run(dataset(False), out_path)
 
-    bar = _Progress(progress, n_steps, f"nonlinear eps={eps:g} nb={nb}")
-    bar.update(step)
-    last_ckpt = time.perf_counter()
-    per_step = None
-    stop: list[int] = []
-    handlers = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            handlers[sig] = signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    run = _Block(trajs, rec_b, step)
+    buf = RunBuffers(records, n_done)
+
+    def save_block() -> None:
+        nonlocal step, n_done
+        step, n_done = run.step, buf.n_done
+        save_checkpoint()
+
     try:
-        while step < n_steps:
-            todo = n_steps - step
-            if chunk_steps is not None:
-                n = int(chunk_steps)
-            elif per_step is None:
-                n = 16
-            else:
-                n = int(max(1, min(1.0 / per_step, 1e7)))
-            n = min(n, todo)
-            t0 = time.perf_counter()
-            for b, tr in enumerate(trajs):
-                tr.advance(n, sample_every, rec_b[b])
-            wall = time.perf_counter() - t0
-            per_step = max(wall / n, 1e-9)
-            step += n
-            n_done = step // sample_every + 1
-            bar.update(step)
-            if stop:
-                bar.close()
-                save_checkpoint()
-                if ckpt_path is not None:
-                    say(f"interrupted at step {step} of {n_steps}: checkpoint {ckpt_path} "
-                        "written")
-                raise KeyboardInterrupt
-            if time.perf_counter() - last_ckpt >= checkpoint_interval and step < n_steps:
-                save_checkpoint()
-                last_ckpt = time.perf_counter()
-            if observer is not None:
-                observer({"step": step, "n_steps": n_steps, "time": step * dt, "wall": wall})
+        drive(run, run, buf, n_steps=n_steps, sample_every=sample_every, dt=dt,
+              chunk_steps=chunk_steps, checkpoint_interval=checkpoint_interval,
+              save_checkpoint=save_block if ckpt_path is not None else None,
+              progress=progress, label=f"nonlinear eps={eps:g} nb={nb}", observer=observer,
+              say=say)
     finally:
-        bar.close()
-        for sig, handler in handlers.items():
-            signal.signal(sig, handler)
+        step, n_done = run.step, buf.n_done
     ds = dataset(True)
     if out_path is not None:
         _write_run(ds, out_path)
