@@ -916,9 +916,4 @@ def simulate_nonlinear(
               say=say)
     finally:
         step, n_done = run.step, buf.n_done
-    ds = dataset(True)
-    if out_path is not None:
-        _write_run(ds, out_path)
-    if ckpt_path is not None and ckpt_path.exists():
-        ckpt_path.unlink()
-    return ds
+    return prior.finish(dataset(True))

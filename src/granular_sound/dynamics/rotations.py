@@ -627,12 +627,7 @@ def simulate_frictional(
           diverged=lambda step: (f"the integration with rotations diverged at step {step} "
                                  f"(dt = {dt:.4g}, estimated limit {lim:.4g}): use a "
                                  "smaller dt"), say=say)
-    ds = dataset(True)
-    if out_path is not None:
-        _write_run(ds, out_path)
-    if ckpt_path is not None and ckpt_path.exists():
-        ckpt_path.unlink()
-    return ds
+    return prior.finish(dataset(True))
 
 
 class _CheckpointHost:

@@ -660,6 +660,14 @@ class Prior:
             return True
         return False
 
+    def finish(self, ds: xr.Dataset) -> xr.Dataset:
+        """Write the complete run ``ds`` (atomically) and remove the checkpoint."""
+        if self.out_path is not None:
+            _write_run(ds, self.out_path)
+        if self.ckpt_path is not None and self.ckpt_path.exists():
+            self.ckpt_path.unlink()
+        return ds
+
 
 def plan_outputs(out, checkpoint, overwrite: bool, resume: bool, packing_path: str,
                  dt, sample_every, chunk_steps,
@@ -887,10 +895,4 @@ def simulate(
           save_checkpoint=save_checkpoint if ckpt_path is not None else None,
           progress=progress, label=f"eps={eps:g} nb={nb}", observer=observer,
           diverged=diverged, to_host=be.to_host, say=say)
-    n_done = buf.n_done
-    ds = dataset(True)
-    if out_path is not None:
-        _write_run(ds, out_path)
-    if ckpt_path is not None and ckpt_path.exists():
-        ckpt_path.unlink()
-    return ds
+    return prior.finish(dataset(True))
