@@ -86,12 +86,13 @@ def get_packing(log2n: int, base_n: int, cache: Path):
     return _get(log2n, base_n, cache)
 
 
-def wave(packing):
-    """(k [1, 2], e [1, 2], v0 [n, 2]) of the longitudinal x standing wave, k = 2 pi / L_x."""
+def wave(packing, mode=(1, "L", "x"), amplitude: float = AMPLITUDE):
+    """(k [1, 2], e [1, 2], v0 [n, 2]) of one standing wave (k index, polarisation,
+    direction), by default the longitudinal x wave at k = 2 pi / L_x of amplitude A."""
     from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_block
 
-    k, e = mode_block(packing.box, as_modes([(1, "L", "x")]))
-    v0 = initial_velocities(packing.positions, k, e, AMPLITUDE)[:, :, 0]
+    k, e = mode_block(packing.box, as_modes([mode]))
+    v0 = initial_velocities(packing.positions, k, e, amplitude)[:, :, 0]
     return k, e, v0
 
 
@@ -119,7 +120,9 @@ def write_data(path: Path, packing, v0: np.ndarray) -> None:
 
 
 def write_input(workdir: Path, data: Path, eps: float, dt: float, steps: int,
-                check: bool, tag: str) -> Path:
+                check: bool, tag: str, extra: str = "") -> Path:
+    """The LAMMPS input ``in.<tag>`` of the set-up of the module docstring; ``extra``:
+    commands put just before ``run`` (e.g. computes and fixes that write records)."""
     gamma_n = 2.0 * eps  # m_eff gamma_n = eta_n = eps with m_eff = 1/2 (unit masses)
     every = 1 if check else 1000
     dumps = ""
@@ -147,7 +150,7 @@ fix integ all nve/sphere
 fix twod all enforce2d
 timestep {dt!r}
 thermo 0
-{dumps}run {steps}
+{dumps}{extra}run {steps}
 {finals}""")
     return inp
 

@@ -4,6 +4,7 @@ estimate of ``reproduce --estimate``, and the model a study folder keeps."""
 from __future__ import annotations
 
 import json
+import math
 import time
 
 import pytest
@@ -12,8 +13,15 @@ from granular_sound.cli.main import main
 from granular_sound.dynamics.implicit import choose_integrator
 from granular_sound.errors import InputError
 from granular_sound.study import costs as costs_mod
-from granular_sound.study.config import StudyConfig, preset
-from granular_sound.study.costs import COSTS_NAME, CostModel, estimate, schedule
+from granular_sound.study.config import StudyConfig, box_length, preset
+from granular_sound.study.costs import (
+    COSTS_NAME,
+    CostModel,
+    estimate,
+    format_estimate,
+    list_builds,
+    schedule,
+)
 from granular_sound.study.tasks import block_steps, study_timestep
 
 
@@ -25,6 +33,10 @@ def hand_model(**kw) -> CostModel:
                 task_per_disk=1e-6, startup=10.0, analysis_fixed=20.0,
                 analysis_per_value=1e-7)
     return CostModel(**{**base, **kw})
+
+
+#: Nonlinear costs of hand_model(nonlinear=NL): one mode's step 1.5x a block of four's.
+NL = {"undamped": 1.5e-8, "damped": 3e-8, "record": 2e-8, "rebuild": 4e-7}
 
 
 def mini_config(**kw) -> StudyConfig:
@@ -61,6 +73,80 @@ def test_implicit_fire_moduli_and_analysis_on_hand_numbers():
     assert m.analysis_seconds(1e6) == pytest.approx(20.1, rel=1e-12)
 
 
+def test_nonlinear_steps_records_and_builds_on_hand_numbers():
+    m = hand_model(nonlinear=NL)
+    assert m.nonlinear_step(1000, 0.0) == pytest.approx(1.5e-5, rel=1e-12)
+    assert m.nonlinear_step(1000, 0.2) == pytest.approx(3e-5, rel=1e-12)
+    assert m.nonlinear_step(32000, 0.2) == pytest.approx(3e-5 * 32**1.05, rel=1e-12)
+    assert m.nonlinear_record(1000) == pytest.approx(2e-5, rel=1e-12)
+    assert m.list_build(1000) == pytest.approx(4e-4, rel=1e-12)
+    # four modes, each its own trajectory: 4 x (100 x 3e-5 + 10 x 2e-5) + 5 builds x 4e-4
+    assert m.nonlinear_seconds(1000, 4, 0.2, 100, 10, 5) == pytest.approx(0.0148, rel=1e-12)
+    with pytest.raises(InputError, match="no nonlinear step costs"):
+        hand_model().nonlinear_step(1000, 0.2)
+
+
+def test_list_builds_follow_the_displacement_rule():
+    cfg = mini_config(nonlinear=True, amplitude=0.05, skin=0.1)
+    lx, v_l, v_t, dt, steps = 7.5, 0.78, 0.30, 0.1, 1000
+    rate = 4 * 0.05 * dt / (math.pi * 0.1)  # builds per step of a mode that moves
+    # k index 1: |A| / Omega = 0.05 / (v 2 pi / 7.5) = 0.077 (L), 0.199 (T): both > skin/2
+    assert list_builds(cfg, 1, lx, v_l, v_t, dt, steps) == pytest.approx(
+        1 + 4 * (1 + rate * steps), rel=1e-12)
+    # k index 2: L 0.038 (its list holds), T 0.099 (rebuilt); two directions of each
+    assert list_builds(cfg, 2, lx, v_l, v_t, dt, steps) == pytest.approx(
+        1 + 2 * 1 + 2 * (1 + rate * steps), rel=1e-12)
+    small = mini_config(nonlinear=True)  # |A| = 1e-3: the lists of the start serve
+    assert list_builds(small, 1, lx, v_l, v_t, dt, steps) == 5.0
+
+
+def test_nonlinear_estimate_is_the_linear_one_times_the_step_ratio():
+    """Same blocks (the nonlinear study forces Verlet), each priced at nb nonlinear
+    trajectories: without records, builds and set-up the simulate stage is nb u / c
+    times the linear one's, here 4 x 1.5e-8 / 2e-8 = 3."""
+    flat = dict(explicit={"4": {"undamped": 2e-8, "damped": 2e-8, "record": 0.0}},
+                task_fixed=0.0, task_per_disk=0.0,
+                nonlinear={"undamped": 1.5e-8, "damped": 1.5e-8, "record": 0.0,
+                           "rebuild": 0.0})
+    m = hand_model(**flat)
+    kw = dict(block_steps=block_steps, timestep=study_timestep, workers=1)
+    lin = estimate(mini_config(integrator="verlet"), m, **kw)
+    nl = estimate(mini_config(nonlinear=True), m, **kw)
+    assert [(b["dt"], b["n_steps"], b["n_records"]) for b in nl["blocks"]] == \
+        [(b["dt"], b["n_steps"], b["n_records"]) for b in lin["blocks"]]
+    stage_l = {s["name"]: s for s in lin["stages"]}
+    stage_n = {s["name"]: s for s in nl["stages"]}
+    assert "simulate (nonlinear)" in stage_n and "simulate (verlet)" not in stage_n
+    assert "simulate (nonlinear)" not in stage_l
+    ratio = stage_n["simulate (nonlinear)"]["seconds"] / stage_l["simulate (verlet)"]["seconds"]
+    assert ratio == pytest.approx(3.0, rel=1e-12)
+    # one worker, tasks back to back: the total grows by exactly the simulate stage's growth
+    grow = stage_n["simulate (nonlinear)"]["seconds"] - stage_l["simulate (verlet)"]["seconds"]
+    assert nl["total_seconds"] - lin["total_seconds"] == pytest.approx(grow, rel=1e-9)
+    # a run of nb trajectories holds their lists and state besides the linear run's bytes
+    assert (stage_n["simulate (nonlinear)"]["peak_memory_bytes"]
+            - stage_l["simulate (verlet)"]["peak_memory_bytes"]) == pytest.approx(
+        costs_mod.NONLINEAR_BYTES_PER_DISK_MODE * 64 * 4)
+    text = format_estimate(nl)
+    assert "| simulate (nonlinear) | 4 |" in text and "4 on the full contact law" in text
+    # records, builds and the set-up on top, block by block as the model says
+    m = hand_model(nonlinear=NL)
+    cfg = mini_config(nonlinear=True)
+    est = estimate(cfg, m, **kw)
+    lx = box_length(64, cfg.phi, cfg.size_ratio, cfg.fraction_large)
+    for b in est["blocks"]:
+        assert b["dynamics"] == "nonlinear" and b["integrator"] == "verlet"
+        builds = list_builds(cfg, b["k_index"], lx, est["v_l"], est["v_t"], b["dt"],
+                             b["n_steps"])
+        assert b["list_builds"] == builds == 5.0
+        assert b["seconds"] == pytest.approx(
+            m.nonlinear_seconds(64, 4, b["eps"], b["n_steps"], b["n_records"] - 1, builds)
+            + m.task_overhead(64), rel=1e-12)
+    # a model without nonlinear costs (format_version 1) cannot price them
+    with pytest.raises(InputError, match="remove its costs.json"):
+        estimate(cfg, hand_model(), **kw)
+
+
 def test_json_round_trip_and_refusals(tmp_path):
     m = hand_model(notes={"load_average": 1.5})
     again = CostModel.from_json(m.to_json())
@@ -83,6 +169,21 @@ def test_json_round_trip_and_refusals(tmp_path):
     (tmp_path / "broken.json").write_text("{")
     with pytest.raises(InputError, match="broken.json"):
         CostModel.load(tmp_path / "broken.json")
+    # the nonlinear costs: stored and read back; exactly the four keys, or none
+    m = hand_model(nonlinear=NL)
+    assert CostModel.from_json(m.to_json()) == m and m.to_dict()["format_version"] == 2
+    for bad in ({"damped": 1e-8}, {**NL, "rebuild": -1.0}, {**NL, "other": 0.0}):
+        with pytest.raises(InputError, match="nonlinear"):
+            CostModel.from_dict({**m.to_dict(), "nonlinear": bad})
+    # a file of format_version 1 (before the nonlinear costs) reads with none
+    old = {k: v for k, v in hand_model().to_dict().items() if k != "nonlinear"}
+    old["format_version"] = 1
+    assert CostModel.from_dict(old) == hand_model()
+    with pytest.raises(InputError, match="nonlinear"):
+        CostModel.from_dict({**old, "nonlinear": NL})
+    for version in (3, 0, None, True):
+        with pytest.raises(InputError, match="format_version"):
+            CostModel.from_dict({**old, "format_version": version})
 
 
 # ------------------------------------------------------------------ the choice
@@ -188,6 +289,8 @@ def test_estimate_command_json_runs_in_seconds_and_writes_nothing(tmp_path, caps
     m = CostModel.from_dict(est["cost_model"])  # the measured model, valid
     assert m.n_step > 4000 and m.measure_seconds < 40
     assert 1e-9 < m.explicit["4"]["damped"] < 1e-6  # s per step and disk (ns to us)
+    assert set(m.nonlinear) == {"undamped", "damped", "record", "rebuild"}
+    assert 1e-10 < m.nonlinear["damped"] < 1e-6 and 1e-10 < m.nonlinear["rebuild"] < 1e-4
     assert m.fire_iterations_measured > 500
 
 

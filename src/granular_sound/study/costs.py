@@ -16,6 +16,9 @@ step timings, nb_s the block size timed (the study's) and w(nb) = 1 + VECTOR_FRA
                                                          N^FIRE_ITERATIONS_EXPONENT
     moduli, direct            t = m (N / N_m)^MODULI_DIRECT_EXPONENT  (N <= MODULI_DIRECT_MAX)
     moduli, AMG-CG            t = a N                                 (above)
+    nonlinear step, per mode  t = u N (N / N_s)^(EXPLICIT_EXPONENT - 1)
+    its record, per mode      t = q N (N / N_s)^(EXPLICIT_EXPONENT - 1)
+    a neighbour-list build    t = b N (N / N_s)^(EXPLICIT_EXPONENT - 1)
     a task's set-up           t = task_fixed + task_per_disk N
     analysis, figures, report t = analysis_fixed + analysis_per_value V
 
@@ -27,13 +30,23 @@ sparse LU of a 2D network) and VECTOR_FRACTION = 0.4 (each vector added to a blo
 implicitly). The explicit step is the fused kernel of ``dynamics.kernels`` (``r``: what
 the recording kernel's Fourier sums and energies add to a step); the Crank-Nicolson step
 is one CHOLMOD solve with nb right-hand sides, its one contact pass and a record, as the
-study runs it (a record every step); the factorisation includes the assembly of S; a
+study runs it (a record every step); the factorisation includes the assembly of S; the
+nonlinear step (``u``: undamped or damped, ``q``: what a record adds) is one
+``dynamics.nonlinear.NonlinearTrajectory`` step, the full contact law over its neighbour
+list: a nonlinear block of nb modes is nb such trajectories, each with its own list, so it
+costs nb times one (no vector fraction); ``b`` is one rebuild of such a list. A nonlinear
+block builds nb + 1 lists at its start (one per mode and the equilibrium check) and
+rebuilds a mode's list every time a disk has moved skin/2: a wave of amplitude |A| and
+frequency Omega displaces the disks by at most |A| / Omega, so a mode with |A| / Omega <=
+skin/2 never rebuilds, and one beyond rebuilds at most 4 |A| dt / (pi skin) times per step
+(a path of 4 |A| / Omega per period, one build per skin/2 of it: ``list_builds``); a
 task's set-up is loading the packing file, its contacts, the operator, the spectral bounds
 and writing the run file; V is the number of recorded values of all runs.
 
-c, r, s, f, c_fire, m, task_fixed and task_per_disk are timed on one numba thread, as each
-worker of the study's local cluster runs. FIRE's iteration count does not depend on the
-machine: i(N) is the fit of BENCHMARKS.md's mean counts at N = 4096-262144 (seeds 0-2).
+c, r, s, f, u, q, b, c_fire, m, task_fixed and task_per_disk are timed on one numba
+thread, as each worker of the study's local cluster runs. FIRE's iteration count does not
+depend on the machine: i(N) is the fit of BENCHMARKS.md's mean counts at N = 4096-262144
+(seeds 0-2).
 AMG-CG at small N is dominated by its set-up, so ``a``, like the start-up and analysis
 constants, is a figure of the reference machine (REFERENCE) scaled by ``speed``, the
 ratio of this machine's damped explicit step to the reference's.
@@ -72,11 +85,19 @@ from granular_sound.study.config import StudyConfig, block_times, box_length
 from granular_sound.version import __version__
 
 __all__ = ["CostModel", "measure_costs", "study_costs", "estimate", "format_estimate",
-           "COSTS_NAME", "V_L_ESTIMATE"]
+           "list_builds", "COSTS_NAME", "V_L_ESTIMATE"]
 
 COSTS_NAME = "costs.json"
 COSTS_FORMAT = "granular-sound cost model"
-COSTS_FORMAT_VERSION = 1
+COSTS_FORMAT_VERSION = 2
+#: Versions :meth:`CostModel.from_dict` reads: 1 had no ``nonlinear`` costs (read with
+#: none: such a model prices no nonlinear block; remove the file to measure again).
+COSTS_FORMAT_READABLE = (1, 2)
+NONLINEAR_KEYS = ("undamped", "damped", "record", "rebuild")
+#: Bytes per disk and mode a nonlinear run holds besides ``resources.run_bytes`` (its
+#: trajectories' state and neighbour lists: ``dynamics.nonlinear.simulate_nonlinear``'s
+#: own memory check).
+NONLINEAR_BYTES_PER_DISK_MODE = 300.0
 
 EXPLICIT_EXPONENT = 1.05  # BENCHMARKS.md 4
 CN_STEP_EXPONENT = 1.2  # BENCHMARKS.md 4b
@@ -145,7 +166,11 @@ class CostModel:
     recorded step costs on top). Crank-Nicolson: ``cn_step`` s per step (a block of
     ``cn_nb``) and ``cn_factor`` s per factorisation, both at ``n_step`` disks. FIRE:
     ``fire_iteration`` s per iteration and disk. Moduli: ``moduli_direct`` s at
-    ``moduli_n`` disks, ``moduli_iterative`` s per disk. Every value is finite and >= 0.
+    ``moduli_n`` disks, ``moduli_iterative`` s per disk. ``nonlinear``: the full contact
+    law's step of one mode (one ``NonlinearTrajectory``), s per step and disk at ``n_step``
+    disks, ``undamped``, ``damped`` and ``record``, and ``rebuild``, s per disk of one
+    neighbour-list build; empty in a model without them (format_version 1), which prices
+    no nonlinear block. Every value is finite and >= 0.
     """
 
     n_step: int
@@ -179,6 +204,7 @@ class CostModel:
     version: str = __version__
     measure_seconds: float = 0.0
     notes: dict = field(default_factory=dict)
+    nonlinear: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self):
         self.validate()
@@ -212,6 +238,12 @@ class CostModel:
                                  "undamped, damped and record")
             for key, v in row.items():
                 _number(f"explicit[{nb!r}].{key}", v)
+        if not isinstance(self.nonlinear, dict) or (
+                self.nonlinear and set(self.nonlinear) != set(NONLINEAR_KEYS)):
+            raise InputError("cost model: nonlinear must be empty or hold exactly "
+                             f"{', '.join(NONLINEAR_KEYS)}")
+        for key, v in self.nonlinear.items():
+            _number(f"nonlinear.{key}", v)
         return self
 
     # -------------------------------------------------------------------- the model
@@ -235,6 +267,35 @@ class CostModel:
         """A velocity-Verlet run: ``n_steps`` steps of which ``n_records`` are recorded."""
         return (float(n_steps) * self.explicit_step(n, nb, eps)
                 + float(n_records) * self.explicit_record(n, nb))
+
+    def _nonlinear(self, key: str) -> float:
+        if not self.nonlinear:
+            raise InputError("cost model: it has no nonlinear step costs (a model of "
+                             "format_version 1, measured before they were timed), so it "
+                             "cannot price the blocks of a nonlinear study; remove its "
+                             "costs.json to measure again")
+        return self.nonlinear[key]
+
+    def nonlinear_step(self, n: float, eps: float) -> float:
+        """Seconds of one step of one mode under the full contact law on n disks."""
+        key = "damped" if eps > 0 else "undamped"
+        return self._nonlinear(key) * self._explicit_scale(n)
+
+    def nonlinear_record(self, n: float) -> float:
+        """Seconds a recorded nonlinear step of one mode costs on top of a plain one."""
+        return self._nonlinear("record") * self._explicit_scale(n)
+
+    def list_build(self, n: float) -> float:
+        """Seconds of one neighbour-list build of a nonlinear trajectory on n disks."""
+        return self._nonlinear("rebuild") * self._explicit_scale(n)
+
+    def nonlinear_seconds(self, n: float, nb: int, eps: float, n_steps: float,
+                          n_records: float, builds: float) -> float:
+        """A nonlinear run of nb modes (nb trajectories): ``n_steps`` steps of which
+        ``n_records`` are recorded, each mode's, and ``builds`` list builds in all."""
+        return (int(nb) * (float(n_steps) * self.nonlinear_step(n, eps)
+                           + float(n_records) * self.nonlinear_record(n))
+                + float(builds) * self.list_build(n))
 
     def implicit_step(self, n: float, nb: int) -> float:
         """Seconds of one Crank-Nicolson step (recorded) of a block of nb vectors."""
@@ -285,10 +346,13 @@ class CostModel:
             raise InputError("cost model: not a JSON object")
         if d.get("format") != COSTS_FORMAT:
             raise InputError(f"cost model: format {d.get('format')!r}: expected {COSTS_FORMAT!r}")
-        if d.get("format_version") != COSTS_FORMAT_VERSION:
-            raise InputError(f"cost model: format_version {d.get('format_version')!r}: this "
-                             f"version reads {COSTS_FORMAT_VERSION}")
+        version = d.get("format_version")
+        if isinstance(version, bool) or version not in COSTS_FORMAT_READABLE:
+            raise InputError(f"cost model: format_version {version!r}: this version reads "
+                             f"{', '.join(map(str, COSTS_FORMAT_READABLE))}")
         body = {k: v for k, v in d.items() if k not in ("format", "format_version")}
+        if version == 1 and "nonlinear" in body:
+            raise InputError("cost model: unknown field(s) ['nonlinear'] in format_version 1")
         fields = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(body) - set(fields))
         if unknown:
@@ -393,6 +457,48 @@ def _implicit_costs(packing, op, nb: int, min_time: float) -> tuple[float, float
     return factor, _per_call(lambda n: cn.advance(state, n, 1), min_time)
 
 
+def _nonlinear_costs(packing, op, min_time: float) -> dict[str, float]:
+    """Seconds per step and disk of one nonlinear trajectory (the first mode of the study's
+    block, dt = 0.05, |A| = 1e-3: no rebuild while timed), undamped, damped and what a
+    record adds; and seconds per disk of one rebuild of its neighbour list (what a step
+    costs with a rebuild after it, skin/2 = 0 as the trigger, on top of a damped one)."""
+    import numpy as np
+
+    from granular_sound.dynamics.nonlinear import (
+        DEFAULT_SKIN,
+        N_NL_FIELDS,
+        NonlinearTrajectory,
+    )
+    from granular_sound.dynamics.waves import initial_velocities
+    from granular_sound.jamming.neighbors import fitted_skin
+
+    _, k, e = _block(packing, 1)
+    r0 = packing.positions[op.active]
+    diam = packing.diameters[op.active]
+    v0 = np.ascontiguousarray(initial_velocities(r0, k, e)[:, :, 0])
+    skin = fitted_skin(DEFAULT_SKIN, packing.box, diam)
+    out = {}
+    for key, eps, every in (("undamped", 0.0, 1 << 40), ("damped", MEASURE_EPS, 1 << 40),
+                            ("recorded", MEASURE_EPS, 1)):
+        tr = NonlinearTrajectory(r0, diam, packing.box, eps, 0.05, k[0], skin)
+        tr.start(v0)
+        buf = [np.zeros((2, N_NL_FIELDS))]
+
+        def run(n, tr=tr, buf=buf, every=every):
+            tr.step = 0  # the records of every call from row 1 on
+            if every == 1 and len(buf[0]) < n + 1:
+                buf[0] = np.zeros((n + 1, N_NL_FIELDS))
+            tr.advance(n, every, buf[0])
+
+        out[key] = _per_call(run, min_time) / op.n
+        if key == "damped":  # a rebuild after every step: the run's own rebuild path
+            tr.d2_limit = 0.0
+            out["rebuilt"] = _per_call(run, min_time) / op.n
+    return {"undamped": out["undamped"], "damped": out["damped"],
+            "record": max(out["recorded"] - out["damped"], 0.0),
+            "rebuild": max(out["rebuilt"] - out["damped"], 0.0)}
+
+
 def _task_seconds(packing, folder: Path, nb: int) -> float:
     """Wall seconds of a task with (almost) no steps: load the packing file, simulate
     4 recorded steps of a block of nb vectors, write the run file."""
@@ -437,7 +543,8 @@ def measure_costs(nb: int = 4, threads: int = 1, min_time: float = 0.15) -> Cost
 
     A FIRE packing of FIRE_N disks (timed per iteration and disk; its direct moduli timed),
     tiled to 2^13 disks for velocity Verlet (a block of ``nb`` vectors, eps = 0 and
-    MEASURE_EPS, plain and recorded steps: ``min_time`` seconds each) and Crank-Nicolson
+    MEASURE_EPS, plain and recorded steps: ``min_time`` seconds each), the nonlinear step
+    of one mode (the same three, and a rebuild of its neighbour list), Crank-Nicolson
     (factorisation, recorded steps of a block of ``nb``), and two tasks without steps (the
     set-up of every task at both sizes). Runs on ``threads`` numba threads (a worker of the
     study's local cluster runs one)."""
@@ -472,6 +579,7 @@ def measure_costs(nb: int = 4, threads: int = 1, min_time: float = 0.15) -> Cost
         big = base.tiled(*STEP_TILES)
         op = build_operator(big, analyse(big), reorder=True)
         explicit = {str(nb): _step_costs(big, op, nb, min_time)}
+        nonlinear = _nonlinear_costs(big, op, min_time)
         factor, cn_step = _implicit_costs(big, op, nb, min_time)
         with tempfile.TemporaryDirectory(prefix="costs-") as tmp:
             folder = Path(tmp)
@@ -494,7 +602,7 @@ def measure_costs(nb: int = 4, threads: int = 1, min_time: float = 0.15) -> Cost
         task_per_disk=per_disk, startup=REFERENCE["startup"] * speed,
         analysis_fixed=REFERENCE["analysis_fixed"] * speed,
         analysis_per_value=REFERENCE["analysis_per_value"] * speed, speed=speed,
-        threads=threads, machine=_machine(),
+        threads=threads, machine=_machine(), nonlinear=nonlinear,
         created=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         measure_seconds=time.perf_counter() - start,
         notes={"load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None},
@@ -550,9 +658,26 @@ def schedule(jobs: list[tuple[str, float, tuple]], workers: int) -> dict[str, tu
     return done
 
 
+def list_builds(cfg: StudyConfig, k_index: int, lx: float, v_l: float, v_t: float,
+                dt: float, n_steps: float) -> float:
+    """Neighbour-list builds of a nonlinear block (module docstring): one per mode and one
+    for the equilibrium check at the start, then per mode of frequency Omega = v k (v_l or
+    v_t) 4 |A| dt / (pi skin) per step where its largest displacement |A| / Omega passes
+    skin/2, none where it does not."""
+    k = 2 * math.pi * int(k_index) / lx
+    rate = 4.0 * cfg.amplitude * dt / (math.pi * cfg.skin)
+    builds = 1.0
+    for pol in cfg.pols:
+        omega = (v_l if pol == "L" else v_t) * k
+        moving = cfg.amplitude / omega > 0.5 * cfg.skin
+        builds += len(cfg.dirs) * (1.0 + (rate * float(n_steps) if moving else 0.0))
+    return builds
+
+
 def _block_plan(cfg: StudyConfig, lx: float, v_l: float, v_t: float, model: CostModel,
                 block_steps: Callable) -> list[dict]:
-    """Every (eps, wave index) block as the study runs it: integrator, step, records."""
+    """Every (eps, wave index) block as the study runs it: integrator, step, records (and,
+    nonlinear, its dynamics and neighbour-list builds)."""
     c = cfg.to_dict()
     nb = len(cfg.pols) * len(cfg.dirs)
     plan = []
@@ -563,14 +688,19 @@ def _block_plan(cfg: StudyConfig, lx: float, v_l: float, v_t: float, model: Cost
             dt, every, scheme = block_steps(c, eps, t_max, sample_dt, period_l, model)
             intervals = max(1, int(math.floor(t_max / (every * dt) * (1 + 1e-12))))
             n_steps = intervals * every
-            if scheme == "crank-nicolson":
+            extra = {}
+            if cfg.nonlinear:
+                builds = list_builds(cfg, k, lx, v_l, v_t, dt, n_steps)
+                work = model.nonlinear_seconds(cfg.n, nb, eps, n_steps, intervals, builds)
+                extra = {"dynamics": "nonlinear", "list_builds": builds}
+            elif scheme == "crank-nicolson":
                 work = model.implicit_seconds(cfg.n, nb, n_steps)
             else:
                 work = model.explicit_seconds(cfg.n, nb, eps, n_steps, intervals)
             plan.append({"eps": float(eps), "k_index": int(k), "integrator": scheme,
                          "dt": float(dt), "sample_every": int(every), "n_steps": n_steps,
                          "n_records": intervals + 1, "t_max": intervals * every * dt,
-                         "seconds": work + model.task_overhead(cfg.n)})
+                         "seconds": work + model.task_overhead(cfg.n), **extra})
     return plan
 
 
@@ -636,8 +766,12 @@ def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
         for b in plan:
             key = f"sim-{s}-{b['eps']:g}-{b['k_index']}"
             jobs.append((key, b["seconds"], (f"pack-{s}", *mkeys)))
-            stage_of[key] = f"simulate ({b['integrator']})"
             nbytes[key] = run_bytes(n, nb, b["n_records"])
+            if b.get("dynamics") == "nonlinear":
+                stage_of[key] = "simulate (nonlinear)"
+                nbytes[key] += NONLINEAR_BYTES_PER_DISK_MODE * n * nb
+            else:
+                stage_of[key] = f"simulate ({b['integrator']})"
             if b["integrator"] == "crank-nicolson":
                 nbytes[key] += factor_bytes_estimate(n) + matrices_bytes(n)
     if cfg.fig1:
@@ -668,7 +802,8 @@ def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
             best = max(best, now)
         return best
 
-    names = ["pack", "moduli", "simulate (verlet)", "simulate (crank-nicolson)", "fig1"]
+    names = ["pack", "moduli", "simulate (verlet)", "simulate (crank-nicolson)",
+             "simulate (nonlinear)", "fig1"]
     stages = [{"name": "start-up", "tasks": 0, "seconds": setup, "start_seconds": 0.0,
                "end_seconds": setup, "peak_memory_bytes": processes}]
     for name in names:
@@ -722,6 +857,7 @@ def format_estimate(est: dict) -> str:
                      f"{st['start_seconds']:.4g}-{st['end_seconds']:.4g} | "
                      f"{format_bytes(st['peak_memory_bytes'])} |")
     implicit = [b for b in est["blocks"] if b["integrator"] == "crank-nicolson"]
+    nonlinear = [b for b in est["blocks"] if b.get("dynamics") == "nonlinear"]
     by_eps: dict[float, list[int]] = {}
     for b in implicit:
         by_eps.setdefault(b["eps"], []).append(b["k_index"])
@@ -730,7 +866,9 @@ def format_estimate(est: dict) -> str:
     fits = "" if est["fits_in_memory"] else " (does NOT fit)"
     lines += ["",
               f"blocks (eps x wave index): {len(est['blocks']) - len(implicit)} velocity "
-              f"Verlet, {len(implicit)} Crank-Nicolson" + (f" ({where})" if where else ""),
+              f"Verlet" + (f" ({len(nonlinear)} on the full contact law, nonlinear)"
+                           if nonlinear else "")
+              + f", {len(implicit)} Crank-Nicolson" + (f" ({where})" if where else ""),
               f"total: {_duration(est['total_seconds'])} ({est['total_seconds']:.4g} s) with "
               f"the {est['cores']} cores to the study"
               + (f", {_duration(est['total_seconds_loaded'])} if the load "
