@@ -339,7 +339,7 @@ def test_rattlers_kept_take_part(packing256):
 
 # ----------------------------------------------------------------- amplitude scan
 def test_departure_amplitude_interpolates_in_log_log():
-    from granular_sound.cli.scan_commands import departure_amplitude
+    from granular_sound.analysis.amplitude_scan import departure_amplitude
 
     amps = [1e-6, 1e-5, 1e-4, 1e-3]
     dep = [1e-6 * 2, 1e-5 * 2, 1e-4 * 2 * 1000, 1.0]  # 2 |A|, then a jump
