@@ -129,21 +129,8 @@ def time_steps(op, packing, nb: int, eps: float, min_time: float, parallel: bool
     integ = Integrator(op, r0, eps, 0.05, k, False, NumbaBackend(parallel=parallel))
     state, _ = integ.start(initial_velocities(r0, k, e))
     huge = 1 << 40  # sample_every beyond the run: no record step
-    integ.advance(state, 2, huge)
-    n = 4
-    while True:
-        t0 = time.perf_counter()
-        integ.advance(state, n, huge)
-        wall = time.perf_counter() - t0
-        if wall >= min_time / repeats:
-            break
-        n = int(n * max(2.0, 1.2 * min_time / repeats / max(wall, 1e-6)))
-    best = wall / n
-    for _ in range(repeats - 1):  # best of several: the machine may be shared
-        t0 = time.perf_counter()
-        integ.advance(state, n, huge)
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
+    return probes.best_seconds_per_step(lambda n: integ.advance(state, n, huge), min_time,
+                                        repeats)
 
 
 def time_force_layouts(op, nb: int, repeats: int = 20) -> tuple[float, float]:

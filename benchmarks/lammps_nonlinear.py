@@ -60,6 +60,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 import lammps_dynamics as ld  # noqa: E402
+import probes  # noqa: E402
 
 DEFAULT_MODE = (2, "T", "x")
 DEFAULT_STEPS = {14: 1200, 16: 1200}
@@ -131,21 +132,7 @@ def time_lean(tr, min_time: float, repeats: int) -> float:
     """Best of ``repeats`` seconds per step of ``tr.advance`` without records."""
     huge = 1 << 40
     rec = np.zeros((1, 11))
-    tr.advance(2, huge, rec)
-    n = 4
-    while True:
-        t0 = time.perf_counter()
-        tr.advance(n, huge, rec)
-        wall = time.perf_counter() - t0
-        if wall >= min_time / repeats:
-            break
-        n = int(n * max(2.0, 1.2 * min_time / repeats / max(wall, 1e-6)))
-    best = wall / n
-    for _ in range(repeats - 1):
-        t0 = time.perf_counter()
-        tr.advance(n, huge, rec)
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
+    return probes.best_seconds_per_step(lambda n: tr.advance(n, huge, rec), min_time, repeats)
 
 
 def record_commands(k: np.ndarray, e: np.ndarray, every: int, tag: str) -> str:

@@ -1,7 +1,10 @@
 """Kernels that only the benchmarks use: the STREAM probes of the memory-bandwidth floor and
-a stored-K variant of the matrix-free product (to show that it does not pay)."""
+a stored-K variant of the matrix-free product (to show that it does not pay); and the
+timing loop of the per-step benchmarks."""
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 from numba import njit, prange
@@ -57,3 +60,24 @@ def stream_copy(a, b):
     """a = b (the STREAM copy: 16 bytes per element)."""
     for i in prange(a.shape[0]):
         a[i] = b[i]
+
+
+def best_seconds_per_step(advance, min_time: float, repeats: int = 3) -> float:
+    """Best of ``repeats`` wall seconds per step of ``advance(n)`` (n steps, no records),
+    each timing ~min_time/repeats seconds: n grows from 4 until one call takes that long
+    (after two warm-up steps); best of several, as the machine may be shared."""
+    advance(2)
+    n = 4
+    while True:
+        t0 = time.perf_counter()
+        advance(n)
+        wall = time.perf_counter() - t0
+        if wall >= min_time / repeats:
+            break
+        n = int(n * max(2.0, 1.2 * min_time / repeats / max(wall, 1e-6)))
+    best = wall / n
+    for _ in range(repeats - 1):
+        t0 = time.perf_counter()
+        advance(n)
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best
