@@ -247,3 +247,158 @@ def test_fire_jax_unrolled_and_observed():
     assert res.converged and res.max_force < 1e-9
     assert seen[0] == 0 and all(i % 500 == 0 for i in seen)
     assert len(seen) == res.iterations // 500 + 1
+
+
+# ----------------------------------------------------------------- rotations (frictional)
+KT, ETAT = 0.7, 0.5
+LTR = [(1, p, d) for d in ("x", "y") for p in ("L", "T", "R")]
+ROT_U = ("u_l_real", "u_l_imag", "u_t_real", "u_t_imag", "u_r_real", "u_r_imag")
+ROT_RECORDS = ROT_U + ("kinetic_energy", "potential_energy", "dissipated_energy",
+                       "shadow_energy")
+
+
+def rot_diffs(a, b) -> dict:
+    """max |a - b| of every record field of two runs with rotations, relative to max |u|
+    of the six Fourier fields (u_*) or to the field's own max |a| (energies); a field that
+    is zero in ``a`` must be zero in ``b``."""
+    u_scale = max(np.abs(a[f].values).max() for f in ROT_U)
+    out = {}
+    for name in ROT_RECORDS:
+        x, y = a[name].values, b[name].values
+        scale = u_scale if name.startswith("u_") else np.abs(x).max()
+        out[name] = float(np.abs(x - y).max() / scale) if scale > 0 else float(np.abs(y).max())
+    return out
+
+
+@pytest.fixture(scope="module")
+def crystal8():
+    p = triangular_crystal(8, 8, spacing=SPACING)
+    return p, analyse(p)
+
+
+@pytest.mark.parametrize("eps, fixed", [(0.0, True), (0.3, False)])
+def test_rotations_crystal_equals_numba(crystal8, eps, fixed, record_property):
+    """The 8x8 crystal, L, T and R along x and y: every record field to 1e-12 relative
+    (also R), the snapshots of the angles and spins too (undamped here, damped in the
+    disordered test below), and the run file says jax."""
+    from granular_sound.dynamics.rotations import simulate_frictional
+
+    p, st = crystal8
+    kw = dict(dt=0.02, sample_every=5, fixed_positions=fixed,
+              snapshot_times=[3.0] if eps == 0 else [])
+    ref = simulate_frictional(p, st, eps, LTR, 10.0, KT, ETAT, **kw)
+    run = simulate_frictional(p, st, eps, LTR, 10.0, KT, ETAT, backend="jax", **kw)
+    diffs = rot_diffs(ref, run)
+    record_property(f"rotations_crystal_eps{eps}", diffs)
+    assert max(diffs.values()) < 1e-12, diffs
+    assert run.attrs["backend"] == "jax" and ref.attrs["backend"] == "numba"
+    assert run.attrs["rotations"] == 1 and run.sizes == ref.sizes
+    snapshots = ("snapshot_velocities", "snapshot_angles", "snapshot_spins")
+    for name in snapshots if eps == 0 else ():
+        a, b = ref[name].values, run[name].values
+        assert np.abs(a - b).max() < 1e-12 * np.abs(a).max(), name
+    w_end = run.dissipated_energy.values[:, -1]
+    assert (w_end == 0).all() if eps == 0 else (w_end > 0).all()
+
+
+def test_rotations_disordered_equals_numba_and_conserves_energy(packing256):
+    """eps = 0 on a disordered packing, moving positions: the records of numba and the
+    shadow energy conserved to round-off (as tests/test_rotations.py)."""
+    from granular_sound.dynamics.rotations import simulate_frictional
+
+    p, st = packing256
+    modes = [(1, "L", "x"), (2, "T", "y"), (1, "R", "x")]
+    kw = dict(dt=0.05, sample_every=4)
+    ref = simulate_frictional(p, st, 0.0, modes, 50.0, KT, ETAT, **kw)
+    run = simulate_frictional(p, st, 0.0, modes, 50.0, KT, ETAT, backend="jax", **kw)
+    diffs = rot_diffs(ref, run)
+    assert max(diffs.values()) < 1e-12, diffs
+    shadow = run.shadow_energy.values
+    assert np.abs(shadow / shadow[:, :1] - 1).max() < 1e-12
+    e = (run.kinetic_energy + run.potential_energy).values
+    assert 1e-8 < np.abs(e / e[:, :1] - 1).max()  # the energy itself is not conserved
+    assert np.all(run.dissipated_energy.values == 0.0)
+
+
+class _Stop(RuntimeError):
+    pass
+
+
+def test_rotations_disordered_damped_chunks_and_resume(packing256, tmp_path):
+    """eps > 0, kt, etat > 0, fixed positions, snapshots: the records of numba; steps cut
+    into other chunks, and a checkpointed run resumed, give the same records bit for bit."""
+    from granular_sound.dynamics.rotations import simulate_frictional
+
+    p, st = packing256
+    modes = [(1, "L", "x"), (1, "R", "y")]
+    kw = dict(dt=0.05, sample_every=4, fixed_positions=True, snapshot_times=[0.0, 3.0, 8.0])
+    ref = simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, **kw)
+    run = simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, backend="jax", **kw)
+    diffs = rot_diffs(ref, run)
+    assert max(diffs.values()) < 1e-12, diffs
+    assert (run.dissipated_energy.values[:, -1] > 0).all()
+    for name in ("snapshot_velocities", "snapshot_angles", "snapshot_spins"):
+        a, b = ref[name].values, run[name].values
+        assert np.abs(a - b).max() < 1e-12 * np.abs(a).max(), name
+    again = simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, backend="jax",
+                                chunk_steps=23, **kw)
+    out = tmp_path / "run.nc"
+
+    def stop(info):
+        if info["step"] >= 60:
+            raise _Stop
+
+    with pytest.raises(_Stop):
+        simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, backend="jax", out=out,
+                            chunk_steps=20, checkpoint_interval=0.0, observer=stop, **kw)
+    assert (tmp_path / "run.nc.ckpt").exists()
+    done = simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, backend="jax", out=out,
+                               resume=True, chunk_steps=37, **kw)
+    assert not (tmp_path / "run.nc.ckpt").exists() and done.attrs["backend"] == "jax"
+    for other in (again, done):
+        for name in ROT_RECORDS + ("snapshot_angles", "snapshot_spins"):
+            np.testing.assert_array_equal(other[name].values, run[name].values,
+                                          err_msg=name)
+
+
+def test_rotations_bad_backend_is_refused(crystal8, tmp_path):
+    from granular_sound.dynamics.rotations import simulate_frictional
+
+    p, st = crystal8
+    out = tmp_path / "run.nc"
+    for bad in ("cuda-magic", JaxBackend()):
+        with pytest.raises(InputError, match=r"backend .*accepted backends with rotations "
+                           r"are numba, jax"):
+            simulate_frictional(p, st, 0.1, [(1, "R", "x")], 5.0, KT, ETAT, out=out,
+                                backend=bad)
+    with pytest.raises(InputError, match="'cuda-magic'"):
+        simulate_frictional(p, st, 0.1, [(1, "R", "x")], 5.0, KT, ETAT, backend="cuda-magic")
+    assert not out.exists() and not (tmp_path / "run.nc.ckpt").exists()
+
+
+def test_cli_simulate_rotations_with_jax(crystal8, tmp_path, capsys):
+    """``simulate --kt --etat --backend jax`` runs the JAX integrator with rotations."""
+    import xarray as xr
+
+    from granular_sound.cli.main import main
+    from granular_sound.dynamics.rotations import simulate_frictional
+    from granular_sound.io.formats import save_packing
+
+    p, st = crystal8
+    src = tmp_path / "c.h5"
+    save_packing(src, p, st)
+    out = tmp_path / "run.nc"
+    args = ["simulate", str(src), "--out", str(out), "--eps", "0.3", "--k-index", "1",
+            "--pol", "L,T,R", "--dir", "x,y", "--t-max", "10", "--dt", "0.02",
+            "--sample-every", "5", "--no-progress", "--kt", str(KT), "--etat", str(ETAT)]
+    assert main([*args, "--backend", "jax"]) == 0
+    assert "k_t/k_n = 0.7" in capsys.readouterr().out
+    with xr.open_dataset(out, engine="h5netcdf") as ds:
+        got = ds.load()
+    modes = [(1, pol, d) for pol in "LTR" for d in "xy"]
+    ref = simulate_frictional(p, st, 0.3, modes, 10.0, KT, ETAT, dt=0.02, sample_every=5)
+    assert got.attrs["backend"] == "jax" and list(got.pol.values) == list("LLTTRR")
+    assert max(rot_diffs(ref, got).values()) < 1e-12
+    assert main([*args, "--overwrite", "--backend", "cuda-magic"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "--backend" in err and "numba, jax" in err, err

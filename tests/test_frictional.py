@@ -479,3 +479,27 @@ def test_cli_dos_with_rotations(tmp_path, small, capsys):
     assert np.allclose(data[:, 1], ref.density, rtol=1e-9)
     assert main(["dos", str(src), "--out", str(out), "--kt", "0", "--overwrite"]) == 2
     assert "--kt" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("k", [(0.3, 0.0), (0.0, 1.1), (0.7, -0.4), (3.0, 2.0)])
+def test_library_bloch_matrices_are_the_hand_derivation(k):
+    from granular_sound.jamming.crystal import crystal_branches, crystal_frictional_matrices
+
+    k = np.array(k)
+    dk, bk = crystal_frictional_matrices(k, KT, ETA, ETAT * ETA, 0.95, 1.0)
+    hd, hb = _bloch(k, 0.95, 1.0, KT, ETA, ETAT * ETA)
+    assert np.abs(dk - hd).max() < 1e-14 and np.abs(bk - hb).max() < 1e-14
+    inertia = 0.5**2 / 2
+    s = np.diag([1.0, 1.0, 1.0 / np.sqrt(inertia)])
+    omega = crystal_branches(k, KT)
+    assert np.allclose(omega**2, np.linalg.eigvalsh(s @ hd @ s), rtol=0, atol=1e-13)
+    assert np.all(np.diff(omega) >= 0)
+
+
+def test_crystal_rotational_branch_at_zero_k():
+    from granular_sound.jamming.crystal import crystal_branches
+
+    omega = crystal_branches(np.zeros(2), KT)
+    inertia = 0.5**2 / 2
+    assert omega[0] == 0 and omega[1] == 0
+    assert abs(omega[2] - np.sqrt(12 * KT * 0.475**2 / inertia)) < 1e-13

@@ -290,7 +290,7 @@ def test_cli_simulate_with_rotations(crystal, tmp_path, capsys):
     assert list(got.pol.values) == ["L", "R"] and got.attrs["etat"] == ETAT
     assert np.array_equal(got.u_r_real.values, ref.u_r_real.values)
     for bad, name in ((["--kt", "-1"], "--kt"), (["--etat", "nan"], "--etat"),
-                      (["--kt", "1", "--backend", "jax"], "--backend"),
+                      (["--kt", "1", "--backend", "cuda-magic"], "--backend"),
                       (["--kt", "1", "--integrator", "crank-nicolson"], "--integrator")):
         assert main([*args, "--overwrite", *bad]) == 2
         err = capsys.readouterr().err.strip()
@@ -304,9 +304,10 @@ def test_study_config_friction_fields():
     from granular_sound.study.config import StudyConfig
 
     cfg = StudyConfig()
-    assert (cfg.kt, cfg.etat) == (0.0, 0.0) and cfg.validate(memory=False) is cfg
+    assert cfg.friction == [] and cfg.validate(memory=False) is cfg
     assert StudyConfig.from_dict({"kt": 0, "etat": 0}).to_dict() == cfg.to_dict()
-    for kw in (dict(kt=-1.0), dict(etat=float("nan")), dict(kt=0.5)):
+    for kw in (dict(friction=[[-1.0, 0.0]]), dict(friction=[[0.5, float("nan")]]),
+               dict(pols=["L", "T", "R"])):
         with pytest.raises(InputError):
             StudyConfig(**kw).validate(memory=False)
 

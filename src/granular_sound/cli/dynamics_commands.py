@@ -73,7 +73,8 @@ def simulate(
     keep_rattlers: bool = typer.Option(False, "--keep-rattlers",
                                        help="keep rattlers in the dynamics"),
     no_progress: bool = typer.Option(False, "--no-progress", help="no progress bar"),
-    backend: str = typer.Option("numba", "--backend", help="kernel backend"),
+    backend: str = typer.Option("numba", "--backend", help="kernel backend: numba or jax "
+                                "(also with --kt/--etat)"),
     snapshot_times: str = typer.Option("", "--snapshot-times",
                                        help="times (t0) of full velocity snapshots, e.g. 0,50"),
     checkpoint_interval: float = typer.Option(300.0, "--checkpoint-interval", hidden=True),
@@ -108,13 +109,11 @@ def simulate(
     if skin is not None:
         raise InputError("--skin: only with --nonlinear (the linear runs keep their contacts)")
     if kt is not None or etat is not None:
-        unsupported = [name for name, given in (
-            ("--integrator", integrator != "verlet"), ("--backend", backend != "numba"))
-            if given]
+        unsupported = ["--integrator"] if integrator != "verlet" else []
         _simulate_rotating(packing, out, eps, k_index, pol, direction, t_max, dt,
                            sample_every, amplitude, fixed_positions, overwrite, keep_rattlers,
                            not no_progress, kt, etat, steps_per_period, unsupported, resume,
-                           snapshot_times, checkpoint_interval, chunk_steps)
+                           snapshot_times, checkpoint_interval, chunk_steps, backend)
         return
     from granular_sound.dynamics.backends import get_backend
     from granular_sound.dynamics.schemes import check_scheme
@@ -168,11 +167,17 @@ def simulate(
 def _simulate_rotating(packing: Path, out: Path, eps, k_index, pol, direction, t_max, dt,
                        sample_every, amplitude, fixed_positions, overwrite, keep_rattlers,
                        progress, kt, etat, steps_per_period, unsupported, resume,
-                       snapshot_times, checkpoint_interval, chunk_steps) -> None:
-    """``simulate --kt/--etat``: frictional disks with rotations (``dynamics.rotations``)."""
+                       snapshot_times, checkpoint_interval, chunk_steps,
+                       backend: str = "numba") -> None:
+    """``simulate --kt/--etat``: frictional disks with rotations (``dynamics.rotations``;
+    ``--backend`` numba or jax)."""
     import math
 
-    from granular_sound.dynamics.rotations import rotational_mode_product, simulate_frictional
+    from granular_sound.dynamics.rotations import (
+        check_frictional_backend,
+        rotational_mode_product,
+        simulate_frictional,
+    )
     from granular_sound.dynamics.simulation import validate_run_parameters
     from granular_sound.dynamics.waves import check_mode
     from granular_sound.io.formats import load_configuration
@@ -183,7 +188,11 @@ def _simulate_rotating(packing: Path, out: Path, eps, k_index, pol, direction, t
             raise InputError(f"{name} {v!r}: must be a finite number >= 0")
     if unsupported:
         raise InputError(f"{unsupported[0]}: not available with rotations (--kt, --etat): "
-                         "explicit velocity-Verlet runs on the CPU")
+                         "explicit velocity-Verlet runs only")
+    try:
+        check_frictional_backend(backend)
+    except InputError as exc:
+        raise InputError(f"--backend: {exc}") from None
     modes = rotational_mode_product(_ints(k_index, "--k-index"), _split(pol, "--pol"),
                                     _split(direction, "--dir"))
     snaps = _floats(snapshot_times, "--snapshot-times") if snapshot_times.strip() else []
@@ -211,7 +220,7 @@ def _simulate_rotating(packing: Path, out: Path, eps, k_index, pol, direction, t
                                  progress=progress, packing_path=str(packing), echo=echo,
                                  resume=resume, snapshot_times=snaps,
                                  checkpoint_interval=checkpoint_interval,
-                                 chunk_steps=chunk_steps)
+                                 chunk_steps=chunk_steps, backend=backend)
     except KeyboardInterrupt:
         echo("interrupted: rerun the same command with --resume to continue")
         raise typer.Exit(130) from None

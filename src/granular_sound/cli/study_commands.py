@@ -12,7 +12,7 @@ from granular_sound.errors import InputError, OutputExists
 
 
 def reproduce(
-    preset: str = typer.Option("small", "--preset", help="tiny, small, medium or paper"),
+    preset: str = typer.Option("small", "--preset", help="tiny, small, medium, paper or friction"),
     config: Path = typer.Option(None, "--config", help="a study TOML (see --dump-config)"),
     out: Path = typer.Option(Path("study"), "--out", help="study folder (resumable)"),
     dump_config: bool = typer.Option(False, "--dump-config",
@@ -99,6 +99,11 @@ def _estimate(cfg, out: Path, workers: int | None, scheduler: str | None,
     if cfg.backend != "numba":
         raise InputError(f"--estimate: the cost model times the numba (CPU) kernels; "
                          f"backend {cfg.backend!r} is not modelled")
+    if any(p != [0.0, 0.0] for p in cfg.friction):
+        # NOTE: the cost model times the frictionless kernels only
+        raise InputError(f"--estimate: friction = {cfg.friction!r}: the cost model does not "
+                         "time the dynamics with rotations; accepted: studies without "
+                         "friction points (or with [0, 0] alone)")
     if workers is not None and workers < 1:
         raise InputError(f"--workers {workers}: must be >= 1")
     if scheduler == "synchronous":

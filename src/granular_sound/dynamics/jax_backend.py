@@ -31,7 +31,10 @@ record's reductions on the device (L and T parts of Eq. (5), kinetic and potenti
 |D q|^2-like force square, dissipated energy), written into a device buffer of
 ``RECORD_BUFFER`` records that comes back to the host once per call. Plain steps are always
 the same loop body, so how steps are grouped into calls does not change the results
-(bitwise on a given device and XLA version; tested on the CPU). On an accelerator
+(bitwise on a given device and XLA version; tested on the CPU). The device loop
+(:func:`record_loop`, :func:`repeat_steps`) and its host side (:func:`call_plan`,
+:func:`advance_calls`) are generic over the step and record functions: the integrator with
+rotations (``rotations_jax``) runs on them too. On an accelerator
 ``unroll`` plain steps share one trip of the device loop, since every trip costs a host
 round trip for its predicate (how many steps run unrolled then depends on the grouping;
 benchmarks/gpu_check.py reports whether the records stay bitwise the same). The reference
@@ -58,7 +61,9 @@ from granular_sound.dynamics import kernels
 from granular_sound.dynamics.state import OperatorData, StepState
 from granular_sound.errors import InputError
 
-__all__ = ["JaxBackend", "JaxOperatorData", "padded_table", "enable_x64", "RECORD_BUFFER"]
+__all__ = ["JaxBackend", "JaxOperatorData", "padded_table", "enable_x64", "RECORD_BUFFER",
+           "record_loop", "repeat_steps", "call_plan", "advance_calls", "phases_at",
+           "fourier_sum"]
 
 RECORD_BUFFER = 256
 """Records per jitted call (the device buffer [RECORD_BUFFER, 8, nb]); more are split."""
@@ -197,14 +202,23 @@ def _project(ux, uy, kv):
             -ux[0] * khy + uy[0] * khx, -ux[1] * khy + uy[1] * khx)
 
 
+def phases_at(ph_c, ph_s, kv, q, fixed: bool):
+    """cos, sin(k_b . r_i) [n, nb] at r_i = r_i(0) + u_i (q [n, >= 2, nb]; the first two
+    components are u_x, u_y), or at r_i(0) if ``fixed``; from the table of r_i(0)."""
+    if fixed:
+        return ph_c, ph_s
+    return _rotate(ph_c, ph_s, kv[0] * q[:, 0] + kv[1] * q[:, 1])
+
+
+def fourier_sum(x, cs, sn):
+    """(Re, Im) [nb] of sum_i x_i e^{-I k . r_i} for x [n, nb] (cs, sn from phases_at)."""
+    return jnp.sum(x * cs, 0), -jnp.sum(x * sn, 0)
+
+
 @partial(jax.jit, static_argnames=("fixed",))
 def _fourier(ph_c, ph_s, kv, q, v, fixed):
-    cs, sn = ph_c, ph_s
-    if not fixed:
-        cs, sn = _rotate(cs, sn, kv[0] * q[:, 0] + kv[1] * q[:, 1])
-    vx, vy = v[:, 0], v[:, 1]
-    return jnp.stack([jnp.sum(vx * cs, 0), -jnp.sum(vx * sn, 0),
-                      jnp.sum(vy * cs, 0), -jnp.sum(vy * sn, 0)])
+    cs, sn = phases_at(ph_c, ph_s, kv, q, fixed)
+    return jnp.stack([*fourier_sum(v[:, 0], cs, sn), *fourier_sum(v[:, 1], cs, sn)])
 
 
 @jax.jit
@@ -242,11 +256,8 @@ def _record_step(carry, tab, eta, h, ph_c, ph_s, kv, damped, fixed, contact_sum)
         diss = diss + hh * (pprev + pwt)
         pprev = pwt
     vx, vy = v[:, 0], v[:, 1]
-    cs, sn = ph_c, ph_s
-    if not fixed:
-        cs, sn = _rotate(cs, sn, kv[0] * q[:, 0] + kv[1] * q[:, 1])
-    ux = (jnp.sum(vx * cs, 0), -jnp.sum(vx * sn, 0))
-    uy = (jnp.sum(vy * cs, 0), -jnp.sum(vy * sn, 0))
+    cs, sn = phases_at(ph_c, ph_s, kv, q, fixed)
+    ux, uy = fourier_sum(vx, cs, sn), fourier_sum(vy, cs, sn)
     ke = jnp.sum(0.5 * (vx * vx + vy * vy), 0)
     pot = jnp.sum(0.25 * pe, 0)
     f2 = jnp.sum(fx * fx + fy * fy, 0)
@@ -254,23 +265,60 @@ def _record_step(carry, tab, eta, h, ph_c, ph_s, kv, damped, fixed, contact_sum)
     return (qn, vp, w, diss, pprev), rec
 
 
-def _plain_steps(m, carry, tab, eta, h, damped, unroll, contact_sum):
-    """m plain steps: m // unroll loop trips of ``unroll`` steps, then m % unroll single
-    steps (on a GPU every trip of a device loop costs a host round trip for its
-    predicate, which is comparable to a whole step at N <= 2^16)."""
-
-    def one(_, c):
-        return _plain_step(c, tab, eta, h, damped, contact_sum)
-
+def repeat_steps(m, step, carry, unroll: int = 1):
+    """``step`` (carry -> carry) applied m times (m traced): m // unroll trips of a device
+    loop of ``unroll`` steps, then m % unroll single trips (on a GPU every trip costs a
+    host round trip for its predicate, comparable to a whole step at N <= 2^16)."""
     if unroll > 1:
         def many(_, c):
             for _u in range(unroll):
-                c = _plain_step(c, tab, eta, h, damped, contact_sum)
+                c = step(c)
             return c
 
         carry = lax.fori_loop(0, m // unroll, many, carry)
         m = m % unroll
-    return lax.fori_loop(0, m, one, carry)
+    return lax.fori_loop(0, m, lambda _, c: step(c), carry)
+
+
+def record_loop(plain, record, carry, n_first, n_rec, s, n_last, n_buf: int, rec_shape,
+                dtype, unroll: int = 1):
+    """The device loop of one ``advance`` call: n_first plain steps, then n_rec times (a
+    record step, s - 1 plain steps before each but the first), then n_last plain steps.
+
+    ``plain(carry) -> carry`` and ``record(carry) -> (carry, record rec_shape)`` are one
+    step each; the records go into a buffer [n_buf, *rec_shape]. Returns (carry, buffer).
+    Shared by this backend and ``rotations_jax``."""
+
+    def segment(r, cr):
+        c, recs = cr
+        m = jnp.where(r == 0, n_first, s - 1)
+        c = repeat_steps(m, plain, c, unroll)
+        c, rec = record(c)
+        return c, lax.dynamic_update_index_in_dim(recs, rec, r, 0)
+
+    recs = jnp.zeros((n_buf, *rec_shape), dtype=dtype)
+    carry, recs = lax.fori_loop(0, n_rec, segment, (carry, recs))
+    return repeat_steps(n_last, plain, carry, unroll), recs
+
+
+def call_plan(p: int, p_end: int, s: int, n_buf: int = RECORD_BUFFER):
+    """How steps p + 1 .. p_end split into calls of :func:`record_loop` with at most
+    ``n_buf`` records each (records on the multiples of s): yields (first record step r1,
+    n_first, n_rec, n_last, the step after the call). Host side."""
+    while p < p_end:
+        r1 = (p // s + 1) * s
+        if r1 > p_end:
+            n_first, n_rec, n_last = 0, 0, p_end - p
+            p_next = p_end
+        else:
+            left = (p_end - r1) // s + 1
+            n_rec = min(n_buf, left)
+            n_first = r1 - 1 - p
+            last_rec = r1 + (n_rec - 1) * s
+            n_last = p_end - last_rec if n_rec == left else 0
+            p_next = last_rec + n_last
+        yield r1, n_first, n_rec, n_last, p_next
+        p = p_next
 
 
 @partial(jax.jit, static_argnames=("damped", "fixed", "n_buf", "unroll", "contact_sum"))
@@ -279,18 +327,14 @@ def _advance(tab, q, vp, w, diss, pprev, eta, h, ph_c, ph_s, kv, n_first, n_rec,
     """n_first plain steps, then n_rec times (a record step, s - 1 plain steps before each
     but the first), then n_last plain steps. Returns the new state and the records."""
 
-    def segment(r, cr):
-        c, recs = cr
-        m = jnp.where(r == 0, n_first, s - 1)
-        c = _plain_steps(m, c, tab, eta, h, damped, unroll, contact_sum)
-        c, rec = _record_step(c, tab, eta, h, ph_c, ph_s, kv, damped, fixed, contact_sum)
-        return c, lax.dynamic_update_index_in_dim(recs, rec, r, 0)
+    def plain(c):
+        return _plain_step(c, tab, eta, h, damped, contact_sum)
 
-    recs = jnp.zeros((n_buf, kernels.N_REC_FIELDS, q.shape[2]), dtype=q.dtype)
-    carry = (q, vp, w, diss, pprev)
-    carry, recs = lax.fori_loop(0, n_rec, segment, (carry, recs))
-    carry = _plain_steps(n_last, carry, tab, eta, h, damped, unroll, contact_sum)
-    return carry, recs
+    def record(c):
+        return _record_step(c, tab, eta, h, ph_c, ph_s, kv, damped, fixed, contact_sum)
+
+    return record_loop(plain, record, (q, vp, w, diss, pprev), n_first, n_rec, s, n_last,
+                       n_buf, (kernels.N_REC_FIELDS, q.shape[2]), q.dtype, unroll)
 
 
 @partial(jax.jit, static_argnames=("damped", "contact_sum"))
@@ -411,60 +455,62 @@ class JaxBackend:
         Returns (records [n_rec, 8, nb] host float64 of the sampled steps in (step, step +
         n_steps], index of the first of them, (q, v) [n, 2, nb] at ``snap_step`` or None).
         """
-        s = int(sample_every)
-        if s < 1:
-            raise InputError(f"sample_every = {sample_every!r}: must be an integer >= 1")
-        p0 = int(state.step)
-        p_end = p0 + int(n_steps)
-        first = p0 // s + 1
-        last = p_end // s
-        nb = state.q.shape[2]
-        records = np.zeros((max(0, last - first + 1), kernels.N_REC_FIELDS, nb))
         damped = float(eta) != 0.0
-        ctx = (self._tab(data), self._scalar(eta), self._scalar(dt), phases[0], phases[1],
-               self._kvec(k), bool(fixed), damped)
-        want_snap = p0 < snap_step <= p_end
-        snap = None
-        pending = []
-        if want_snap:
-            pending += self._run(ctx, state, snap_step - 1, s)
-            tab, eta_d, h = ctx[0], ctx[1], ctx[2]
-            snap = _snapshot(tab, state.q, state.vp, state.w, eta_d, h, damped,
-                             contact_sum=self.contact_sum)
-        pending += self._run(ctx, state, p_end, s)
-        for r1, n_rec, buf in pending:
-            records[r1 // s - first: r1 // s - first + n_rec] = np.asarray(buf)[:n_rec]
-        return records, first, snap
+        tab, eta_d, h, kv = self._tab(data), self._scalar(eta), self._scalar(dt), self._kvec(k)
 
-    def _run(self, ctx, state: StepState, p_end: int, s: int) -> list:
-        """Steps state.step + 1 .. p_end in jitted calls of at most RECORD_BUFFER records;
-        returns [(first record step, number of records, device buffer)]."""
-        tab, eta, h, ph_c, ph_s, kv, fixed, damped = ctx
-        out = []
-        p = int(state.step)
-        while p < p_end:
-            r1 = (p // s + 1) * s
-            if r1 > p_end:
-                n_first, n_rec, n_last = 0, 0, p_end - p
-                p_next = p_end
-            else:
-                left = (p_end - r1) // s + 1
-                n_rec = min(RECORD_BUFFER, left)
-                n_first = r1 - 1 - p
-                last_rec = r1 + (n_rec - 1) * s
-                n_last = p_end - last_rec if n_rec == left else 0
-                p_next = last_rec + n_last
+        def call(n_first, n_rec, s, n_last):
             carry, buf = _advance(tab, state.q, state.vp, state.w, state.diss,
-                                  state.pow_prev, eta, h, ph_c, ph_s, kv, n_first, n_rec,
-                                  s if n_rec else 1, n_last, damped=damped, fixed=fixed,
+                                  state.pow_prev, eta_d, h, phases[0], phases[1], kv, n_first,
+                                  n_rec, s, n_last, damped=damped, fixed=bool(fixed),
                                   n_buf=RECORD_BUFFER, unroll=self.unroll,
                                   contact_sum=self.contact_sum)
             state.q, state.vp, state.w, state.diss, state.pow_prev = carry
+            return buf
+
+        def snapshot():
+            return _snapshot(tab, state.q, state.vp, state.w, eta_d, h, damped,
+                             contact_sum=self.contact_sum)
+
+        return advance_calls(state, n_steps, sample_every, snap_step, kernels.N_REC_FIELDS,
+                             call, snapshot)
+
+
+def advance_calls(state, n_steps: int, sample_every: int, snap_step: int, n_fields: int,
+                  call, snapshot):
+    """The host side of an ``advance`` of ``n_steps`` steps from ``state`` (its ``step``
+    and block ``q`` [n, c, nb]), shared by this backend and ``rotations_jax``.
+
+    ``call(n_first, n_rec, s, n_last)`` runs one jitted :func:`record_loop` on the state
+    (updating its arrays, not its step) and returns the device record buffer;
+    ``snapshot()`` returns (q_p, v_p) of the next step p. The calls follow
+    :func:`call_plan`; with p = ``snap_step`` in the range, they stop before p for the
+    snapshot. Returns (records [n_rec, n_fields, nb] host float64 of the sampled steps in
+    (step, step + n_steps], index of the first of them, the snapshot or None)."""
+    s = int(sample_every)
+    if s < 1:
+        raise InputError(f"sample_every = {sample_every!r}: must be an integer >= 1")
+    p0 = int(state.step)
+    p_end = p0 + int(n_steps)
+    first = p0 // s + 1
+    last = p_end // s
+    records = np.zeros((max(0, last - first + 1), n_fields, state.q.shape[2]))
+    pending = []
+
+    def run_to(p_stop: int) -> None:
+        for r1, n_first, n_rec, n_last, p_next in call_plan(int(state.step), p_stop, s):
+            buf = call(n_first, n_rec, s if n_rec else 1, n_last)
             state.step = p_next
             if n_rec:
-                out.append((r1, n_rec, buf))
-            p = p_next
-        return out
+                pending.append((r1, n_rec, buf))
+
+    snap = None
+    if p0 < snap_step <= p_end:
+        run_to(snap_step - 1)
+        snap = snapshot()
+    run_to(p_end)
+    for r1, n_rec, buf in pending:
+        records[r1 // s - first: r1 // s - first + n_rec] = np.asarray(buf)[:n_rec]
+    return records, first, snap
 
 
 def device_description() -> str:

@@ -46,6 +46,18 @@ nb columns and (0, vp) in its last nb (undamped runs use nb columns); one row-lo
 (``_update``) then advances the state. Sums over disks run over fixed chunks in chunk
 order, so a run does not depend on the thread count.
 
+Backends (``simulate_frictional(..., backend=...)``, ``BACKENDS``): "numba" (the default;
+``FrictionalIntegrator``, the CPU kernels above) and "jax" (``rotations_jax``,
+``JaxFrictionalIntegrator``: the same scheme and records in float64 on the default JAX
+device, the contact pass over an ELLPACK table in CSR order and the steps in
+``lax.fori_loop`` chunks between records, the device loop of the frictionless JAX backend,
+``jax_backend.record_loop``). The two agree to rounding (~1e-15 relative measured, the sums
+over disks run in another order), not bitwise; each is bitwise independent of how the steps
+are cut into chunks, and resumes a checkpoint bit for bit. The spectral bounds, the
+carried frequency and the record of t = 0 are computed on the CPU for both. Any other
+name is refused before any work (InputError naming the accepted ones); "jax" without JAX
+installed names the package to install.
+
 Time step: by default ``simulation.accurate_verlet_timestep``: ``steps_per_period`` (120)
 steps per period of the carried frequency max_b sqrt(v0.D v0 / v0.M v0), at most
 0.4 dt_limit, shortened to end on t_max exactly; records at Nyquist 2 omega_max. A given
@@ -56,8 +68,9 @@ At k_t = eta_t = 0 the rotations carry no force and L and T runs give the record
 tangential force (k_t > 0, or eta_t > 0 with eps > 0). The run file is that of
 ``simulation.simulate`` (docs/FORMATS.md) with pol "R" allowed, the variables
 ``u_r_real``, ``u_r_imag`` [mode, time] and the attributes ``rotations`` = 1, ``kt``,
-``etat``, ``lever``, ``inertia``; checkpoints, resume, progress and snapshots come from
-the driver every integrator shares (``driver.drive``), snapshots with the angles and spins.
+``etat``, ``lever``, ``inertia`` (``backend`` names the backend, as for ``simulate``);
+checkpoints, resume, progress and snapshots come from the driver every integrator shares
+(``driver.drive``), snapshots with the angles and spins, on both backends.
 """
 
 from __future__ import annotations
@@ -73,7 +86,15 @@ import xarray as xr
 from numba import njit, prange
 
 from granular_sound.dynamics import kernels
+from granular_sound.dynamics.backends import get_backend
 from granular_sound.dynamics.driver import RunBuffers, drive
+from granular_sound.dynamics.rotational_state import (
+    N_REC_FIELDS,
+    REC_UR_IM,
+    REC_UR_RE,
+    FrictionalBase,
+    RotationalState,
+)
 from granular_sound.dynamics.simulation import (
     VERLET_STEPS_PER_PERIOD,
     SpectralBounds,
@@ -120,17 +141,18 @@ __all__ = [
     "rotational_initial_velocities",
     "rotational_bounds",
     "rotational_carried_frequency",
+    "FrictionalBase",
     "FrictionalIntegrator",
+    "BACKENDS",
+    "check_frictional_backend",
     "simulate_frictional",
 ]
 
 POLARISATIONS = ("L", "T", "R")
+BACKENDS = ("numba", "jax")
 INTEGRATOR = ("velocity Verlet with rotations, M = diag(m, m, I), damping force at the "
               "predicted velocity v_n + dt a_n (second order; symplectic at eps = 0)")
 LANCZOS_ITERATIONS = 40
-# Fields of one record: kernels.REC_FIELDS, then the rotational Fourier velocity.
-REC_UR_RE, REC_UR_IM = kernels.N_REC_FIELDS, kernels.N_REC_FIELDS + 1
-N_REC_FIELDS = kernels.N_REC_FIELDS + 2
 
 
 # ------------------------------------------------------------------------------- modes
@@ -311,22 +333,9 @@ def _update(fx, inv_mass, h, nb, damped, record, qx, vx, w, v_out, pw_part):
             _update_chunk(c, fx, inv_mass, h, nb, damped, record, qx, vx, w, v_out, pw_part)
 
 
-@dataclass
-class RotationalState:
-    """The integrator state after ``step`` completed steps: q = q_p, vp = vp_p,
-    w = w_{p-1/2} for p = step + 1 (views [n, 3, nb] into the doubled force blocks);
-    ``diss`` [nb] the dissipated work so far, ``pow_prev`` [nb] the last power vp.B vp."""
-
-    step: int
-    q: np.ndarray
-    vp: np.ndarray
-    w: np.ndarray
-    diss: np.ndarray
-    pow_prev: np.ndarray
-
-
-class FrictionalIntegrator:
-    """The scheme of the module docstring for a block of initial velocities [n, 3, nb].
+class FrictionalIntegrator(FrictionalBase):
+    """The scheme of the module docstring for a block of initial velocities [n, 3, nb], on
+    the CPU (numba kernels; ``rotations_jax.JaxFrictionalIntegrator`` is the JAX one).
 
     ``rop``: the rotational operator (disks in its order); ``positions`` [n, 2] r_i(0);
     ``eps`` = eta_n, ``kt`` = k_t / k_n, ``etat`` = eta_t / eta_n; ``k`` [nb, 2] the wave
@@ -337,19 +346,8 @@ class FrictionalIntegrator:
 
     def __init__(self, rop: RotationalOperator, positions: np.ndarray, eps: float, kt: float,
                  etat: float, dt: float, k: np.ndarray, fixed_positions: bool = False):
-        self.rop = rop
-        self.eps = float(eps)
-        self.kt = float(kt)
-        self.eta_t = float(etat) * float(eps)
-        self.dt = float(dt)
-        self.k = np.ascontiguousarray(np.atleast_2d(k), dtype=np.float64)
-        self.fixed = bool(fixed_positions)
-        self.r0 = np.ascontiguousarray(positions, dtype=np.float64)
-        self.mass = rop.masses.reshape(rop.n, 3, 1)
-        self.inv_mass = 1.0 / self.mass
-        self.damped = self.eps != 0.0 or self.eta_t != 0.0
-        nb = self.k.shape[0]
-        self.nb = nb
+        super().__init__(rop, positions, eps, kt, etat, dt, k, fixed_positions)
+        nb = self.nb
         self.inv_mass2 = np.ascontiguousarray(self.inv_mass[:, :, 0])
         self.pw_part = np.zeros(((rop.n + CHUNK - 1) // CHUNK, nb))
         self.v_rec = np.empty((rop.n, 3, nb))
@@ -359,8 +357,6 @@ class FrictionalIntegrator:
         self.qx = np.zeros((rop.n, 3, width))
         self.vx = np.zeros((rop.n, 3, width))
         self.fx = np.empty((rop.n, 3, width))
-        kn = np.linalg.norm(self.k, axis=1)
-        self.khat = self.k / kn[:, None]
 
     # the two parts of the force on the current block
     def _forces(self) -> tuple[np.ndarray, np.ndarray | None]:
@@ -371,33 +367,8 @@ class FrictionalIntegrator:
         nb = self.nb
         return self.fx[:, :, :nb], (self.fx[:, :, nb:] if self.damped else None)
 
-    def record(self, q: np.ndarray, v: np.ndarray, fd: np.ndarray,
-               force: np.ndarray) -> np.ndarray:
-        """The record [N_REC_FIELDS, nb] of a state: q, v [n, 3, nb], fd = -D q and the
-        whole force ``force`` = -D q - B vp (its |.|^2_M is the ``force_squared`` field, as
-        in ``kernels.vv_steps``; at eps = 0 it is |D q|^2_M of the shadow energy)."""
-        rec = np.zeros((N_REC_FIELDS, self.nb))
-        r = self.r0[:, :, None] if self.fixed else self.r0[:, :, None] + q[:, :2]
-        ph = self.k[None, :, 0] * r[:, 0] + self.k[None, :, 1] * r[:, 1]  # [n, nb]
-        e = np.exp(-1j * ph)
-        ux = np.sum(v[:, 0] * e, axis=0)
-        uy = np.sum(v[:, 1] * e, axis=0)
-        ur = np.sum(v[:, 2] * e, axis=0)
-        khx, khy = self.khat[:, 0], self.khat[:, 1]
-        ul = ux * khx + uy * khy
-        ut = -ux * khy + uy * khx
-        rec[kernels.REC_UL_RE], rec[kernels.REC_UL_IM] = ul.real, ul.imag
-        rec[kernels.REC_UT_RE], rec[kernels.REC_UT_IM] = ut.real, ut.imag
-        rec[REC_UR_RE], rec[REC_UR_IM] = ur.real, ur.imag
-        rec[kernels.REC_KE] = 0.5 * np.einsum("icb,icb->b", self.mass * v, v)
-        rec[kernels.REC_PE] = -0.5 * np.einsum("icb,icb->b", q, fd)
-        rec[kernels.REC_F2] = np.einsum("icb,icb->b", self.inv_mass * force, force)
-        return rec
-
     def start(self, v0: np.ndarray) -> tuple[RotationalState, np.ndarray]:
-        v0 = np.asarray(v0, dtype=np.float64)
-        if v0.shape != (self.rop.n, 3, self.nb):
-            raise InputError(f"initial velocities {v0.shape}: need [{self.rop.n}, 3, {self.nb}]")
+        v0 = self._check_start(v0)
         nb, h = self.nb, self.dt
         q = self.qx[:, :, :nb]
         vp = self.vx[:, :, nb:] if self.damped else np.zeros_like(v0)
@@ -465,6 +436,25 @@ class FrictionalIntegrator:
 
 
 # ------------------------------------------------------------------------------ driver
+def check_frictional_backend(backend) -> str:
+    """``backend`` if it is one of ``BACKENDS``, else InputError naming it and the accepted
+    ones; "jax" without JAX installed: InputError naming the package to install."""
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise InputError(f"backend {backend!r}: accepted backends with rotations are "
+                         f"{', '.join(BACKENDS)}")
+    if backend == "jax":
+        get_backend("jax")  # the install hint when JAX is missing
+    return backend
+
+
+def _integrator(backend: str, *args):
+    if backend == "jax":
+        from granular_sound.dynamics.rotations_jax import JaxFrictionalIntegrator
+
+        return JaxFrictionalIntegrator(*args)
+    return FrictionalIntegrator(*args)
+
+
 def _check_rotational_pols(modes: list[RotationalMode], kt: float, etat: float,
                            eps: float) -> None:
     if any(m.pol == "R" for m in modes) and kt == 0 and (etat == 0 or eps == 0):
@@ -500,6 +490,7 @@ def simulate_frictional(
     checkpoint_interval: float = 300.0,
     chunk_steps: int | None = None,
     snapshot_times: Sequence[float] = (),
+    backend: str = "numba",
 ) -> xr.Dataset:
     """Integrate M q'' = -D q - B q' with rotations for a block of standing waves L, T, R.
 
@@ -515,9 +506,14 @@ def simulate_frictional(
     angle and angular velocity of every disk (``snapshot_angles``,
     ``snapshot_spins``, rad and rad/t0). ``observer(info)`` after every chunk of steps
     (step, n_steps, time, wall).
+    ``backend``: "numba" (CPU) or "jax" (``dynamics.rotations_jax``, CPU or GPU, float64;
+    the records agree with numba's to rounding), recorded in the run file's ``backend``
+    attribute; the run parameters do not name it, so a checkpoint of either resumes on
+    either. Anything else is refused before any work.
     Returns the run as an ``xarray.Dataset`` (the content of the run file).
     """
     say = echo or (lambda _msg: None)
+    check_frictional_backend(backend)
     validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snapshot_times)
     check_friction(kt, etat)
     _check_lever(lever)
@@ -579,7 +575,7 @@ def simulate_frictional(
     fingerprint = _fingerprint(params)
     if prior.check(params, fingerprint, say):
         return open_run(out_path)
-    integ = FrictionalIntegrator(rop, r0, eps, kt, etat, dt, k, fixed_positions)
+    integ = _integrator(backend, rop, r0, eps, kt, etat, dt, k, fixed_positions)
     records = np.zeros((n_records, N_REC_FIELDS, nb))
     if prior.kind == "checkpoint":
         sstate, old, snapshots = _load_checkpoint(ckpt_path, _CheckpointHost(integ))
@@ -592,7 +588,8 @@ def simulate_frictional(
         buf = RunBuffers(records, 1, [(0, np.zeros_like(v0), v0.copy())] if 0 in snap_steps
                          else [])
     fitted = ", by accuracy, fitted to t_max" if fit_dt else ""
-    say(f"eps = {eps:g}, k_t/k_n = {kt:g}, eta_t/eta_n = {etat:g}, verlet with rotations, "
+    say(f"eps = {eps:g}, k_t/k_n = {kt:g}, eta_t/eta_n = {etat:g}, verlet with rotations "
+        f"({backend}), "
         f"{nb} modes, N_active = {rop.n}, dt = {dt:.5g}{fitted} (limit {lim:.4g}, "
         f"omega_max = {bounds.omega_max:.4g}), {n_steps} steps, record every {sample_every}")
     ctx = {
@@ -602,7 +599,7 @@ def simulate_frictional(
         "exclude_rattlers": exclude_rattlers, "n_rattlers": st.n_rattlers,
         "fixed_positions": fixed_positions, "packing_path": str(packing_path),
         "packing_id": packing.identity, "packing_seed": int(packing.metadata.get("seed", -1)),
-        "backend": "numba", "bounds": bounds, "fingerprint": fingerprint, "scheme": "verlet",
+        "backend": backend, "bounds": bounds, "fingerprint": fingerprint, "scheme": "verlet",
         "integrator": INTEGRATOR, "positions_all": packing.positions,
         "diameters": packing.diameters, "omega_c": omega_c,
         "dt_rule": (f"accuracy: {steps_per_period or VERLET_STEPS_PER_PERIOD:g} steps per "
@@ -634,7 +631,7 @@ class _CheckpointHost:
     """The backend face the checkpoint helpers of ``simulation`` use (``new_state``,
     ``to_host``), for a frictional run: states are restored into the integrator's blocks."""
 
-    def __init__(self, integ: FrictionalIntegrator):
+    def __init__(self, integ: FrictionalBase):
         self.new_state = integ.restore
 
     @staticmethod

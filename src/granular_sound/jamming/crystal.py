@@ -71,3 +71,46 @@ def crystal_mode(k: np.ndarray, pol: str, eps: float, spacing: float = 0.95,
     beta = float(eps * (e @ bmat @ e))
     gamma = beta / 2.0
     return float(np.sqrt(lam - gamma**2)), gamma
+
+
+def crystal_frictional_matrices(k: np.ndarray, kt: float, eta_n: float = 0.0,
+                                eta_t: float = 0.0, spacing: float = 0.95,
+                                diameter: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic Bloch matrices D(k), B(k) [3, 3] (complex; components u_x, u_y, theta) of the
+    compressed crystal with tangential springs k_t = kt and dashpots (k_n = m = 1, contact
+    lever l = spacing / 2, docs/PHYSICS.md "Frictional disks with rotations").
+
+    Over the six neighbour vectors d = a_l n: uu = sum (n n^T - a t t^T + k_t t t^T)
+    (1 - cos k.d), u-theta = i k_t l sum t sin k.d (theta-u its conjugate), theta-theta =
+    k_t l^2 sum (1 + cos k.d), with a = (d - a_l)/a_l; B alike with eta_n n n^T and eta_t
+    in place of the springs and no geometric term."""
+    k = np.asarray(k, dtype=np.float64)
+    a = (diameter - spacing) / spacing
+    lev = spacing / 2
+    out = []
+    for normal, geometric, tangential in ((1.0, a, kt), (eta_n, 0.0, eta_t)):
+        m = np.zeros((3, 3), dtype=complex)
+        for delta in neighbour_vectors(spacing):
+            n = delta / spacing
+            t = np.array([-n[1], n[0]])
+            c, s = np.cos(k @ delta), np.sin(k @ delta)
+            m[:2, :2] += (normal * np.outer(n, n) + (tangential - geometric)
+                          * np.outer(t, t)) * (1 - c)
+            m[:2, 2] += 1j * tangential * lev * s * t
+            m[2, 2] += tangential * lev**2 * (1 + c)
+        m[2, :2] = np.conj(m[:2, 2])
+        out.append(m)
+    return out[0], out[1]
+
+
+def crystal_branches(k: np.ndarray, kt: float, spacing: float = 0.95,
+                     diameter: float = 1.0) -> np.ndarray:
+    """The three undamped frequencies [3] (1/t0, ascending) of the crystal with rotations at
+    wave vector k: the square roots of the eigenvalues of M^-1/2 D(k) M^-1/2 with
+    M = diag(1, 1, I), I = (diameter/2)^2 / 2. Along a symmetry axis at small k they are
+    the T and L acoustic branches and the rotational branch, whose k = 0 value is
+    sqrt(12 k_t l^2 / I)."""
+    d, _ = crystal_frictional_matrices(k, kt, spacing=spacing, diameter=diameter)
+    s = np.diag([1.0, 1.0, 1.0 / np.sqrt((diameter / 2) ** 2 / 2)])
+    lam = np.linalg.eigvalsh(s @ d @ s)
+    return np.sqrt(np.clip(lam, 0.0, None))

@@ -76,9 +76,16 @@ class StudyConfig:
     # verlet, crank-nicolson, or auto: per block the cheaper by dynamics.implicit's cost model
     integrator: str = "auto"
     model: str = "paper"
-    # frictional disks with rotations (dynamics.rotations): k_t / k_n and eta_t / eta_n
-    kt: float = 0.0
-    etat: float = 0.0
+    # frictional disks with rotations (dynamics.rotations): the friction points
+    # [k_t / k_n, eta_t / eta_n] the study runs; empty: the paper's frictionless model alone,
+    # [0, 0] in the list: the frictionless model as the reference of a friction study
+    friction: list[list[float]] = field(default_factory=list)
+    # velocity Verlet's steps per period of the carried frequency (accuracy; the analysis
+    # maps each fitted pole back exactly, dynamics.simulation.VERLET_STEPS_PER_PERIOD)
+    steps_per_period: float = 120.0
+    # a rotational (R) wave runs for this many periods of the spin frequency omega_r, at
+    # most the t_max of its k (its optical branch oscillates fast and is damped fast)
+    rotational_periods: float = 60.0
     # the full contact law, contacts opening and closing (dynamics.nonlinear), with the
     # Verlet skin of its neighbour lists (d0); the Fig. 1 run stays linear
     nonlinear: bool = False
@@ -128,8 +135,9 @@ class StudyConfig:
         need(max(self.k_indices) <= nyq,
              f"k_indices: {max(self.k_indices)} is beyond the Nyquist index {nyq} of a box "
              f"L = {lx:.4g} (k = 2 pi n / L must stay below pi / d0)")
-        need(set(self.pols) <= {"L", "T"} and self.pols,
-             f"pols = {self.pols!r}: accepted are 'L' and 'T'")
+        need(set(self.pols) <= {"L", "T", "R"} and self.pols and len(set(self.pols)) ==
+             len(self.pols), f"pols = {self.pols!r}: accepted are 'L', 'T' and (with a "
+             "friction point) 'R', each once")
         need(set(self.dirs) <= {"x", "y"} and self.dirs,
              f"dirs = {self.dirs!r}: accepted are 'x' and 'y'")
         need(self.amplitude > 0, f"amplitude = {self.amplitude!r}: must be > 0")
@@ -160,14 +168,13 @@ class StudyConfig:
             need(not self.fixed_positions, "fixed_positions = true: nonlinear = true "
                  "transforms at the moving positions r_i(0) + u_i(t) only")
         need(self.fig1_eps >= 0, f"fig1_eps = {self.fig1_eps!r}: must be >= 0")
-        for name in ("kt", "etat"):
-            v = getattr(self, name)
-            need(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0,
-                 f"{name} = {v!r}: must be a finite number >= 0")
-            # NOTE: the study's tasks run the frictionless dynamics only; a frictional study
-            # is refused rather than run without its friction
-            need(v == 0, f"{name} = {v!r}: the study's tasks do not run disks with rotations "
-                 "yet; accepted: 0 (frictional runs: granular-sound simulate --kt --etat)")
+        need(isinstance(self.steps_per_period, (int, float))
+             and not isinstance(self.steps_per_period, bool) and self.steps_per_period >= 8,
+             f"steps_per_period = {self.steps_per_period!r}: must be a number >= 8")
+        need(isinstance(self.rotational_periods, (int, float))
+             and not isinstance(self.rotational_periods, bool) and self.rotational_periods > 0,
+             f"rotational_periods = {self.rotational_periods!r}: must be a number > 0")
+        self._validate_friction(need)
         if not memory:
             return self
         for what, n in (("n", self.n), ("fig1_n", self.fig1_n if self.fig1 else 0)):
@@ -178,6 +185,34 @@ class StudyConfig:
         check_memory(analysis, f"the study's analysis ({self.samples} samples x "
                      f"{len(self.eps)} eps x {len(self.k_indices)} wave indices)")
         return self
+
+    def _validate_friction(self, need) -> None:
+        pts = self.friction
+        need(isinstance(pts, list) and all(
+            isinstance(p, (list, tuple)) and len(p) == 2
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) and
+                    math.isfinite(x) and x >= 0 for x in p) for p in pts),
+             f"friction = {pts!r}: must be a list of [k_t/k_n, eta_t/eta_n] pairs of finite "
+             "numbers >= 0 (e.g. [[0.5, 0.5], [1, 0]]; [0, 0]: the frictionless model)")
+        keys = [tuple(float(x) for x in p) for p in pts]
+        need(len(set(keys)) == len(keys), f"friction = {pts!r}: a point is given twice")
+        rotating = [p for p in keys if p != (0.0, 0.0)]
+        if "R" in self.pols:
+            need(any(kt > 0 for kt, _ in rotating),
+                 "pols = ['R', ...]: the rotational wave needs a friction point with a "
+                 "tangential spring (k_t/k_n > 0; without one a spin only relaxes); "
+                 "accepted without one: 'L' and 'T'")
+        if not rotating:
+            return
+        # NOTE: the dynamics with rotations are explicit and linear
+        need(not self.nonlinear, "nonlinear = true: the friction points run the linear "
+             "dynamics with rotations only; accepted with friction: nonlinear = false")
+        need(self.integrator in ("verlet", "auto"), f"integrator = {self.integrator!r}: the "
+             "friction points run velocity Verlet; accepted with friction: verlet, auto")
+
+    def friction_points(self) -> list[tuple[float, float]]:
+        """The friction points (k_t/k_n, eta_t/eta_n) as float pairs, in the given order."""
+        return [(float(a), float(b)) for a, b in self.friction]
 
     def memory_estimate(self, lx: float | None = None) -> tuple[float, float]:
         """(bytes of the largest task, bytes of the analysis), estimated from the sizes and
@@ -216,6 +251,7 @@ class StudyConfig:
     @classmethod
     def from_dict(cls, d: dict) -> StudyConfig:
         names = {f.name for f in dataclasses.fields(cls)}
+        d = _legacy_friction(d)
         unknown = set(d) - names
         if unknown:
             raise InputError(f"unknown study parameter(s) {sorted(unknown)}; accepted: "
@@ -262,6 +298,25 @@ class StudyConfig:
         return cls.from_dict(data)
 
 
+def _legacy_friction(d: dict) -> dict:
+    """Study files of earlier versions name one friction point by the scalars ``kt`` and
+    ``etat``: both 0 (the only accepted value then) is no friction point."""
+    if "kt" not in d and "etat" not in d:
+        return d
+    if "friction" in d:
+        raise InputError("give the friction points as friction = [[kt, etat], ...], not "
+                         "together with the scalars kt, etat")
+    d = dict(d)
+    kt, etat = d.pop("kt", 0.0), d.pop("etat", 0.0)
+    for name, v in (("kt", kt), ("etat", etat)):
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                and v >= 0):
+            raise InputError(f"{name} = {v!r}: must be a finite number >= 0")
+    if kt or etat:
+        d["friction"] = [[float(kt), float(etat)]]
+    return d
+
+
 def block_times(cfg: dict, k_index: int, lx: float, v_l: float, v_t: float):
     """(t_max, sample interval) of a block at wave index n: ``periods`` periods of the T
     mode (t_min <= t_max <= t_cap) sampled ``samples_per_period`` times per L period."""
@@ -301,6 +356,14 @@ PRESETS["tiny"] = _preset("tiny", 1024, 2, [0.0, 0.2, 1.0], 5, periods=6.0, t_ca
 PRESETS["small"] = _preset("small", 8192, 3, [0.0, 0.1, 0.2, 0.5, 1.0], 11, periods=6.0)
 PRESETS["medium"] = _preset("medium", 2**18, 2, PAPER_EPS, 18, t_cap=20000.0)
 PRESETS["paper"] = _preset("paper", 2**21, 2, PAPER_EPS, 24, t_cap=40000.0)
+#: Frictional disks that rotate (docs/PHYSICS.md): k_t/k_n = 0.25, 0.5, 1 at eta_t/eta_n =
+#: 0.5, and eta_t/eta_n = 0, 0.5, 1 at k_t/k_n = 0.5 (the ranges of Saitoh & Mizuno 2023 and
+#: Saitoh, Shrivastava & Luding 2018: k_t/k_n of order 1, eta_t of order eta_n), beside the
+#: frictionless reference, at a weak and a strong normal damping
+FRICTION = [[0.0, 0.0], [0.25, 0.5], [0.5, 0.5], [1.0, 0.5], [0.5, 0.0], [0.5, 1.0]]
+PRESETS["friction"] = _preset("friction", 4096, 2, [0.2, 1.0], 6, periods=6.0,
+                              friction=FRICTION, pols=["L", "T", "R"], fig1=False,
+                              integrator="verlet", steps_per_period=40.0)
 
 
 def preset(name: str) -> StudyConfig:

@@ -36,7 +36,9 @@ def _save(fig, stem: Path) -> None:
     stem.parent.mkdir(parents=True, exist_ok=True)
     try:
         for ext in ("png", "pdf"):
-            with atomic_path(stem.with_suffix(f".{ext}")) as tmp, open(tmp, "wb") as fh:
+            # the extension appended, not substituted: a stem may hold dots (eps0.2)
+            with atomic_path(stem.parent / f"{stem.name}.{ext}") as tmp, \
+                    open(tmp, "wb") as fh:
                 fig.savefig(fh, format=ext)
     finally:
         plt.close(fig)

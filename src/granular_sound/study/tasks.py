@@ -45,31 +45,12 @@ from granular_sound.study.layout import (
     packing_path,
     run_path,
 )
+from granular_sound.study.task_env import limit_threads as _limit_threads
+from granular_sound.study.task_env import no_worker_client as _no_worker_client
 from granular_sound.version import __version__
 
 
 # ------------------------------------------------------------------------------ tasks
-def _limit_threads(threads: int | None) -> None:
-    if threads:
-        import numba
-
-        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
-
-
-@contextlib.contextmanager
-def _no_worker_client():
-    """Dask's own scheduler set to "synchronous" inside a task: xarray asks dask which
-    scheduler runs (for its file locks), and on a worker that question alone creates a
-    client of the cluster, which then fails noisily when the cluster is shut down (Ctrl-C)."""
-    try:
-        import dask
-    except ImportError:  # pragma: no cover - dask is a dependency
-        yield
-        return
-    with dask.config.set(scheduler="synchronous"):
-        yield
-
-
 def task_pack(cfg: dict, s: int, out: str, threads: int | None = None) -> str:
     """Make and save sample ``s`` (skipped if its file exists), by ``cfg["minimizer"]``."""
     if Path(out).exists():
@@ -207,7 +188,7 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
         dt = float(cfg["dt"])
     else:
         dt = accurate_verlet_timestep(stability_limit(LAMBDA_BOUND, eps * LAMBDA_BOUND),
-                                      omega_l)
+                                      omega_l, cfg.get("steps_per_period", 120.0))
     every = max(1, int(round(sample_dt / dt)))
     dt_cn = accurate_timestep(omega_l, STEPS_PER_PERIOD)
     choice = cfg.get("integrator", "verlet")
@@ -260,21 +241,29 @@ def task_list(cfg: StudyConfig, root: Path, costs=None) -> list[tuple]:
     """Every task of the study as (key, function, args, dependency keys). An argument that
     is a dependency key, or a list of them, is replaced by those tasks' results. ``costs``
     (the study's cost model, or None) goes to every simulate task."""
+    from granular_sound.study.friction_tasks import friction_task_list
+
     c = cfg.to_dict()
+    # the frictionless blocks run L and T; a friction study runs them only for its
+    # reference point [0, 0]
+    c["pols"] = [p for p in cfg.pols if p != "R"]
+    frictionless = not cfg.friction or (0.0, 0.0) in cfg.friction_points()
     tasks = []
     mkeys = [f"moduli-{s}" for s in range(cfg.samples)]
     for s in range(cfg.samples):
         tasks.append((f"pack-{s}", task_pack, (c, s, str(packing_path(root, s))), ()))
-        tasks.append((mkeys[s], task_moduli, (f"pack-{s}", str(moduli_path(root, s))),
-                      (f"pack-{s}",)))
-    for s in range(cfg.samples):
+        if frictionless:
+            tasks.append((mkeys[s], task_moduli, (f"pack-{s}", str(moduli_path(root, s))),
+                          (f"pack-{s}",)))
+    for s in range(cfg.samples if frictionless and c["pols"] else 0):
         for eps in cfg.eps:
             for k in cfg.k_indices:
                 tasks.append((f"sim-{s}-{eps:g}-{k}", task_simulate,
                               (f"pack-{s}", mkeys, eps, k, c, costs,
                                str(run_path(root, s, eps, k))),
                               (f"pack-{s}", *mkeys)))
-    if cfg.fig1:
+    tasks += friction_task_list(cfg, root)
+    if cfg.fig1 and not cfg.friction:  # a friction study's report has no Fig. 1
         tasks.append(("fig1", task_fig1, (c, str(fig1_path(root))), ()))
     return tasks
 
@@ -293,6 +282,7 @@ def _resolve(args: tuple, deps: tuple, done: dict) -> tuple:
 def _output_of(task: tuple) -> str:
     key, fn, args, _ = task
     return args[-1] if fn is not task_moduli else args[1]
+
 
 
 def _prepare_root(cfg: StudyConfig, root: Path, overwrite: bool) -> None:
@@ -519,6 +509,7 @@ def reproduce(cfg: StudyConfig, root: str | Path, scheduler: str | None = None,
     folder's ``costs.json``, measured on this machine and written there on the first run
     (``study.costs.study_costs``) and read back on every resume."""
     from granular_sound.study.costs import study_costs
+    from granular_sound.study.friction_report import write_friction_outputs
     from granular_sound.study.report import write_outputs
 
     cfg.validate()
@@ -539,7 +530,10 @@ def reproduce(cfg: StudyConfig, root: str | Path, scheduler: str | None = None,
         results = run_tasks(cfg, root, scheduler, workers, progress, echo, scheduler_timeout,
                             costs)
         t_tasks = time.perf_counter() - t0
-        summary = write_outputs(cfg, root, results, echo)
+        if cfg.friction:  # the friction points' analyses, figures and report
+            summary = write_friction_outputs(cfg, root, echo)
+        else:
+            summary = write_outputs(cfg, root, results, echo)
         summary["wall_time_tasks"] = t_tasks
         summary["wall_time"] = time.perf_counter() - t0
         with atomic_path(root / "summary.json") as tmp:
