@@ -369,3 +369,56 @@ def test_interrupted_run_resumes_bit_for_bit_with_snapshots(packing256, tmp_path
         simulate_frictional(p, st, 0.3, modes, 8.0, 2 * KT, ETAT, out=out, resume=True, **kw)
     again = simulate_frictional(p, st, 0.3, modes, 8.0, KT, ETAT, out=out, resume=True, **kw)
     np.testing.assert_array_equal(again.u_r_real.values, ref.u_r_real.values)
+
+
+# ------------------------------------------------- the one-pass step against the two-pass one
+def _run_integrator(cls, rop, r0, k, pols, eps, chunks, every, snap_at):
+    from granular_sound.dynamics.rotations import rotational_initial_velocities
+
+    integ = cls(rop, r0, eps, 0.5, 0.5, 0.05, k, False)
+    state, rec0 = integ.start(rotational_initial_velocities(r0, k, pols, AMP))
+    recs, snaps = [rec0[None]], []
+    for n in chunks:
+        step = state.step
+        r, first, snap = integ.advance(state, n, every, snap_at(step))
+        assert first == step // every + 1 and len(r) == (step + n) // every - step // every
+        recs.append(r)
+        snaps.append(snap)
+    return np.concatenate(recs), state, snaps
+
+
+@pytest.mark.parametrize("eps", [0.0, 0.3])
+@pytest.mark.parametrize("nb", [1, 3, 5])
+def test_one_pass_step_is_the_two_pass_step(packing256, eps, nb):
+    # the fused kernel (one pass over the rows per step, records reduced per chunk) against
+    # the former two-pass form (doubled force block, then the row-local update, records on
+    # the host): the same state bit for bit, the records to rounding; nb = 5 runs a group
+    # of four lanes and a single one
+    from granular_sound.dynamics.rotations import (
+        FrictionalIntegrator,
+        _TwoPassIntegrator,
+        _wave_vectors,
+    )
+
+    p, st = packing256
+    rop = build_rotational_operator(p, st, reorder=True)
+    r0 = p.positions[rop.op.active]
+    spec = [(1, "L", "x"), (2, "T", "y"), (1, "R", "y"), (1, "T", "x"), (2, "R", "x")][:nb]
+    modes = as_rotational_modes(spec)
+    k = _wave_vectors(p.box, modes)
+    pols = [m.pol for m in modes]
+    chunks = (7, 13, 20, 1, 39)  # cut anywhere: records inside and at the chunk ends
+    runs = [_run_integrator(cls, rop, r0, k, pols, eps, chunks, 4, lambda s: s + 3)
+            for cls in (_TwoPassIntegrator, FrictionalIntegrator)]
+    (ra, sa, na), (rb, sb, nb_) = runs
+    assert ra.shape == rb.shape == (21, 10, nb)
+    scale = np.abs(ra).max(axis=0, keepdims=True)
+    assert np.all(np.abs(ra - rb) <= 1e-12 * scale)
+    for name in ("q", "vp", "w", "diss", "pow_prev"):
+        np.testing.assert_array_equal(getattr(sa, name), getattr(sb, name), err_msg=name)
+    assert sa.step == sb.step == sum(chunks)
+    assert [x is None for x in na] == [x is None for x in nb_]
+    for x, y in zip(na, nb_, strict=True):
+        if x is not None:
+            np.testing.assert_array_equal(x[0], y[0])
+            np.testing.assert_array_equal(x[1], y[1])

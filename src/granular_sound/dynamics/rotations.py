@@ -40,11 +40,16 @@ conserves E~ = v.M v/2 + q.D q/2 - dt^2/8 |D q|^2_M (``shadow_energy``) exactly,
 eps > 0 E(0) - E(t) = W(t) + O(dt^2), each mode of the discrete record obeys the scalar
 map of ``dynamics.schemes`` (the analysis maps fitted poles back exactly), and it is stable
 for dt below ``simulation.stability_limit`` of (lambda_max, beta_max), the largest
-eigenvalues of the two mass-weighted matrices (Lanczos, 40 products). One pass over the
-contacts per step gives -D q and -B vp together: the block is doubled, (q, 0) in its first
-nb columns and (0, vp) in its last nb (undamped runs use nb columns); one row-local pass
-(``_update``) then advances the state. Sums over disks run over fixed chunks in chunk
-order, so a run does not depend on the thread count.
+eigenvalues of the two mass-weighted matrices (Lanczos, 40 products). Each step is ONE
+parallel pass over fixed chunks of rows (``_fr_steps``, many steps per numba call, the
+state in ping-pong buffers as in ``kernels.vv_steps``): for row i the force -D q - B vp from
+its neighbours' q and vp (two accumulators, the arithmetic of
+``operators.frictional._frictional_chunk``; blocks in groups of four lanes side by side)
+and at once the half-step update of row i into the other buffers. The power vp.B vp and the
+record sums are reduced per chunk and added in chunk order, so a run does not depend on the
+thread count nor on how its steps are cut into calls. ``_TwoPassIntegrator`` keeps the
+former form (a contact pass on a doubled block (q, 0 | 0, vp), then a row-local update,
+records on the host): the same states bit for bit, the records to ~1e-15 (tested).
 
 Backends (``simulate_frictional(..., backend=...)``, ``BACKENDS``): "numba" (the default;
 ``FrictionalIntegrator``, the CPU kernels above) and "jax" (``rotations_jax``,
@@ -76,6 +81,7 @@ checkpoints, resume, progress and snapshots come from the driver every integrato
 from __future__ import annotations
 
 import json
+import math
 import numbers
 import os
 from collections.abc import Callable, Iterable, Sequence
@@ -85,6 +91,7 @@ import numpy as np
 import xarray as xr
 from numba import njit, prange
 
+from granular_sound.accel.flags import slp_vectorize
 from granular_sound.dynamics import kernels
 from granular_sound.dynamics.backends import get_backend
 from granular_sound.dynamics.driver import RunBuffers, drive
@@ -333,8 +340,12 @@ def _update(fx, inv_mass, h, nb, damped, record, qx, vx, w, v_out, pw_part):
             _update_chunk(c, fx, inv_mass, h, nb, damped, record, qx, vx, w, v_out, pw_part)
 
 
-class FrictionalIntegrator(FrictionalBase):
-    """The scheme of the module docstring for a block of initial velocities [n, 3, nb], on
+class _TwoPassIntegrator(FrictionalBase):
+    """The reference two-pass form of ``FrictionalIntegrator`` (kept for the tests): per
+    step a Python loop of two numba calls, the contact pass on the doubled block
+    (``frictional_force_block``) and the row-local ``_update``; records on the host.
+
+    The scheme of the module docstring for a block of initial velocities [n, 3, nb], on
     the CPU (numba kernels; ``rotations_jax.JaxFrictionalIntegrator`` is the JAX one).
 
     ``rop``: the rotational operator (disks in its order); ``positions`` [n, 2] r_i(0);
@@ -433,6 +444,428 @@ class FrictionalIntegrator(FrictionalBase):
             state.step = p
         out = np.array(recs) if recs else np.zeros((0, N_REC_FIELDS, self.nb))
         return out, first, snap
+
+
+# ------------------------------------------------------------- the one-pass step kernels
+# Fields of the sums of a record step (``_fr_steps``, ``sums[r, field, b]``): the Fourier
+# sums of the three velocity components (real, imaginary), sum m v.v, sum q.(-D q),
+# |F|^2_M; then the dissipated work W_p.
+_S_UXR, _S_UXI, _S_UYR, _S_UYI, _S_URR, _S_URI, _S_KE, _S_PE, _S_F2, _S_W = range(10)
+N_SUM_FIELDS = 10
+
+
+@njit(inline="always", fastmath=False)
+def _fr_lane(i, b, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat, q, vp, damped):
+    """-D q and -B vp of row i, lane b, in scalars: (fdx, fdy, tdd, fbx, fby, tbb).
+
+    The arithmetic of ``operators.frictional._frictional_chunk`` term by term on the
+    columns (q, 0) and (0, vp) of its doubled block, less the terms that are exact zeros
+    there, so each part is bitwise that column of the doubled pass. ``damped``: a literal
+    (undamped, vp is not read)."""
+    x0 = q[i, 0, b]
+    y0 = q[i, 1, b]
+    o0 = q[i, 2, b]
+    fdx = 0.0
+    fdy = 0.0
+    tdd = 0.0
+    fbx = 0.0
+    fby = 0.0
+    tbb = 0.0
+    u0 = vp[i, 0, b] if damped else 0.0
+    v0 = vp[i, 1, b] if damped else 0.0
+    w0 = vp[i, 2, b] if damped else 0.0
+    bu = np.uint64(b)  # unsigned indices: no wraparound selects in the contact loop
+    for p in range(np.uint64(offsets[i]), np.uint64(offsets[i + 1])):
+        j = np.uint32(neighbors[p])
+        ex = nx[p]
+        ey = ny[p]
+        l1 = li[p]
+        l2 = lj[p]
+        # normal spring and the geometric term
+        dqx = x0 - q[j, 0, bu]
+        dqy = y0 - q[j, 1, bu]
+        sn = ex * dqx + ey * dqy
+        tdq = ex * dqy - ey * dqx
+        at = a[p] * tdq
+        # tangential spring on delta_t = t.u_ij - (l_i th_i + l_j th_j)
+        ft = kt * (tdq - (l1 * o0 + l2 * q[j, 2, bu]))
+        st = ft - at
+        fdx -= sn * ex - st * ey
+        fdy -= sn * ey + st * ex
+        tdd += ft * l1
+        if damped:  # normal and tangential dashpots on the predicted velocity
+            dvx = u0 - vp[j, 0, bu]
+            dvy = v0 - vp[j, 1, bu]
+            snb = eta * (dvx * ex + dvy * ey)
+            ftb = etat * ((ex * dvy - ey * dvx) - (l1 * w0 + l2 * vp[j, 2, bu]))
+            fbx -= snb * ex - ftb * ey
+            fby -= snb * ey + ftb * ex
+            tbb += ftb * l1
+    return fdx, fdy, tdd, fbx, fby, tbb
+
+
+def _group_source(width: int, damped: bool) -> str:
+    """Source of ``_fr_group{width}_{d|u}``: ``_fr_lane`` for ``width`` lanes side by side
+    in scalars (the contact data read once for all of them, SLP-vectorisable), the forces
+    written to out[0:6, b0 + k]."""
+    name = f"_fr_group{width}_{'d' if damped else 'u'}"
+    ks = range(width)
+    L = [f"def {name}(i0, b0, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat, q, vp, out):",
+         "    i = np.uint64(i0)"]  # unsigned indices: no wraparound selects in the loop
+    L += [f"    B{k} = np.uint64(b0 + {k})" for k in ks]
+    for k in ks:
+        L += [f"    x{k} = q[i, 0, B{k}]", f"    y{k} = q[i, 1, B{k}]",
+              f"    o{k} = q[i, 2, B{k}]"]
+        for f in ("fdx", "fdy", "tdd") + (("fbx", "fby", "tbb") if damped else ()):
+            L.append(f"    {f}{k} = 0.0")
+        if damped:
+            L += [f"    u{k} = vp[i, 0, B{k}]", f"    v{k} = vp[i, 1, B{k}]",
+                  f"    w{k} = vp[i, 2, B{k}]"]
+    L += ["    for p in range(np.uint64(offsets[i0]), np.uint64(offsets[i0 + 1])):",
+          "        j = np.uint32(neighbors[p])",
+          "        ex = nx[p]", "        ey = ny[p]", "        l1 = li[p]", "        l2 = lj[p]",
+          "        ap = a[p]"]
+    for k in ks:
+        L += [f"        dqx{k} = x{k} - q[j, 0, B{k}]",
+              f"        dqy{k} = y{k} - q[j, 1, B{k}]",
+              f"        sn{k} = ex * dqx{k} + ey * dqy{k}",
+              f"        tdq{k} = ex * dqy{k} - ey * dqx{k}",
+              f"        at{k} = ap * tdq{k}",
+              f"        ft{k} = kt * (tdq{k} - (l1 * o{k} + l2 * q[j, 2, B{k}]))",
+              f"        st{k} = ft{k} - at{k}",
+              f"        fdx{k} -= sn{k} * ex - st{k} * ey",
+              f"        fdy{k} -= sn{k} * ey + st{k} * ex",
+              f"        tdd{k} += ft{k} * l1"]
+        if damped:
+            L += [f"        dvx{k} = u{k} - vp[j, 0, B{k}]",
+                  f"        dvy{k} = v{k} - vp[j, 1, B{k}]",
+                  f"        snb{k} = eta * (dvx{k} * ex + dvy{k} * ey)",
+                  f"        ftb{k} = etat * ((ex * dvy{k} - ey * dvx{k})"
+                  f" - (l1 * w{k} + l2 * vp[j, 2, B{k}]))",
+                  f"        fbx{k} -= snb{k} * ex - ftb{k} * ey",
+                  f"        fby{k} -= snb{k} * ey + ftb{k} * ex",
+                  f"        tbb{k} += ftb{k} * l1"]
+    for k in ks:
+        for r, f in enumerate(("fdx", "fdy", "tdd", "fbx", "fby", "tbb")):
+            val = f"{f}{k}" if (damped or r < 3) else "0.0"
+            L.append(f"    out[{r}, B{k}] = {val}")
+    return "\n".join(L) + "\n"
+
+
+def _make_group(width: int, damped: bool):
+    name = f"_fr_group{width}_{'d' if damped else 'u'}"
+    space: dict = {"np": np}
+    exec(compile(_group_source(width, damped), f"<rotations {name}>", "exec"), space)
+    return njit(inline="always", fastmath=False)(space[name])
+
+
+GROUP = 4
+"""Lanes of a block evaluated side by side (``_fr_group4_*``; the rest one by one)."""
+_fr_group4_d = _make_group(GROUP, True)
+_fr_group4_u = _make_group(GROUP, False)
+
+
+@njit(inline="always", fastmath=False)
+def _fr_dof(i, d, b, fd, fb, mi, h, hh, q, qn, vpn, w, damped):
+    """The update of ``_update_chunk`` for one component: a_p = mi (fd + fb),
+    w += h a_p, qn = q + h w, vpn = w + h/2 a_p; returns (q_p, v_p = w_old + h/2 a_p)."""
+    acc = mi * (fd + fb)
+    wo = w[i, d, b]
+    qo = q[i, d, b]
+    wn = wo + h * acc
+    w[i, d, b] = wn
+    qn[i, d, b] = qo + h * wn
+    if damped:
+        vpn[i, d, b] = wn + hh * acc
+    return qo, wo + hh * acc
+
+
+@njit(inline="always", fastmath=False)
+def _fr_chunk(c, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat, mass, inv_mass, h, q,
+              qn, vp, vpn, w, part, damped, rec, snap, r0, kx, ky, fixed, snap_q, snap_v):
+    """One step of the rows of chunk c (``_fr_steps``): for each row and lane its force
+    (``_fr_lane``) and at once its update (``_fr_dof``), the power vp_p.B vp_p into
+    ``part[c, 0]``, on a record step the record sums into ``part[c, 1 + _S_*]``, on the
+    snapshot step (q_p, v_p) into (snap_q, snap_v). ``damped`` a literal."""
+    n = q.shape[0]
+    nb = q.shape[2]
+    hh = 0.5 * h
+    for b in range(nb):
+        part[c, 0, b] = 0.0
+    if rec:
+        for f in range(1, N_SUM_FIELDS):
+            for b in range(nb):
+                part[c, f, b] = 0.0
+    fo = np.empty((6, nb))  # forces of the lanes of a row done in groups
+    for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        m0 = inv_mass[i, 0]
+        m1 = inv_mass[i, 1]
+        m2 = inv_mass[i, 2]
+        n4 = nb - nb % GROUP
+        for b in range(0, n4, GROUP):
+            if damped:
+                _fr_group4_d(i, b, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat, q, vp,
+                             fo)
+            else:
+                _fr_group4_u(i, b, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat, q, vp,
+                             fo)
+        for b in range(nb):
+            if b >= n4:
+                fdx, fdy, tdd, fbx, fby, tbb = _fr_lane(i, b, offsets, neighbors, nx, ny, a,
+                                                        li, lj, kt, eta, etat, q, vp, damped)
+            else:
+                fdx = fo[0, b]
+                fdy = fo[1, b]
+                tdd = fo[2, b]
+                fbx = fo[3, b]
+                fby = fo[4, b]
+                tbb = fo[5, b]
+            if damped:  # in the order of _update_chunk: x, y, theta
+                part[c, 0, b] -= vp[i, 0, b] * fbx
+                part[c, 0, b] -= vp[i, 1, b] * fby
+                part[c, 0, b] -= vp[i, 2, b] * tbb
+            qx, vx = _fr_dof(i, 0, b, fdx, fbx, m0, h, hh, q, qn, vpn, w, damped)
+            qy, vy = _fr_dof(i, 1, b, fdy, fby, m1, h, hh, q, qn, vpn, w, damped)
+            qo, vo = _fr_dof(i, 2, b, tdd, tbb, m2, h, hh, q, qn, vpn, w, damped)
+            if snap:
+                snap_q[i, 0, b] = qx
+                snap_q[i, 1, b] = qy
+                snap_q[i, 2, b] = qo
+                snap_v[i, 0, b] = vx
+                snap_v[i, 1, b] = vy
+                snap_v[i, 2, b] = vo
+            if rec:
+                rx = r0[i, 0]
+                ry = r0[i, 1]
+                if not fixed:
+                    rx += qx
+                    ry += qy
+                ph = kx[b] * rx + ky[b] * ry
+                cs = math.cos(ph)
+                sn = math.sin(ph)
+                part[c, 1 + _S_UXR, b] += vx * cs
+                part[c, 1 + _S_UXI, b] -= vx * sn
+                part[c, 1 + _S_UYR, b] += vy * cs
+                part[c, 1 + _S_UYI, b] -= vy * sn
+                part[c, 1 + _S_URR, b] += vo * cs
+                part[c, 1 + _S_URI, b] -= vo * sn
+                part[c, 1 + _S_KE, b] += ((mass[i, 0] * vx) * vx + (mass[i, 1] * vy) * vy
+                                          + (mass[i, 2] * vo) * vo)
+                part[c, 1 + _S_PE, b] += qx * fdx + qy * fdy + qo * tdd
+                gx = fdx + fbx
+                gy = fdy + fby
+                go = tdd + tbb
+                part[c, 1 + _S_F2, b] += (m0 * gx) * gx + (m1 * gy) * gy + (m2 * go) * go
+
+
+@njit(inline="always", fastmath=False)
+def _fr_loop(parallel, nchunk, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat, mass,
+             inv_mass, h, q, qn, vp, vpn, w, part, damped, rec, snap, r0, kx, ky, fixed,
+             snap_q, snap_v):
+    if parallel:
+        for c in prange(nchunk):
+            _fr_chunk(c, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat, mass, inv_mass,
+                      h, q, qn, vp, vpn, w, part, damped, rec, snap, r0, kx, ky, fixed,
+                      snap_q, snap_v)
+    else:
+        for c in range(nchunk):
+            _fr_chunk(c, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat, mass, inv_mass,
+                      h, q, qn, vp, vpn, w, part, damped, rec, snap, r0, kx, ky, fixed,
+                      snap_q, snap_v)
+
+
+@njit(parallel=True, cache=True, fastmath=False)
+def _fr_steps(offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat, damped, mass, inv_mass, h,
+              step0, n_steps, sample_every, rec_offset, r0, kx, ky, fixed, qa, qb, pa, pb, w,
+              diss, pow_prev, sums, part, snap_step, snap_q, snap_v):
+    """Advance M q'' = -D q - B q' with rotations by ``n_steps`` steps of size ``h``, each
+    ONE pass over fixed chunks of rows (``_fr_chunk``): a row's force -D q_p - B vp_p from
+    its neighbours in the current buffers and at once its half-step update (module
+    docstring) into the other ones, ping-pong as in ``kernels._vv_steps``.
+
+    On entry step ``step0`` is done and (qa, pa, w) hold (q_p, vp_p, w_{p-1/2}),
+    p = step0 + 1; (qb, pb) are spare; on exit the state is in (qa, pa) if ``n_steps`` is
+    even, else in (qb, pb). All state arrays [n, 3, nb]; not ``damped``: pa, pb are neither
+    read nor written. ``mass``, ``inv_mass`` [n, 3]. ``diss``, ``pow_prev`` [nb] carry the
+    dissipated work (trapezoid of the power vp.B vp) between calls. A step p with
+    p % sample_every == 0 writes the sums of ``_S_*`` to ``sums[p // sample_every -
+    rec_offset, :, b]`` (phases k_b . (r0 + q_p), or k_b . r0 if ``fixed``; the host turns
+    them into a record); step ``snap_step`` writes (q_p, v_p) to (snap_q, snap_v). ``part``
+    [n_chunks, 1 + N_SUM_FIELDS, nb]: per-chunk sums, added in chunk order, so the results
+    do not depend on the thread count nor on how the steps are cut into calls.
+    """
+    n = qa.shape[0]
+    nb = qa.shape[2]
+    nchunk = (n + CHUNK - 1) // CHUNK
+    parallel = nchunk >= PARALLEL_MIN_CHUNKS
+    hh = 0.5 * h
+    for s in range(n_steps):
+        p = step0 + s + 1
+        if s % 2 == 0:
+            q, qn, vp, vpn = qa, qb, pa, pb
+        else:
+            q, qn, vp, vpn = qb, qa, pb, pa
+        rec = p % sample_every == 0
+        snap = p == snap_step
+        # lean steps in loops of their own (see kernels._vv_steps)
+        if rec or snap:
+            if damped:
+                _fr_loop(parallel, nchunk, offsets, neighbors, nx, ny, a, li, lj, kt, eta,
+                         etat, mass, inv_mass, h, q, qn, vp, vpn, w, part, True, rec, snap, r0,
+                         kx, ky, fixed, snap_q, snap_v)
+            else:
+                _fr_loop(parallel, nchunk, offsets, neighbors, nx, ny, a, li, lj, kt, eta,
+                         etat, mass, inv_mass, h, q, qn, vp, vpn, w, part, False, rec, snap,
+                         r0, kx, ky, fixed, snap_q, snap_v)
+        elif damped:
+            _fr_loop(parallel, nchunk, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat,
+                     mass, inv_mass, h, q, qn, vp, vpn, w, part, True, False, False, r0, kx,
+                     ky, fixed, snap_q, snap_v)
+        else:
+            _fr_loop(parallel, nchunk, offsets, neighbors, nx, ny, a, li, lj, kt, eta, etat,
+                     mass, inv_mass, h, q, qn, vp, vpn, w, part, False, False, False, r0, kx,
+                     ky, fixed, snap_q, snap_v)
+        if damped:
+            for b in range(nb):
+                pw = 0.0
+                for c in range(nchunk):
+                    pw += part[c, 0, b]
+                diss[b] += hh * (pow_prev[b] + pw)
+                pow_prev[b] = pw
+        if rec:
+            r = p // sample_every - rec_offset
+            for f in range(N_SUM_FIELDS - 1):
+                for b in range(nb):
+                    acc = 0.0
+                    for c in range(nchunk):
+                        acc += part[c, 1 + f, b]
+                    sums[r, f, b] = acc
+            for b in range(nb):
+                sums[r, _S_W, b] = diss[b]
+
+
+class FrictionalIntegrator(FrictionalBase):
+    """The scheme of the module docstring for a block of initial velocities [n, 3, nb], on
+    the CPU (numba kernels; ``rotations_jax.JaxFrictionalIntegrator`` is the JAX one).
+
+    ``rop``: the rotational operator (disks in its order); ``positions`` [n, 2] r_i(0);
+    ``eps`` = eta_n, ``kt`` = k_t / k_n, ``etat`` = eta_t / eta_n; ``k`` [nb, 2] the wave
+    vector of each column's Fourier record. ``start(v0)`` returns the state after step 0
+    and the record of t = 0; ``advance(state, n_steps, sample_every)`` runs n_steps steps
+    in one numba call (``_fr_steps``: one pass over the rows per step, records reduced per
+    chunk in the kernel) and returns (records [n_rec, N_REC_FIELDS, nb] of the sampled
+    steps, index of the first). The state's q and vp are this integrator's ping-pong
+    buffers; a state from elsewhere (a checkpoint, ``restore``) is copied into them.
+    ``_TwoPassIntegrator`` is the former two-pass form (the same records to ~1e-15).
+    """
+
+    def __init__(self, rop: RotationalOperator, positions: np.ndarray, eps: float, kt: float,
+                 etat: float, dt: float, k: np.ndarray, fixed_positions: bool = False):
+        super().__init__(rop, positions, eps, kt, etat, dt, k, fixed_positions)
+        n, nb = rop.n, self.nb
+        self.mass2 = np.ascontiguousarray(self.mass[:, :, 0])
+        self.inv_mass2 = np.ascontiguousarray(self.inv_mass[:, :, 0])
+        self.part = np.zeros(((n + CHUNK - 1) // CHUNK, 1 + N_SUM_FIELDS, nb))
+        self._q = [np.zeros((n, 3, nb)), np.zeros((n, 3, nb))]
+        if self.damped:
+            self._p = [np.zeros((n, 3, nb)), np.zeros((n, 3, nb))]
+        else:  # never read nor written; the state's vp stays zero
+            zero = np.zeros((n, 3, nb))
+            self._p = [zero, zero]
+        self._kx = np.ascontiguousarray(self.k[:, 0])
+        self._ky = np.ascontiguousarray(self.k[:, 1])
+        self._no_snap = np.zeros((0, 3, nb))
+
+    def start(self, v0: np.ndarray) -> tuple[RotationalState, np.ndarray]:
+        v0 = self._check_start(v0)
+        nb, h = self.nb, self.dt
+        q, vp = self._q[0], self._p[0]
+        pow0 = np.zeros(nb)
+        a0 = np.zeros_like(v0)
+        if self.damped:
+            fb = _apply(self.rop, 0.0, self.eps, self.eta_t, np.zeros_like(v0), v0)
+            a0 = self.inv_mass * fb
+            pow0 = -np.einsum("icb,icb->b", v0, fb)
+        zero = np.zeros_like(v0)
+        rec0 = self.record(zero, v0, zero, zero)  # q = 0: D q = 0, force_squared 0 as recorded
+        w = v0 + 0.5 * h * a0
+        q[...] = h * w
+        if self.damped:
+            vp[...] = v0 + h * a0
+        return RotationalState(0, q, vp, w, np.zeros(nb), pow0), rec0
+
+    def restore(self, step: int, q, vp, w, diss, pow_prev) -> RotationalState:
+        """The state of a checkpoint (``RotationalState`` fields), written into this
+        integrator's buffers."""
+        qv, vpv = self._q[0], self._p[0]
+        qv[...] = q
+        if self.damped:
+            vpv[...] = vp
+        return RotationalState(int(step), qv, vpv, np.array(w, dtype=np.float64),
+                               np.array(diss, dtype=np.float64),
+                               np.array(pow_prev, dtype=np.float64))
+
+    def _records(self, sums: np.ndarray) -> np.ndarray:
+        """Records [n_rec, N_REC_FIELDS, nb] from the kernel's sums (``_S_*``), the fields
+        of ``FrictionalBase.record``."""
+        out = np.zeros((len(sums), N_REC_FIELDS, self.nb))
+        khx, khy = self.khat[:, 0], self.khat[:, 1]
+        uxr, uxi = sums[:, _S_UXR], sums[:, _S_UXI]
+        uyr, uyi = sums[:, _S_UYR], sums[:, _S_UYI]
+        out[:, kernels.REC_UL_RE] = uxr * khx + uyr * khy
+        out[:, kernels.REC_UL_IM] = uxi * khx + uyi * khy
+        out[:, kernels.REC_UT_RE] = -uxr * khy + uyr * khx
+        out[:, kernels.REC_UT_IM] = -uxi * khy + uyi * khx
+        out[:, REC_UR_RE] = sums[:, _S_URR]
+        out[:, REC_UR_IM] = sums[:, _S_URI]
+        out[:, kernels.REC_KE] = 0.5 * sums[:, _S_KE]
+        out[:, kernels.REC_PE] = -0.5 * sums[:, _S_PE]
+        out[:, kernels.REC_F2] = sums[:, _S_F2]
+        out[:, kernels.REC_W] = sums[:, _S_W]
+        return out
+
+    def advance(self, state: RotationalState, n_steps: int, sample_every: int,
+                snap_step: int = -1) -> tuple[np.ndarray, int, tuple | None]:
+        """Run ``n_steps`` steps; returns (records [n_rec, N_REC_FIELDS, nb] of the sampled
+        steps in (step, step + n_steps], index of the first of them, (q_p, v_p) [n, 3, nb]
+        at ``snap_step`` or None), the protocol of ``driver.drive``."""
+        n_steps, sample_every = int(n_steps), int(sample_every)
+        n, nb = self.rop.n, self.nb
+        qa, qb = self._q
+        pa, pb = self._p
+        if state.q is not qa:
+            qa[...] = state.q
+            state.q = qa
+        if self.damped and state.vp is not pa:
+            pa[...] = state.vp
+            state.vp = pa
+        for name in ("w", "diss", "pow_prev"):
+            x = getattr(state, name)
+            if not (isinstance(x, np.ndarray) and x.dtype == np.float64
+                    and x.flags.c_contiguous and x.flags.writeable):
+                setattr(state, name, np.array(x, dtype=np.float64))
+        first = state.step // sample_every + 1
+        n_rec = max(0, (state.step + n_steps) // sample_every - first + 1)
+        sums = np.zeros((n_rec, N_SUM_FIELDS, nb))
+        snapping = state.step < snap_step <= state.step + n_steps
+        snap_q = np.empty((n, 3, nb)) if snapping else self._no_snap
+        snap_v = np.empty((n, 3, nb)) if snapping else self._no_snap
+        op = self.rop.op
+        with slp_vectorize():
+            _fr_steps(op.offsets, op.neighbors, op.nx, op.ny, op.a, self.rop.lever_i,
+                      self.rop.lever_j, self.kt, self.eps, self.eta_t, self.damped, self.mass2,
+                      self.inv_mass2, self.dt, int(state.step), n_steps, sample_every, first,
+                      self.r0, self._kx, self._ky, self.fixed, qa, qb, pa, pb, state.w,
+                      state.diss, state.pow_prev, sums, self.part,
+                      int(snap_step) if snapping else -1, snap_q, snap_v)
+        if n_steps % 2:
+            self._q = [qb, qa]
+            self._p = [pb, pa]
+            state.q = qb
+            if self.damped:
+                state.vp = pb
+        state.step += n_steps
+        return self._records(sums), first, ((snap_q, snap_v) if snapping else None)
 
 
 # ------------------------------------------------------------------------------ driver
