@@ -25,7 +25,7 @@ step count is calibrated as in ``probes.best_seconds_per_step`` (n doubles from 
 one call takes min_time / repeats), then A B A B ... ``--repeats`` rounds; the best per
 step is kept. By default the bare step is timed, no record step, as bench_dynamics does
 (``sample_every`` beyond the run); ``--record-every M`` times the steps with a record every
-M steps as a run takes them (the frictional records are formed on the host).
+M steps as a run takes them.
 
 Floor (bench_dynamics' ``step_bytes`` model, extended to 3 dof): contact data read once
 plus the state read and written once, write-allocate and neighbour gathers not counted.
@@ -34,12 +34,7 @@ per disk undamped, 96 nb B damped). Frictional: the full contact list with the t
 arms (no half list exists for it: 16 B more per directed contact) + one inverse moment of
 inertia per disk (8 B) + 96 nb B per disk undamped (q, w in and out, 3 components), 144 nb
 B damped (and vp). "x floor" is the time over bytes / triad of the same run (DRAM arrays);
-below 2^18 the state lives partly in cache, so the floor is only indicative there. The
-column "as written" counts what the frictional step as implemented moves under the same
-rules: a contact pass that reads the doubled blocks (q, 0) and (0, vp) (width 2 nb damped,
-nb undamped, the velocity block read even when it is zero) and writes the force block,
-then a row-local update that reads the force block and the inverse masses [n, 3] and reads
-and writes q, w (and vp): 8 state arrays of 3 nb columns undamped, 18 damped.
+below 2^18 the state lives partly in cache, so the floor is only indicative there.
 """
 
 from __future__ import annotations
@@ -111,15 +106,6 @@ def frictional_floor_bytes(rop, nb: int, damped: bool) -> int:
     contacts = rop.op.nbytes + rop.lever_i.nbytes + rop.lever_j.nbytes
     state_arrays = 6 if damped else 4
     return contacts + 8 * rop.n + state_arrays * rop.n * 3 * nb * 8
-
-
-def frictional_written_bytes(rop, nb: int, damped: bool) -> int:
-    """What the step as implemented moves under the floor's rules (module docstring)."""
-    contacts = rop.op.nbytes + rop.lever_i.nbytes + rop.lever_j.nbytes
-    width = 2 * nb if damped else nb
-    force_pass = 3 * width  # read q block, v block; write the force block
-    update = width + 2 * width + 2 * nb + (2 * width if damped else 0)  # f; q; w; vp
-    return contacts + rop.n * 3 * 8 + (force_pass + update) * rop.n * 3 * 8
 
 
 # ------------------------------------------------------------------------------ set-up
@@ -258,17 +244,15 @@ def main(argv=None) -> int:
                                          args.dt, every, args.min_time, args.repeats)
                 b_lin = bd.step_bytes(op, half, nb, damped)
                 b_rot = frictional_floor_bytes(rop, nb, damped)
-                b_wr = frictional_written_bytes(rop, nb, damped)
                 row = dict(log2n=log2n, n=op.n, eps=eps, nb=nb, kt=args.kt, etat=args.etat,
                            dt=args.dt, record_every=args.record_every, threads=threads,
                            frictionless_s_per_step=t_lin, frictional_s_per_step=t_rot,
                            frictionless_s_per_vector=t_lin / nb,
                            frictional_s_per_vector=t_rot / nb, ratio=t_rot / t_lin,
                            floor_bytes_frictionless=b_lin, floor_bytes_frictional=b_rot,
-                           written_bytes_frictional=b_wr, floor_ratio=b_rot / b_lin,
+                           floor_ratio=b_rot / b_lin,
                            x_floor_frictionless=t_lin * tri * 1e9 / b_lin,
                            x_floor_frictional=t_rot * tri * 1e9 / b_rot,
-                           x_written_frictional=t_rot * tri * 1e9 / b_wr,
                            load_average=os.getloadavg()[0])
                 rows.append(row)
                 print(f"# 2^{log2n} eps {eps:g} nb {nb}: frictionless "
@@ -283,7 +267,7 @@ def main(argv=None) -> int:
     print()
     print(f"| N | eps | nb | frictionless ms/step | frictional ms/step | frictionless / "
           f"frictional ms per vector | frictional / frictionless per vector | floor MB/step "
-          f"frictionless / frictional (as written) | floor ratio | x floor frictionless / "
+          f"frictionless / frictional | floor ratio | x floor frictionless / "
           f"frictional | goal <= {GOAL:g}x (at 2^21) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
@@ -295,8 +279,7 @@ def main(argv=None) -> int:
               f"{r['frictionless_s_per_vector'] * 1e3:.3f} / "
               f"{r['frictional_s_per_vector'] * 1e3:.3f} | **{r['ratio']:.2f}** | "
               f"{r['floor_bytes_frictionless'] / 1e6:.2f} / "
-              f"{r['floor_bytes_frictional'] / 1e6:.2f} "
-              f"({r['written_bytes_frictional'] / 1e6:.2f}) | {r['floor_ratio']:.2f} | "
+              f"{r['floor_bytes_frictional'] / 1e6:.2f} | {r['floor_ratio']:.2f} | "
               f"{r['x_floor_frictionless']:.2f} / {r['x_floor_frictional']:.2f} | {ok} |")
     print(f"# JSON: {args.out}; load average at the end {info['load_average_end']:.2f}")
     return 0
