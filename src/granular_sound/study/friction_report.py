@@ -62,6 +62,13 @@ def _fits(ds, eps: float, pol: str):
             get("fit_omega_err"), get("fit_gamma_err"), ok, get("ir_ratio"))
 
 
+def _reason(ds, eps: float, pol: str, ik: int = 0) -> str:
+    """The analysis' reason why the fit of (eps, pol) at the ik-th k is not ok."""
+    ie = int(np.argmin(np.abs(np.asarray(ds["eps"].values, dtype=float) - eps)))
+    ip = [str(p) for p in ds["pol"].values].index(pol)
+    return str(ds["fit_reason"].values[ie, ip, ik])
+
+
 def _first_ok(f):
     idx = np.flatnonzero(f[5] & np.isfinite(f[1]))
     return (int(idx[0]), int(idx[-1])) if len(idx) else (None, None)
@@ -185,7 +192,8 @@ def _rotational(points, eps_list) -> list[dict]:
                 continue
             ia, ib = _first_ok(fr)
             if ia is None:
-                rows.append({"point": p.label, "eps": eps, "fits": 0})
+                rows.append({"point": p.label, "eps": eps, "fits": 0,
+                             "reason": _reason(p.ds, eps, "R")})
                 continue
             k = fr[0]
             om, err = fr[1], fr[3]
@@ -292,7 +300,8 @@ def write_friction_report(path: Path, cfg, points, statements: dict, figures: li
           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rot:
         if not r.get("fits"):
-            L.append(f"| {r['point']} | {r['eps']:g} | 0 | | | | | | | |")
+            L.append(f"| {r['point']} | {r['eps']:g} | 0 ({r['reason']} at k_min) | | | | | | "
+                     "| |")
             continue
         L.append(f"| {r['point']} | {r['eps']:g} | {r['fits']} | {r['omega_a']:.4g} +- "
                  f"{_f(r['omega_a_err'], 2)} ({r['k_a']:.3g}) | {r['gamma_a']:.3g} | "
