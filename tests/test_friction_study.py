@@ -208,3 +208,85 @@ def test_rerun_of_a_friction_study_recomputes_nothing(small_study):
     before = run.stat().st_mtime_ns
     reproduce(cfg, root, scheduler="synchronous", progress=False, echo=lambda s: None)
     assert run.stat().st_mtime_ns == before
+
+
+# ------------------------------------------------------- the report's rules, by hand
+def _synthetic(kt, etat, omega, gamma, err=1e-3, ok=True, eps=(0.2,), pols=("L", "R", "T"),
+               k=(0.1, 0.5, 2.0)):
+    """A minimal analysis Dataset: fit_omega[pol] = omega[pol](k) for every eps."""
+    from granular_sound.study.friction_figures import FrictionPoint
+
+    ne, npol, nk = len(eps), len(pols), len(k)
+    om = np.array([[omega[p](np.asarray(k)) for p in pols]] * ne)
+    ga = np.array([[gamma[p](np.asarray(k)) for p in pols]] * ne)
+    ds = xr.Dataset(
+        {"fit_omega": (("eps", "pol", "k"), om), "fit_gamma": (("eps", "pol", "k"), ga),
+         "fit_omega_err": (("eps", "pol", "k"), np.full(om.shape, err)),
+         "fit_gamma_err": (("eps", "pol", "k"), np.full(om.shape, err)),
+         "fit_ok": (("eps", "pol", "k"), np.full(om.shape, ok)),
+         "fit_reason": (("eps", "pol", "k"), np.full(om.shape, "overdamped" if not ok else "")),
+         "ir_ratio": (("eps", "pol", "k"), np.pi * ga / om),
+         "k_ir": (("eps", "pol"), np.full((ne, npol), np.nan)),
+         "omega_ir": (("eps", "pol"), np.full((ne, npol), np.nan)),
+         "ir_bracketed": (("eps", "pol"), np.zeros((ne, npol), bool))},
+        coords={"eps": list(eps), "pol": list(pols), "k": list(k)})
+    return FrictionPoint(kt, etat, ds, {"v_l": 1.0, "v_t": 0.5, "omega_r": 3.0})
+
+
+def test_report_rules_on_synthetic_fits():
+    from granular_sound.jamming.crystal import crystal_branches
+    from granular_sound.study import friction_report as R
+
+    def lin(v):
+        return lambda k: v * k
+
+    def const(c):
+        return lambda k: np.full_like(k, c)
+
+    def rot(k):
+        return 3.0 - 0.5 * k  # falls by 1/3 from k = 0.1 to 2.0
+
+    base = dict(omega={"L": lin(1.0), "T": lin(0.5), "R": rot},
+                gamma={"L": const(0.01), "T": const(0.01), "R": const(0.1)})
+    a = _synthetic(0.5, 0.0, **base, err=1e-4)
+    # the same speeds within 1 %: agree; a T wave 5 % faster (18 sigma): does not
+    b = _synthetic(0.5, 1.0, omega={"L": lin(1.005), "T": lin(0.525), "R": rot},
+                   gamma=base["gamma"], err=1e-4)
+    rows = R._speed_pairs([a, b], [0.2], "etat")
+    by_pol = {r["pol"]: r for r in rows}
+    assert by_pol["L"]["agree"] and not by_pol["T"]["agree"]
+    assert abs(by_pol["T"]["dv_rel"] - 0.05) < 1e-12
+    assert abs(by_pol["T"]["sigma_rel"] - math.hypot(1e-4, 1e-4) / 0.1 / 0.5) < 1e-12
+    # optical: Omega_R(k_min) = 2.95 against Omega_T = 0.05; its change, -1/3 of ...
+    (r,) = [x for x in R._rotational([a], [0.2])]
+    assert r["optical"] and abs(r["ratio_to_t"] - 2.95 / 0.05) < 1e-9
+    assert abs(r["change"] - (2.0 / 2.95 - 1)) < 1e-12
+    cr = [crystal_branches(np.array([kk, 0.0]), 0.5)[2] for kk in (0.1, 2.0)]
+    assert abs(r["change_crystal"] - (cr[1] / cr[0] - 1)) < 1e-12
+    assert r["unlike_crystal"] == (abs(r["change"] - r["change_crystal"]) > 3 * r["change_err"])
+    # a crystal-like R branch is not "unlike the crystal"
+    c = _synthetic(0.5, 0.0, omega={"L": lin(1.0), "T": lin(0.5),
+                                    "R": lambda k: np.array([crystal_branches(
+                                        np.array([x, 0.0]), 0.5)[2] for x in k])},
+                   gamma=base["gamma"], err=1e-2)
+    assert not R._rotational([c], [0.2])[0]["unlike_crystal"]
+    # no R fit: the reason is reported; the dip depth is 1 - min v_T / v_T(0)
+    d = _synthetic(0.5, 1.0, **base, ok=False)
+    assert R._rotational([d], [0.2])[0] == {"point": d.label, "eps": 0.2, "fits": 0,
+                                            "reason": "overdamped"}
+    e = _synthetic(0.5, 0.0, omega={"L": lin(1.0), "T": lambda k: 0.5 * k * (1 - 0.04 *
+                                                                              (k > 0.3)),
+                                    "R": rot}, gamma=base["gamma"])
+    (dip,) = R._dip_depths([e], [0.2])
+    assert abs(dip["depth"] - 0.04) < 1e-12 and dip["n_modes"] == 3
+
+
+def test_dos_share_above_the_frictionless_band():
+    from granular_sound.study import friction_report as R
+
+    w = np.linspace(0.0, 4.0, 401)
+    g0 = np.where(w <= 2.0, 0.5, 0.0)  # frictionless band [0, 2]
+    g1 = np.where(w <= 3.0, 1 / 3.0, 0.0)  # a third of the modes above 2
+    rows = R._dos_rows([("frictionless", 0.0, w, g0), ("k_t", 0.5, w, g1)])
+    assert len(rows) == 1 and abs(rows[0]["band_top_frictionless"] - 2.0) < 1e-12
+    assert abs(rows[0]["share_above"] - 1 / 3) < 0.01
