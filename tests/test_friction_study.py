@@ -216,7 +216,7 @@ def _synthetic(kt, etat, omega, gamma, err=1e-3, ok=True, eps=(0.2,), pols=("L",
     """A minimal analysis Dataset: fit_omega[pol] = omega[pol](k) for every eps."""
     from granular_sound.study.friction_figures import FrictionPoint
 
-    ne, npol, nk = len(eps), len(pols), len(k)
+    ne, npol = len(eps), len(pols)
     om = np.array([[omega[p](np.asarray(k)) for p in pols]] * ne)
     ga = np.array([[gamma[p](np.asarray(k)) for p in pols]] * ne)
     ds = xr.Dataset(
