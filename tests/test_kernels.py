@@ -203,9 +203,10 @@ def test_lean_steps_bitwise_equal_to_recording_steps(packing1024, nb, eta):
 
 @pytest.mark.parametrize("eta", [0.0, 0.2])
 def test_non_temporal_one_vector_steps_bitwise_equal(eta):
-    """From ``kernels.NT_MIN_ROWS`` particles on, a lean step of one vector writes q_next
-    and vp_next with non-temporal stores (``intrinsics.store_nt2``); it must give bitwise
-    the state of recording steps, like the cached path below that size. A 512 x 1024
+    """From ``kernels.NT_MIN_ROWS`` particles on, an undamped lean step of one vector writes
+    q_next with non-temporal stores (``intrinsics.store_nt2``; damped steps store normally
+    there); either must give bitwise the state of recording steps, like the cached path
+    below that size. A 512 x 1024
     crystal (2^19 disks, in a disordered order so that rows gather far away), an odd
     number of steps (the state ends in the spare buffers)."""
     from granular_sound.dynamics.waves import mode_product

@@ -74,10 +74,12 @@ faster than no prefetch, 16-32 KB ~5 % faster than 4-8 KB for a block of eight; 
 is unchanged. The contact data are not prefetched: that makes one vector ~10 % slower."""
 
 NT_MIN_ROWS = 1 << 19
-"""From this many particles on, a one-vector lean step writes q_next and vp_next with
-non-temporal stores (no write-allocate: 32 of ~270 bytes per particle less traffic), if
-their data are 16-byte aligned. Measured at 2^21 only (BENCHMARKS.md); smaller states may
-stay in cache from step to step, where stores that bypass it could only hurt."""
+"""From this many particles on, an undamped one-vector lean step writes q_next with
+non-temporal stores (no write-allocate: 16 of ~220 bytes per particle less traffic), if its
+data are 16-byte aligned. Measured at 2^21 only (BENCHMARKS.md): 4-8 % faster undamped;
+damped (q_next and vp_next non-temporal) within noise on one machine and 4.6x slower on
+another, so damped steps store normally. Smaller states may stay in cache from step to
+step, where stores that bypass it could only hurt."""
 
 HALF_BLOCK = 1024
 """Rows per block of the half contact list of one-vector steps (``half_list``,
@@ -303,7 +305,7 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     """A step of ``_vv_chunk`` without record or snapshot, with the state of a row in
     scalars: one vector, when ``_vv_steps`` is given no half list (``_half_block`` does
     those steps otherwise), by ``_row_slots1`` (undamped) or ``_row_damped1``, with
-    non-temporal stores of q_next and vp_next from ``NT_MIN_ROWS`` rows on; a block whose
+    non-temporal stores of q_next from ``NT_MIN_ROWS`` rows on when undamped; a block whose
     size is a multiple of eight in SIMD groups of eight (``_row_lane8``), any other in
     groups of four (``_row_lane4``), then a pair (``_row_lane2``), then one
     (``_row_lane1``).
@@ -334,7 +336,7 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     rl = 2 * nb  # doubles per state row
     ahead = max(1, PREFETCH_BYTES // (8 * rl))  # rows
     if nb == 1:
-        nt = n >= NT_MIN_ROWS and _aligned16(qn) and (not damped or _aligned16(vpn))
+        nt = n >= NT_MIN_ROWS and not damped and _aligned16(qn)
         q1 = _flat(q)
         qn1 = _flat(qn)
         vp1 = _flat(vp)
@@ -559,8 +561,7 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
         snap = p == snap_step
         lean = not (rec or snap)  # the row-in-registers kernel
         if use_half:
-            nt = (lean and n >= NT_MIN_ROWS and _aligned16(qn)
-                  and (not damped or _aligned16(vpn)))
+            nt = lean and n >= NT_MIN_ROWS and not damped and _aligned16(qn)
             q1 = _flat(q)
             qn1 = _flat(qn)
             vp1 = _flat(vp)
