@@ -54,6 +54,7 @@ sys.path.insert(0, str(HERE))
 import bench_dynamics as bd  # noqa: E402
 import numba  # noqa: E402
 import numpy as np  # noqa: E402
+import probes  # noqa: E402
 
 from granular_sound.dynamics import kernels  # noqa: E402
 from granular_sound.dynamics.backends import NumbaBackend  # noqa: E402
@@ -67,29 +68,15 @@ from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_blo
 from granular_sound.jamming.packing import analyse  # noqa: E402
 from granular_sound.operators.frictional import build_rotational_operator  # noqa: E402
 
-GOAL = 1.6  # frictional / frictionless per vector at 2^21 (the issue)
+GOAL = 1.6  # the target: frictional / frictionless per vector at 2^21
 HUGE = 1 << 40  # sample_every beyond any run: no record step
 
 
 # ------------------------------------------------------------------------------ timing
-def calibrate(advance, min_time: float, repeats: int) -> tuple[int, float]:
-    """(n, seconds per step of that first timing): the rule of probes.best_seconds_per_step
-    (two warm-up steps, n grows from 4 until one call takes min_time / repeats)."""
-    advance(2)
-    n = 4
-    while True:
-        t0 = time.perf_counter()
-        advance(n)
-        wall = time.perf_counter() - t0
-        if wall >= min_time / repeats:
-            return n, wall / n
-        n = int(n * max(2.0, 1.2 * min_time / repeats / max(wall, 1e-6)))
-
-
 def interleaved_best(advances, min_time: float, repeats: int) -> list[float]:
     """Best seconds per step of each ``advance(n)``, timed A B A B ...: each is calibrated
     (its first timing), then ``repeats - 1`` rounds time each once in turn."""
-    cal = [calibrate(adv, min_time, repeats) for adv in advances]
+    cal = [probes.calibrate(adv, min_time, repeats) for adv in advances]
     best = [s for _, s in cal]
     for _ in range(repeats - 1):
         for idx, (adv, (n, _)) in enumerate(zip(advances, cal, strict=True)):
@@ -118,23 +105,16 @@ def block(packing, r0, nb: int):
 
 
 def machine() -> dict:
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    model = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
+    from granular_sound.study.costs import _machine
+
     mem = None
     try:
         mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     except (ValueError, OSError, AttributeError):
         pass
-    return {"cpu": model, "cpus": os.cpu_count(), "memory_gib": mem,
-            "python": platform.python_version(), "numba": numba.__version__,
-            "numpy": np.__version__, "numba_threads": numba.get_num_threads()}
+    return {"cpu": _machine(), "memory_gib": mem, "python": platform.python_version(),
+            "numba": numba.__version__, "numpy": np.__version__,
+            "numba_threads": numba.get_num_threads()}
 
 
 def commit_of(given: str | None) -> str:
@@ -208,7 +188,7 @@ def main(argv=None) -> int:
             "arguments": {k: (str(v) if isinstance(v, Path) else v)
                           for k, v in vars(args).items()},
             "threads": threads, "records": rec, "load_average_start": os.getloadavg()[0]}
-    print(f"# {info['machine']['cpu']}, {info['machine']['cpus']} CPUs, numba threads "
+    print(f"# {info['machine']['cpu']}, numba threads "
           f"{threads}; load average {os.getloadavg()[0]:.2f}; kt {args.kt:g}, etat "
           f"{args.etat:g}, dt {args.dt:g}; {rec}", flush=True)
     tri, cop = bd.triad_bandwidth(args.stream_elements)

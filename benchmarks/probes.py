@@ -62,10 +62,9 @@ def stream_copy(a, b):
         a[i] = b[i]
 
 
-def best_seconds_per_step(advance, min_time: float, repeats: int = 3) -> float:
-    """Best of ``repeats`` wall seconds per step of ``advance(n)`` (n steps, no records),
-    each timing ~min_time/repeats seconds: n grows from 4 until one call takes that long
-    (after two warm-up steps); best of several, as the machine may be shared."""
+def calibrate(advance, min_time: float, repeats: int) -> tuple[int, float]:
+    """(n, seconds per step of that timing): after two warm-up steps, n grows from 4 until
+    one call ``advance(n)`` takes min_time / repeats seconds."""
     advance(2)
     n = 4
     while True:
@@ -73,9 +72,15 @@ def best_seconds_per_step(advance, min_time: float, repeats: int = 3) -> float:
         advance(n)
         wall = time.perf_counter() - t0
         if wall >= min_time / repeats:
-            break
+            return n, wall / n
         n = int(n * max(2.0, 1.2 * min_time / repeats / max(wall, 1e-6)))
-    best = wall / n
+
+
+def best_seconds_per_step(advance, min_time: float, repeats: int = 3) -> float:
+    """Best of ``repeats`` wall seconds per step of ``advance(n)`` (n steps, no records),
+    each timing ~min_time/repeats seconds (:func:`calibrate`); best of several, as the
+    machine may be shared."""
+    n, best = calibrate(advance, min_time, repeats)
     for _ in range(repeats - 1):
         t0 = time.perf_counter()
         advance(n)

@@ -51,6 +51,10 @@ def test_rotational_waves_need_a_tangential_spring():
     with pytest.raises(InputError, match="tangential spring"):
         _cfg(friction=[]).validate(memory=False)
     _cfg(friction=[[0.0, 0.5]], pols=["L", "T"]).validate(memory=False)
+    # R alone: only where no frictionless point needs L or T
+    _cfg(friction=[[0.5, 0.5]], pols=["R"]).validate(memory=False)
+    with pytest.raises(InputError, match="only L and T"):
+        _cfg(friction=[[0.0, 0.0], [0.5, 0.5]], pols=["R"]).validate(memory=False)
 
 
 @pytest.mark.parametrize("kw, word", [(dict(nonlinear=True), "nonlinear"),

@@ -63,6 +63,20 @@ class FrictionalBase:
             raise InputError(f"initial velocities {v0.shape}: need [{self.rop.n}, 3, {self.nb}]")
         return v0
 
+    def _first_step(self, v0: np.ndarray, fb: np.ndarray | None, q: np.ndarray,
+                    vp: np.ndarray) -> tuple[RotationalState, np.ndarray]:
+        """The state after step 0 from q = 0, v = v0 and the damping force fb = -B v0 (None
+        undamped), written into the buffers ``q`` and ``vp``; and the record of t = 0."""
+        a0 = np.zeros_like(v0) if fb is None else self.inv_mass * fb
+        pow0 = np.zeros(self.nb) if fb is None else -np.einsum("icb,icb->b", v0, fb)
+        zero = np.zeros_like(v0)
+        rec0 = self.record(zero, v0, zero, zero)  # q = 0: D q = 0, force_squared 0 as recorded
+        w = v0 + 0.5 * self.dt * a0
+        q[...] = self.dt * w
+        if self.damped:
+            vp[...] = v0 + self.dt * a0
+        return RotationalState(0, q, vp, w, np.zeros(self.nb), pow0), rec0
+
     def record(self, q: np.ndarray, v: np.ndarray, fd: np.ndarray,
                force: np.ndarray) -> np.ndarray:
         """The record [N_REC_FIELDS, nb] of a state: q, v [n, 3, nb], fd = -D q and the

@@ -380,24 +380,15 @@ class _TwoPassIntegrator(FrictionalBase):
 
     def start(self, v0: np.ndarray) -> tuple[RotationalState, np.ndarray]:
         v0 = self._check_start(v0)
-        nb, h = self.nb, self.dt
+        nb = self.nb
         q = self.qx[:, :, :nb]
         vp = self.vx[:, :, nb:] if self.damped else np.zeros_like(v0)
         q[...] = 0.0
-        pow0 = np.zeros(nb)
-        a0 = np.zeros_like(v0)
+        fb = None
         if self.damped:
             vp[...] = v0
             _, fb = self._forces()
-            a0 = self.inv_mass * fb
-            pow0 = -np.einsum("icb,icb->b", v0, fb)
-        zero = np.zeros_like(v0)
-        rec0 = self.record(q, v0, zero, zero)  # q = 0: D q = 0, force_squared 0 as recorded
-        w = v0 + 0.5 * h * a0
-        q[...] = h * w
-        if self.damped:
-            vp[...] = v0 + h * a0
-        return RotationalState(0, q, vp, w, np.zeros(nb), pow0), rec0
+        return self._first_step(v0, fb, q, vp)
 
     def restore(self, step: int, q, vp, w, diss, pow_prev) -> RotationalState:
         """The state of a checkpoint (``RotationalState`` fields), written into this
@@ -778,21 +769,10 @@ class FrictionalIntegrator(FrictionalBase):
 
     def start(self, v0: np.ndarray) -> tuple[RotationalState, np.ndarray]:
         v0 = self._check_start(v0)
-        nb, h = self.nb, self.dt
         q, vp = self._q[0], self._p[0]
-        pow0 = np.zeros(nb)
-        a0 = np.zeros_like(v0)
-        if self.damped:
-            fb = _apply(self.rop, 0.0, self.eps, self.eta_t, np.zeros_like(v0), v0)
-            a0 = self.inv_mass * fb
-            pow0 = -np.einsum("icb,icb->b", v0, fb)
-        zero = np.zeros_like(v0)
-        rec0 = self.record(zero, v0, zero, zero)  # q = 0: D q = 0, force_squared 0 as recorded
-        w = v0 + 0.5 * h * a0
-        q[...] = h * w
-        if self.damped:
-            vp[...] = v0 + h * a0
-        return RotationalState(0, q, vp, w, np.zeros(nb), pow0), rec0
+        fb = (_apply(self.rop, 0.0, self.eps, self.eta_t, np.zeros_like(v0), v0)
+              if self.damped else None)
+        return self._first_step(v0, fb, q, vp)
 
     def restore(self, step: int, q, vp, w, diss, pow_prev) -> RotationalState:
         """The state of a checkpoint (``RotationalState`` fields), written into this

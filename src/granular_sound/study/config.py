@@ -197,6 +197,9 @@ class StudyConfig:
         keys = [tuple(float(x) for x in p) for p in pts]
         need(len(set(keys)) == len(keys), f"friction = {pts!r}: a point is given twice")
         rotating = [p for p in keys if p != (0.0, 0.0)]
+        need(set(self.pols) - {"R"} or (keys and (0.0, 0.0) not in keys),
+             f"pols = {self.pols!r}: the frictionless model (no friction points, or [0, 0] "
+             "among them) has only L and T waves; accepted: pols with 'L' or 'T'")
         if "R" in self.pols:
             need(any(kt > 0 for kt, _ in rotating),
                  "pols = ['R', ...]: the rotational wave needs a friction point with a "
