@@ -44,7 +44,8 @@ def _warm(params) -> float:
     from granular_sound.jamming.packing import bidisperse_diameters, box_for, make_packing
 
     t = time.perf_counter()
-    make_packing(64, seed=0, fire_params=params)
+    make_packing(64, seed=0, fire_params=params,
+                 minimizer="domain-fire" if params.domain_disks else "fire")
     d = bidisperse_diameters(256, 1.4, 0.5)
     box = box_for(d, 0.9)
     pos = np.random.default_rng(0).random((256, 2)) * box.lengths
@@ -67,7 +68,7 @@ def _fire_params(fire: list[str]):
 
 
 def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0,
-           phi: float = 0.9) -> dict:
+           phi: float = 0.9, minimizer: str = "auto") -> dict:
     import resource
     import tracemalloc
 
@@ -86,9 +87,11 @@ def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0
               f"{state.neighbor_builds} {time.perf_counter() - t:.1f} s", file=sys.stderr,
               flush=True)
 
+    if params.domain_disks and minimizer == "auto":
+        minimizer = "domain-fire"
     p = make_packing(n, seed=seed, phi=phi, fire_params=params, max_iterations=10_000_000,
                      observer=report if progress else None,
-                     observe_every=progress or 1000)
+                     observe_every=progress or 1000, minimizer=minimizer)
     time_s = time.perf_counter() - t
     traced = tracemalloc.get_traced_memory()[1] / 2**20 if tracemem else None
     if tracemem:
@@ -98,7 +101,7 @@ def _child(n: int, seed: int, fire: list[str], tracemem: bool, progress: int = 0
     st = analyse(p) if n <= 300_000 else None
     return dict(
         n=n, seed=seed, phi=phi, threads=numba.get_num_threads(),
-        fire=" ".join(fire) or "defaults",
+        fire=" ".join(fire) or "defaults", minimizer=m.get("minimizer_name", minimizer),
         jit_s=round(jit_s, 3), time_s=round(time_s, 3), fire_s=round(m["wall_time"], 3),
         iterations=m["iterations"], neighbor_builds=m["neighbor_builds"],
         ns_per_it_particle=round(time_s / (m["iterations"] * n) * 1e9, 2),
@@ -174,6 +177,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="NUMBA_NUM_THREADS of each run")
     ap.add_argument("--fire", nargs="*", default=[], metavar="KEY=VALUE",
                     help="FireParams overrides, e.g. dt_max=1.0")
+    ap.add_argument("--minimizer", default="auto", choices=["auto", "fire", "domain-fire"],
+                    help="make_packing's minimizer (auto: FIRE with domains from 2^17 disks "
+                         "on; --fire domain_disks=D implies domain-fire)")
     ap.add_argument("--json", help="append one JSON line per run to this file")
     ap.add_argument("--cold-cache", action="store_true",
                     help="empty numba cache: jit_s is then the compile time")
@@ -200,14 +206,15 @@ def main(argv=None) -> int:
         return 0
     if a.child:
         rec = _child(a.child[0], a.child[1], a.fire, not a.no_tracemalloc, a.progress,
-                     a.phi)
+                     a.phi, a.minimizer)
         print("RESULT " + json.dumps(rec), flush=True)
         return 0
 
     machine = _machine()
     date = time.strftime("%Y-%m-%d %H:%M")
     print(f"# {machine}, {os.cpu_count()} cpus, {a.threads} numba threads, {date}")
-    cols = ("n", "seed", "time_s", "fire_s", "jit_s", "iterations", "neighbor_builds",
+    cols = ("n", "seed", "minimizer", "time_s", "fire_s", "jit_s", "iterations",
+            "neighbor_builds",
             "ns_per_it_particle", "rss_mib", "traced_mib", "z", "rattlers")
     if a.partial:
         cols = ("n", "seed", "partial_iterations", "time_s", "setup_s", "jit_s",
@@ -223,7 +230,7 @@ def main(argv=None) -> int:
                 cache = tempfile.TemporaryDirectory()
                 env["NUMBA_CACHE_DIR"] = cache.name
             cmd = [sys.executable, os.path.abspath(__file__), "--child", str(n), str(seed),
-                   "--phi", str(a.phi)]
+                   "--phi", str(a.phi), "--minimizer", a.minimizer]
             if a.fire:
                 cmd += ["--fire", *a.fire]
             if a.no_tracemalloc:

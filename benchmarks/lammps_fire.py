@@ -20,7 +20,8 @@ norm max`` (the largest |F_i|, our criterion), ``minimize 0 1e-9 maxiter maxeval
 
 Modes: ``mpi2`` = mpirun -np 2, ``omp2`` = 1 process x 2 OpenMP threads (-sf omp),
 ``serial`` = 1 process. ``--ours`` also runs granular_sound's fire_minimize on the same
-arrays in a child process with NUMBA_NUM_THREADS = --threads.
+arrays in a child process with NUMBA_NUM_THREADS = --threads (``--minimizer``: FIRE with
+one control, with domains, or make_packing's default rule, ``auto``).
 The final max |F_i| of LAMMPS is recomputed from its final dump with the project's
 O(N) force routine (granular_sound.energy.harmonic_forces) as a cross-check.
 """
@@ -167,17 +168,24 @@ def run_lammps(prefix: Path, mode: str, workdir: Path, inp: Path, timeout: float
     return rec
 
 
-def run_ours(n: int, seed: int, threads: int, dt_max: float, tol: float) -> dict:
+def run_ours(n: int, seed: int, threads: int, dt_max: float, tol: float,
+             minimizer: str = "auto") -> dict:
+    """Our FIRE on the same start in a child process: ``minimizer`` as make_packing's
+    (auto: FIRE with domains of DOMAIN_DISKS from DOMAIN_FIRE_MIN_N disks on)."""
+    from granular_sound.jamming.minimizers import DOMAIN_DISKS, resolve_minimizer
+
+    domains = DOMAIN_DISKS if resolve_minimizer(minimizer, n) == "domain-fire" else 0
     code = f"""
 import json, time
 from granular_sound.jamming.fire import FireParams, fire_minimize
 import sys; sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
 from lammps_fire import initial_configuration
 from bench_packing import _warm
-_warm(FireParams(dt_max={dt_max!r}))  # load every kernel (parallel ones too) first
+_warm(FireParams(dt_max={dt_max!r}, domain_disks={domains}))  # load every kernel first
 pos, diam, box = initial_configuration({n}, {seed})
 t = time.perf_counter()
-r = fire_minimize(pos, diam, box, {tol!r}, 10_000_000, FireParams(dt_max={dt_max!r}))
+r = fire_minimize(pos, diam, box, {tol!r}, 10_000_000,
+                  FireParams(dt_max={dt_max!r}, domain_disks={domains}))
 print("RESULT " + json.dumps(dict(wall_s=time.perf_counter() - t, iterations=r.iterations,
       max_force=r.max_force, neighbor_builds=r.neighbor_builds, converged=r.converged)))
 """
@@ -205,6 +213,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tol", type=float, default=1e-9)
     ap.add_argument("--ours", action="store_true", help="also run granular_sound's FIRE")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--minimizer", default="auto", choices=["auto", "fire", "domain-fire"],
+                    help="ours: FIRE with one control, with domains, or by make_packing's "
+                         "rule (auto)")
     ap.add_argument("--json", help="append one JSON line per run")
     ap.add_argument("--keep", help="keep the LAMMPS files in this folder")
     ap.add_argument("--timeout", type=float, default=1800.0, help="per LAMMPS run (s)")
@@ -235,10 +246,10 @@ def main(argv=None) -> int:
                            min_modify=a.min_modify)
                 recs.append(rec)
             if a.ours:
-                rec = run_ours(n, a.seed, a.threads, dt_max, a.tol)
+                rec = run_ours(n, a.seed, a.threads, dt_max, a.tol, a.minimizer)
                 rec.update(code="granular_sound", mode=f"numba {a.threads} threads", n=n,
                            seed=a.seed, dt_max=dt_max, loop_s=rec["wall_s"],
-                           cmd=f"fire_minimize (NUMBA_NUM_THREADS={a.threads})",
+                           cmd=f"fire_minimize {a.minimizer} (NUMBA_NUM_THREADS={a.threads})",
                            stop="converged" if rec["converged"] else "not converged")
                 recs.append(rec)
             for rec in recs:

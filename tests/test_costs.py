@@ -67,6 +67,14 @@ def test_implicit_fire_moduli_and_analysis_on_hand_numbers():
     assert m.implicit_seconds(4000, 4, 100) == pytest.approx(0.8 + 100 * 0.01 * 4**1.2)
     assert m.fire_iterations(2**18) == pytest.approx(29.8 * 2**(18 * 0.556), rel=1e-12)
     assert m.pack_seconds(1000) == pytest.approx(29.8 * 1000**0.556 * 1000 * 1e-8)
+    # FIRE with domains, which auto takes from 2^17 disks on
+    from granular_sound.study.costs import DOMAIN_FIRE_EXPONENT, DOMAIN_FIRE_ITERATIONS
+
+    assert m.fire_iterations(2**18, "auto") == pytest.approx(DOMAIN_FIRE_ITERATIONS)
+    assert m.fire_iterations(2**21, "domain-fire") == pytest.approx(
+        DOMAIN_FIRE_ITERATIONS * 8**DOMAIN_FIRE_EXPONENT)
+    assert m.fire_iterations(2**16, "auto") == m.fire_iterations(2**16)
+    assert m.fire_iterations(2**18, "fire") == m.fire_iterations(2**18)
     assert m.moduli_seconds(4000) == pytest.approx(0.5 * 8.0, rel=1e-12)  # direct, N^1.5
     assert m.moduli_seconds(200_000) == pytest.approx(20.0, rel=1e-12)  # AMG-CG, linear
     assert m.task_overhead(2000) == pytest.approx(0.502, rel=1e-12)

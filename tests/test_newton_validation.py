@@ -1,8 +1,14 @@
-"""The Newton finish does not change the physics of the packings (jamming/newton.py).
+"""The Newton finish (jamming/newton.py) and FIRE with domains (``minimizer="domain-fire"``)
+do not change the physics of the packings.
 
-Each seed is made both ways from the same random start: FIRE alone to max |F_i|/m < 1e-9
-(the paper's protocol) and FIRE to the hand-over tolerance, then Newton steps
-(``make_packing(minimizer="newton")``). Compared over the seeds: the contact number Z of
+Each seed is made two ways from the same random start: FIRE alone to max |F_i|/m < 1e-9
+(the paper's protocol), and either FIRE to the hand-over tolerance, then Newton steps
+(``make_packing(minimizer="newton")``), or FIRE with a control per domain of 1024 disks to
+the same tolerance (16 domains at 2^14, 64 at 2^16: more than the default 8192 disks per
+domain gives there, so the comparison sees the domains' effect where it is largest).
+Newton ends in FIRE's own minimum; FIRE with domains ends in another minimum of the same
+start, so its differences are of the size of the sample-to-sample scatter and only the
+ensembles can agree. Compared over the seeds: the contact number Z of
 the non-rattlers, the pressure p, the energy per disk E/N, the rattler fraction and the
 continuum sound speeds v_L(0), v_T(0) of the static moduli (``statics.elasticity.moduli``,
 means over x and y).
@@ -36,6 +42,7 @@ import time
 import numpy as np
 import pytest
 
+from granular_sound.jamming.fire import FireParams
 from granular_sound.jamming.packing import analyse, make_packing
 from granular_sound.statics.elasticity import moduli
 
@@ -45,10 +52,11 @@ LABELS = {"z": "Z (non-rattlers)", "pressure": "pressure p (k_n)", "energy": "E/
           "v_t": "v_T(0) (d0/t0)"}
 
 
-def measure(n: int, seed: int, minimizer: str) -> dict:
+def measure(n: int, seed: int, minimizer: str, domain_disks: int = 0) -> dict:
     """The compared quantities of one packing, and what making it took."""
     t0 = time.perf_counter()
-    pk = make_packing(n, seed=seed, minimizer=minimizer)
+    params = FireParams(domain_disks=domain_disks) if domain_disks else None
+    pk = make_packing(n, seed=seed, minimizer=minimizer, fire_params=params)
     wall = time.perf_counter() - t0
     st = analyse(pk)
     assert st.jammed(1e-9), (n, seed, minimizer)
@@ -82,32 +90,35 @@ def paired_table(fire: list[dict], newton: list[dict]) -> dict:
     return out
 
 
-def _format(n: int, seeds, table: dict, fire, newton) -> str:
-    lines = [f"N = {n}, seeds {seeds[0]}..{seeds[-1]} (phi = 0.9): Newton - FIRE, paired",
-             f"{'quantity':20s} {'FIRE mean +- se':>26s} {'Newton mean +- se':>26s} "
+def _format(n: int, seeds, table: dict, fire, newton, name: str = "Newton") -> str:
+    lines = [f"N = {n}, seeds {seeds[0]}..{seeds[-1]} (phi = 0.9): {name} - FIRE, paired",
+             f"{'quantity':20s} {'FIRE mean +- se':>26s} {name + ' mean +- se':>26s} "
              f"{'difference +- se':>24s} {'p':>7s} {'bound':>9s}"]
     for q, r in table.items():
         lines.append(f"{LABELS[q]:20s} {r['fire']:14.7g} +- {r['fire_se']:<8.2g} "
                      f"{r['newton']:14.7g} +- {r['newton_se']:<8.2g} "
                      f"{r['diff']:11.3g} +- {r['diff_se']:<9.2g} {r['p']:7.3g} "
                      f"{r['bound']:9.2g}")
-    for name, rs in (("FIRE", fire), ("Newton", newton)):
+    for name, rs in (("FIRE", fire), (name, newton)):
         lines.append(f"{name}: wall time per packing {np.mean([r['wall_time'] for r in rs]):.2f}"
                      f" s (mean), FIRE iterations {np.mean([r['fire_iterations'] for r in rs]):.0f}"
                      f" (mean), max |F| <= {max(r['max_force'] for r in rs):.2g}")
     return "\n".join(lines)
 
 
-def check(n: int, seeds, capsys=None) -> dict:
+def check(n: int, seeds, capsys=None, other: str = "newton", domain_disks: int = 0) -> dict:
+    """FIRE against ``other`` ("newton" or "domain-fire" with ``domain_disks``) over
+    ``seeds``: the paired table, asserted within its bounds."""
     fire = [measure(n, s, "fire") for s in seeds]
-    newton = [measure(n, s, "newton") for s in seeds]
+    newton = [measure(n, s, other, domain_disks) for s in seeds]
     table = paired_table(fire, newton)
-    text = _format(n, list(seeds), table, fire, newton)
+    name = "Newton" if other == "newton" else f"domains of {domain_disks}"
+    text = _format(n, list(seeds), table, fire, newton, name)
     if capsys is not None:
         with capsys.disabled():
             print("\n" + text)
     bad = [q for q, r in table.items() if not abs(r["diff"]) <= r["bound"]]
-    assert not bad, f"Newton - FIRE beyond the bound for {bad}:\n{text}"
+    assert not bad, f"{name} - FIRE beyond the bound for {bad}:\n{text}"
     return table
 
 
@@ -115,6 +126,18 @@ def check(n: int, seeds, capsys=None) -> dict:
 @pytest.mark.parametrize("n", [2**14, 2**16])
 def test_newton_finish_keeps_the_physics(n, capsys):
     check(n, range(8), capsys)
+
+
+@pytest.mark.validate
+@pytest.mark.parametrize("n", [2**14, 2**16])
+def test_fire_with_domains_keeps_the_physics(n, capsys):
+    check(n, range(8), capsys, "domain-fire", 1024)
+
+
+def test_fire_with_domains_keeps_the_physics_small():
+    """The same at N = 2048 over 4 seeds, 8 domains of 256 disks (the quick form)."""
+    table = check(2048, range(4), other="domain-fire", domain_disks=256)
+    assert table["z"]["fire"] > 4.0
 
 
 def test_newton_finish_keeps_the_physics_small():

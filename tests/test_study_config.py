@@ -100,24 +100,28 @@ def test_auto_integrator_takes_the_implicit_step_only_where_it_pays():
 
 
 def test_minimizer_field(tmp_path, capsys, monkeypatch):
-    """The packings' minimiser: FIRE by default, the names ``pack --minimizer`` accepts, a
-    bad one refused in one line naming it and the accepted names, recorded in the TOML and
-    passed to make_packing by the pack task."""
-    from granular_sound.jamming.packing import MINIMIZERS
+    """The packings' minimiser: auto by default (FIRE below 2^17 disks, FIRE with domains
+    from there on), the names ``pack --minimizer`` accepts, a bad one refused in one line
+    naming it and the accepted names, recorded in the TOML and passed to make_packing by
+    the pack task."""
+    from granular_sound.jamming.minimizers import MINIMIZERS
     from granular_sound.study import config, tasks
 
     assert config.MINIMIZERS == MINIMIZERS
-    assert StudyConfig().minimizer == "fire"
-    assert all(cfg.minimizer == "fire" for cfg in PRESETS.values())
+    assert StudyConfig().minimizer == "auto"
+    assert all(cfg.minimizer == "auto" for cfg in PRESETS.values())
     cfg = StudyConfig.from_dict({"minimizer": "newton"})
     assert cfg.minimizer == "newton" and 'minimizer = "newton"' in cfg.to_toml()
     path = tmp_path / "c.toml"
     path.write_text(cfg.to_toml())
     assert StudyConfig.from_toml(path) == cfg
-    for line, match in [('minimizer = "lbfgs"', "minimizer = 'lbfgs': accepted are fire, "
-                         "newton"),
+    for line, match in [('minimizer = "lbfgs"', "minimizer = 'lbfgs': accepted are auto, "
+                         "fire, domain-fire, newton"),
                         ("minimizer = 1", "minimizer = 1: must be of type str"),
-                        ('minimizer = "newton"\nbackend = "jax"', "numba backend only")]:
+                        ('minimizer = "newton"\nbackend = "jax"', "numba backend only"),
+                        ('minimizer = "domain-fire"\nbackend = "jax"', "numba backend only"),
+                        ('n = 262144\nminimizer = "domain-fire"\nbackend = "jax"',
+                         "runs domain-fire")]:
         path.write_text(line + "\n")
         with pytest.raises(InputError, match=match):
             StudyConfig.from_toml(path)

@@ -26,15 +26,17 @@ def pack(
     overwrite: bool = typer.Option(False, "--overwrite/--no-overwrite", help=OVERWRITE_HELP),
     backend: str = typer.Option("numba", "--backend", help="FIRE kernels: numba (CPU) or jax"),
     minimizer: str = typer.Option(
-        "fire", "--minimizer",
-        help="fire (FIRE alone) or newton (FIRE to 1e-5, then Newton steps on the sparse "
-             "Hessian; numba backend)"),
+        "auto", "--minimizer",
+        help="auto (domain-fire from 2^17 disks on with numba, fire below), fire (FIRE with one "
+             "control for the box), domain-fire (a control per domain of 8192 disks; numba "
+             "backend) or newton (FIRE to 1e-5, then Newton steps on the sparse Hessian; "
+             "numba backend)"),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Make a jammed packing by FIRE 2.0 from random positions and write it to HDF5."""
     from granular_sound.io.formats import save_packing
+    from granular_sound.jamming.minimizers import check_minimizer, resolve_minimizer
     from granular_sound.jamming.packing import (
-        MINIMIZERS,
         MinimizationFailed,
         analyse,
         make_packing,
@@ -46,8 +48,11 @@ def pack(
     check_outputs([("--out", out, "packing")], overwrite=overwrite)
     if backend not in ("numba", "jax"):
         raise InputError(f"--backend {backend!r}: accepted backends are numba and jax")
-    if minimizer not in MINIMIZERS:
-        raise InputError(f"--minimizer {minimizer!r}: accepted are {', '.join(MINIMIZERS)}")
+    check_minimizer(minimizer, "--minimizer")
+    ran = resolve_minimizer(minimizer, n, backend)
+    if ran == "domain-fire" and backend != "numba":
+        raise InputError(f"--minimizer {minimizer} runs FIRE with domains ({n} disks) on the "
+                         f"numba backend: drop --backend {backend}, or give --minimizer fire")
     if minimizer == "newton":
         if backend != "numba":
             raise InputError("--minimizer newton runs FIRE on the numba backend: drop "

@@ -66,6 +66,13 @@ def _n_chunks(n: int) -> int:
     return int(min(256, max(1, n // 1024)))
 
 
+def n_domains(n: int, domain_disks: int) -> int:
+    """Domains of FIRE's control for ``n`` disks and ``FireParams.domain_disks`` (0: none,
+    one global control): n // domain_disks, at least 1, consecutive disks in Morton order;
+    a function of N and the parameter alone (it fixes the summation order too)."""
+    return 0 if domain_disks == 0 else max(1, int(n) // int(domain_disks))
+
+
 @njit(cache=True)
 def _update_chunk(pos, vel, force, lo, hi, dt, keep, scale, back):
     """FIRE mixing v <- (1 - alpha)(v + dt F) + alpha |v + dt F| F/|F| and x <- x + dt v
@@ -194,10 +201,50 @@ def _steps(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfi
     return MAX_STEPS
 
 
+def _steps_domains(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly, part, st, gfirst,
+                   gbase, gmode, ell, ist, prm, max_steps, tol, d2_limit, dst, dist):
+    """``_steps`` with FIRE's control per domain: the chunks of the reduction are the domains
+    (consecutive disks in Morton order), and each runs ``_decide`` on its own P = F.v, |v|^2
+    and |F|^2 with its own dt, alpha and counters (rows of ``dst`` [domains, 8] and ``dist``
+    [domains, 4], laid out as ``st`` and ``ist``; column 3 of ``dist`` flags a stuck
+    domain). A rearrangement resets the velocities and the step of its own domain only.
+    Convergence, the list check and the returned status are those of ``_steps``."""
+    n = pos.shape[0]
+    nc = part.shape[0]
+    for _ in range(max_steps):
+        if np.sqrt(st[_FMAX2]) < tol:
+            return CONVERGED
+        ist[_IT] += 1
+        for c in prange(nc):
+            stuck, back, keep, scale = _decide(dst[c], dist[c], prm)
+            if stuck:
+                dist[c, 3] = 1
+            _update_chunk(pos, vel, force, c * n // nc, (c + 1) * n // nc, dst[c, _DT], keep,
+                          scale, back)
+        for c in prange(nc):
+            force_chunk(pos, vel, force, ref, diam, offsets, nbr, wrap, lx, ly,
+                        c * n // nc, (c + 1) * n // nc, part, c, gfirst, gbase, gmode, ell)
+        stuck = False
+        for c in range(nc):
+            dst[c, _POWER] = part[c, 0]
+            dst[c, _V2] = part[c, 1]
+            dst[c, _F2] = part[c, 2]
+            stuck = stuck or dist[c, 3] != 0
+        _combine(part, st)
+        if stuck:
+            return STUCK
+        if not st[_FMAX2] <= 1e300 or not abs(st[_POWER]) <= 1e300:
+            return NONFINITE
+        if st[_D2MAX] > d2_limit:
+            return REBUILD
+    return MAX_STEPS
+
+
 # The serial and parallel drivers: the same chunks in the same order (one body, its prange a
 # range in the serial kernel), so the same numbers to the last bit.
 _forces_ser, _forces_par = serial_and_parallel(_forces)
 _steps_ser, _steps_par = serial_and_parallel(_steps)
+_steps_domains_ser, _steps_domains_par = serial_and_parallel(_steps_domains)
 
 
 @njit(cache=True)
@@ -252,11 +299,17 @@ class _Engine:
         self.box = box
         self.skin = fitted_skin(p.skin, box, self.diam)
         self.d2_limit = (0.5 * self.skin) ** 2
-        self.part = np.zeros((_n_chunks(n), 6))
+        self.domains = n_domains(n, p.domain_disks)
+        self.part = np.zeros((self.domains or _n_chunks(n), 6))
         self.st = np.zeros(8)
         self.st[_DT] = p.dt_start
         self.st[_ALPHA] = p.alpha_start
         self.ist = np.zeros(3, dtype=np.int64)
+        # FIRE's control per domain (``_steps_domains``); unused with one global control
+        self.dst = np.zeros((max(self.domains, 1), 8))
+        self.dst[:, _DT] = p.dt_start
+        self.dst[:, _ALPHA] = p.alpha_start
+        self.dist = np.zeros((max(self.domains, 1), 4), dtype=np.int64)
         self.prm = np.array([p.dt_max, p.dt_min, p.n_delay, p.f_inc, p.f_dec, p.alpha_start,
                              p.f_alpha, p.n_negative_max], dtype=np.float64)
         self.auto = n >= self.AUTO_MIN_N and numba.get_num_threads() > 1
@@ -288,8 +341,14 @@ class _Engine:
                 self.wrap, b.lx, b.ly, self.part, self.st, *self.groups)
 
     def evaluate(self) -> None:
+        """Forces and FIRE's sums at the current positions (and, with domains, each
+        domain's P, |v|^2 and |F|^2 for its next control step)."""
         with slp_vectorize():  # fire_forces.force_chunk's lanes vectorise (when compiled)
             (_forces_par if self.mode == 1 else _forces_ser)(*self._args())
+        if self.domains:
+            self.dst[:, _POWER] = self.part[:, 0]
+            self.dst[:, _V2] = self.part[:, 1]
+            self.dst[:, _F2] = self.part[:, 2]
 
     def _choose(self) -> tuple[int, bool]:
         """Pick the mode of the next block (the cheaper one, the other now and then) and
@@ -335,11 +394,17 @@ class _Engine:
             if self.auto:
                 block, timed = self._choose()
                 todo = min(todo, block)
-            steps = _steps_par if self.mode == 1 else _steps_ser
             it0 = int(self.ist[_IT])
             t0 = time.perf_counter()
             with slp_vectorize():
-                status = steps(*self._args(), self.ist, self.prm, todo, tol, self.d2_limit)
+                if self.domains:
+                    steps = _steps_domains_par if self.mode == 1 else _steps_domains_ser
+                    status = steps(*self._args(), self.ist, self.prm, todo, tol,
+                                   self.d2_limit, self.dst, self.dist)
+                else:
+                    steps = _steps_par if self.mode == 1 else _steps_ser
+                    status = steps(*self._args(), self.ist, self.prm, todo, tol,
+                                   self.d2_limit)
             k = int(self.ist[_IT]) - it0
             if timed and k > 0:
                 self._measured((time.perf_counter() - t0) / k)
@@ -352,8 +417,14 @@ class _Engine:
         return MAX_STEPS
 
     def sync(self, state: FireState) -> None:
-        state.dt = float(self.st[_DT])
-        state.alpha = float(self.st[_ALPHA])
+        """Copy the engine's counters into ``state`` (per-domain control: the mean dt and
+        alpha over the domains)."""
+        if self.domains:
+            state.dt = float(np.mean(self.dst[:, _DT]))
+            state.alpha = float(np.mean(self.dst[:, _ALPHA]))
+        else:
+            state.dt = float(self.st[_DT])
+            state.alpha = float(self.st[_ALPHA])
         state.iteration = int(self.ist[_IT])
         state.n_positive = int(self.ist[_NPOS])
         state.n_negative = int(self.ist[_NNEG])

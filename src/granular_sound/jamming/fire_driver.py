@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from granular_sound.errors import InputError
 from granular_sound.geometry.box import Box
 
 
@@ -38,6 +39,17 @@ class FireParams:
     f_alpha: float = 0.99
     n_negative_max: int = 2000
     skin: float = 0.45
+    #: 0: one control for the whole box (FIRE 2.0 as published). > 0: the box is cut into
+    #: domains of about this many disks (consecutive in Morton order, ``fire.n_domains``),
+    #: each with its own P = F.v check, dt and alpha: a rearrangement resets its own domain
+    #: only (``fire._steps_domains``; BENCHMARKS.md, "FIRE with domains").
+    domain_disks: int = 0
+
+    def __post_init__(self):
+        d = self.domain_disks
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
+            raise InputError(f"FireParams.domain_disks = {d!r}: must be an integer >= 0 "
+                             "(0: one global control)")
 
 
 @dataclass

@@ -297,5 +297,11 @@ def fire_minimize(
     iterations. ``unroll`` as in :class:`JaxFireEngine`.
     """
     t0 = time.perf_counter()
-    eng = JaxFireEngine(positions, diameters, box, params or FireParams(), unroll)
+    params = params or FireParams()
+    if params.domain_disks:
+        from granular_sound.errors import InputError
+
+        raise InputError(f"FireParams.domain_disks = {params.domain_disks}: FIRE with domains "
+                         "runs on the numba backend only")
+    eng = JaxFireEngine(positions, diameters, box, params, unroll)
     return run_engine(eng, box, tolerance, max_iterations, observer, observe_every, t0)

@@ -30,17 +30,16 @@ from granular_sound.jamming.contacts import (
     find_rattlers,
     pressure,
 )
-from granular_sound.jamming.fire import FireParams, FireState, fire_minimize
+from granular_sound.jamming.fire import FireParams, FireState, fire_minimize, n_domains
 from granular_sound.jamming.mixture import bidisperse_diameters, box_for
 from granular_sound.jamming.neighbors import check_box_for_cutoff
+from granular_sound.jamming.minimizers import DOMAIN_DISKS, check_minimizer, resolve_minimizer
 from granular_sound.jamming.newton import NewtonParams, NewtonStep, factor_bytes, newton_minimize
 from granular_sound.resources import check_memory, packing_bytes
 from granular_sound.version import __version__
 
 PHI_JAMMING = 0.8433  # bidisperse 1:1.4 disks, O'Hern et al. (2003)
 
-#: make_packing's minimisers: FIRE alone, or FIRE with a Newton finish (jamming.newton)
-MINIMIZERS = ("fire", "newton")
 
 
 @dataclass
@@ -171,7 +170,7 @@ def make_packing(
     observer: Callable[[FireState], None] | None = None,
     backend: str = "numba",
     observe_every: int = 1000,
-    minimizer: str = "fire",
+    minimizer: str = "auto",
     newton_params: NewtonParams | None = None,
     newton_observer: Callable[[NewtonStep], None] | None = None,
 ) -> Packing:
@@ -183,15 +182,29 @@ def make_packing(
     "numba" or "jax" (FIRE on a JAX device, ``fire_jax``; a different, equally relaxed
     packing from the same start).
 
-    ``minimizer``: "fire" (FIRE alone) or "newton" (FIRE to ``newton_params.handover``,
-    then Newton steps on the sparse Hessian, ``jamming.newton``; numba backend only;
-    ``max_iterations`` bounds its FIRE iterations, ``newton_observer`` sees each step).
+    ``minimizer`` (``jamming.minimizers``): "fire" (FIRE with one control for the box),
+    "domain-fire" (FIRE with a control per domain of ``fire_params.domain_disks`` disks,
+    ``DOMAIN_DISKS`` where that is 0; numba backend only), "newton" (FIRE to
+    ``newton_params.handover``, then Newton steps on the sparse Hessian, ``jamming.newton``;
+    numba backend only; ``max_iterations`` bounds its FIRE iterations, ``newton_observer``
+    sees each step) or "auto" (domain-fire from ``minimizers.DOMAIN_FIRE_MIN_N`` disks on,
+    fire below). The metadata's ``minimizer_name`` is the one that ran.
     """
     validate_packing_parameters(
         n, phi, size_ratio, fraction_large, aspect_ratio, tolerance, max_iterations
     )
-    if minimizer not in MINIMIZERS:
-        raise InputError(f"minimizer {minimizer!r}: accepted are {', '.join(MINIMIZERS)}")
+    check_minimizer(minimizer)
+    minimizer = resolve_minimizer(minimizer, n, backend)
+    if fire_params is not None and fire_params.domain_disks and minimizer != "domain-fire":
+        raise InputError(f"fire_params.domain_disks = {fire_params.domain_disks}: only with "
+                         f'minimizer "domain-fire" (or "auto" at N >= 2^17), not {minimizer!r}')
+    if minimizer == "domain-fire":
+        if backend != "numba":
+            raise InputError(f'minimizer "domain-fire" runs on the numba backend only, not '
+                             f'{backend!r}')
+        fire_params = fire_params or FireParams()
+        if not fire_params.domain_disks:
+            fire_params = dataclasses.replace(fire_params, domain_disks=DOMAIN_DISKS)
     if minimizer == "newton":
         if backend != "numba":
             raise InputError(f'minimizer "newton" runs FIRE on the numba backend only, not '
@@ -220,10 +233,16 @@ def make_packing(
             f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
             f"(max |F| = {result.max_force:.3e}); raise max_iterations"
         )
+    extra = {"minimizer_name": "fire"}
+    how = "FIRE 2.0 (semi-implicit Euler)"
+    if minimizer == "domain-fire":
+        domains = n_domains(n, fire_params.domain_disks)
+        how += f", a control per domain ({domains} domains)"
+        extra = {"minimizer_name": "domain-fire", "fire_domains": int(domains)}
     packing = _sorted_packing(
         result.positions, diam, box, t0, seed, n, phi, size_ratio, fraction_large,
         aspect_ratio, tolerance, max_iterations, fire_params, result.iterations,
-        result.neighbor_builds, result.max_force, "FIRE 2.0 (semi-implicit Euler)")
+        result.neighbor_builds, result.max_force, how, **extra)
     if backend != "numba":
         packing.metadata["fire_backend"] = str(backend)
     return packing

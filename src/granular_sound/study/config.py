@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from granular_sound.errors import InputError
+from granular_sound.jamming.minimizers import MINIMIZERS, resolve_minimizer
 from granular_sound.jamming.mixture import bidisperse_diameters, box_for
 from granular_sound.resources import (
     analysis_bytes,
@@ -32,9 +33,6 @@ from granular_sound.resources import (
 V_L_BOUND = 1.5
 V_T_LOWER = 0.2
 
-#: the packings' minimisers (``pack --minimizer``): jamming.packing.MINIMIZERS, not imported
-#: here (it loads the kernels)
-MINIMIZERS = ("fire", "newton")
 
 
 def _k_indices(n: int, phi: float, count: int, k_max: float = 2.93) -> list[int]:
@@ -60,7 +58,7 @@ class StudyConfig:
     fraction_large: float = 0.5
     tolerance: float = 1e-9
     # FIRE alone (the paper's protocol) or FIRE with a Newton finish (jamming.newton)
-    minimizer: str = "fire"
+    minimizer: str = "auto"
     eps: list[float] = field(default_factory=lambda: [0.0, 0.2, 1.0])
     k_indices: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 14])
     pols: list[str] = field(default_factory=lambda: ["L", "T"])
@@ -147,9 +145,10 @@ class StudyConfig:
              f"samples_per_period = {self.samples_per_period!r}: must be >= 8")
         need(self.backend in ("numba", "jax"),
              f"backend = {self.backend!r}: accepted backends are numba and jax")
-        need(self.minimizer != "newton" or self.backend == "numba",
-             f"minimizer = 'newton' runs FIRE on the numba backend only, not backend = "
-             f"{self.backend!r}")
+        ran = resolve_minimizer(self.minimizer, self.n, self.backend) if self.minimizer in MINIMIZERS else ""
+        need(ran not in ("newton", "domain-fire") or self.backend == "numba",
+             f"minimizer = {self.minimizer!r} runs {ran} (N = {self.n}), whose FIRE runs on "
+             f"the numba backend only, not backend = {self.backend!r}")
         need(self.dt >= 0, f"dt = {self.dt!r}: must be >= 0 (0: automatic)")
         need(self.integrator in ("verlet", "crank-nicolson", "auto"),
              f"integrator = {self.integrator!r}: accepted are verlet, crank-nicolson, auto")

@@ -14,6 +14,8 @@ step timings, nb_s the block size timed (the study's) and w(nb) = 1 + VECTOR_FRA
     its factorisation         t = f (N / N_s)^CN_FACTOR_EXPONENT
     FIRE, one packing         t = i(N) N c_fire,  i(N) = FIRE_ITERATIONS_PREFACTOR
                                                          N^FIRE_ITERATIONS_EXPONENT
+                              (FIRE with domains, from minimizers.DOMAIN_FIRE_MIN_N on:
+                              DOMAIN_FIRE_ITERATIONS (N / 2^18)^DOMAIN_FIRE_EXPONENT)
     moduli, direct            t = m (N / N_m)^MODULI_DIRECT_EXPONENT  (N <= MODULI_DIRECT_MAX)
     moduli, AMG-CG            t = a N                                 (above)
     nonlinear step, per mode  t = u N (N / N_s)^(EXPLICIT_EXPONENT - 1)
@@ -73,6 +75,7 @@ from pathlib import Path
 
 from granular_sound.errors import InputError
 from granular_sound.io.atomic import atomic_path
+from granular_sound.jamming.minimizers import resolve_minimizer
 from granular_sound.resources import (
     available_memory,
     format_bytes,
@@ -107,6 +110,10 @@ MODULI_DIRECT_EXPONENT = 1.5
 MODULI_DIRECT_MAX = 100_000  # = statics.elasticity.DIRECT_MAX_PARTICLES (no scipy import)
 FIRE_ITERATIONS_PREFACTOR = 29.8  # iterations = 29.8 N^0.556 (BENCHMARKS.md 1, seeds 0-2)
 FIRE_ITERATIONS_EXPONENT = 0.556
+#: FIRE with domains (the minimiser ``auto`` runs from 2^17 disks on): iterations at 2^18
+#: and their growth with N (BENCHMARKS.md 1, "FIRE with domains")
+DOMAIN_FIRE_ITERATIONS = 20000.0
+DOMAIN_FIRE_EXPONENT = 0.3
 V_L_ESTIMATE = 0.78  # v_L(0) at phi = 0.9 (moduli of the small preset: 0.775)
 #: Resident bytes of one process of the study (interpreter, numpy, scipy, numba, xarray,
 #: dask; peak RSS of the small preset's largest process, BENCHMARKS.md 6) besides the
@@ -311,13 +318,17 @@ class CostModel:
         """A Crank-Nicolson run: its factorisation and ``n_steps`` recorded steps."""
         return self.factorisation(n) + float(n_steps) * self.implicit_step(n, nb)
 
-    def fire_iterations(self, n: float) -> float:
-        """FIRE iterations to jam n disks (phi = 0.9, max |F| < 1e-9)."""
+    def fire_iterations(self, n: float, minimizer: str = "fire") -> float:
+        """FIRE iterations to jam n disks (phi = 0.9, max |F| < 1e-9) by ``minimizer``
+        ("fire", "domain-fire", or "auto" resolved by ``jamming.minimizers``; "newton"
+        is priced as FIRE: its FIRE part is most of it)."""
+        if resolve_minimizer(minimizer, int(n)) == "domain-fire":
+            return DOMAIN_FIRE_ITERATIONS * (float(n) / 2**18) ** DOMAIN_FIRE_EXPONENT
         return self.fire_iterations_prefactor * float(n) ** self.fire_iterations_exponent
 
-    def pack_seconds(self, n: float) -> float:
-        """Making one packing of n disks by FIRE."""
-        return self.fire_iterations(n) * float(n) * self.fire_iteration
+    def pack_seconds(self, n: float, minimizer: str = "fire") -> float:
+        """Making one packing of n disks by ``minimizer`` (see :meth:`fire_iterations`)."""
+        return self.fire_iterations(n, minimizer) * float(n) * self.fire_iteration
 
     def moduli_seconds(self, n: float) -> float:
         """The elastic moduli of one packing of n disks."""
@@ -713,7 +724,7 @@ def _fig1_seconds(cfg: StudyConfig, model: CostModel, timestep: Callable, v_t: f
     dt = timestep(cfg.to_dict(), cfg.fig1_eps)
     every = max(1, int(round(min(period / 40, 1.0) / dt)))
     n_steps = math.ceil(8 * period / dt)
-    seconds = (model.pack_seconds(cfg.fig1_n) + model.task_overhead(cfg.fig1_n)
+    seconds = (model.pack_seconds(cfg.fig1_n, cfg.minimizer) + model.task_overhead(cfg.fig1_n)
                + model.explicit_seconds(cfg.fig1_n, 1, cfg.fig1_eps, n_steps, n_steps // every))
     nbytes = max(packing_bytes(cfg.fig1_n), run_bytes(cfg.fig1_n, 1, n_steps / every + 1, 4))
     return seconds, nbytes
@@ -757,7 +768,8 @@ def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
     mkeys = tuple(f"moduli-{s}" for s in range(cfg.samples))
     direct = n <= model.moduli_direct_max
     for s in range(cfg.samples):
-        jobs.append((f"pack-{s}", model.pack_seconds(n) + model.task_overhead(n), ()))
+        jobs.append((f"pack-{s}", model.pack_seconds(n, cfg.minimizer) + model.task_overhead(n),
+                     ()))
         stage_of[f"pack-{s}"], nbytes[f"pack-{s}"] = "pack", packing_bytes(n)
         jobs.append((mkeys[s], model.moduli_seconds(n) + model.task_overhead(n),
                      (f"pack-{s}",)))

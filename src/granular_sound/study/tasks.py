@@ -62,7 +62,7 @@ def task_pack(cfg: dict, s: int, out: str, threads: int | None = None) -> str:
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     p = make_packing(cfg["n"], cfg["seed"] + s, cfg["phi"], cfg["size_ratio"],
                      cfg["fraction_large"], 1.0, cfg["tolerance"], backend=cfg["backend"],
-                     minimizer=cfg.get("minimizer", "fire"))
+                     minimizer=cfg.get("minimizer", "fire"))  # configs before "auto"
     save_packing(out, p)
     return out
 
