@@ -146,3 +146,61 @@ def test_study_config_takes_the_names():
 
     with pytest.raises(InputError, match="minimizer"):
         StudyConfig.from_dict(bad).validate(memory=False)
+
+
+def test_relax_uses_domains_in_morton_order_and_keeps_the_file_order(monkeypatch):
+    """Where ``auto`` takes domains (the threshold lowered here), a configuration in random
+    order is relaxed with its domains cut in Morton order and comes back in its own order,
+    each row the same disk a little moved, to the criterion."""
+    from granular_sound.jamming import minimizers, packing as packing_module
+    from granular_sound.jamming.packing import Packing, relax
+
+    p = make_packing(1024, seed=4)
+    rng = np.random.default_rng(0)
+    perm = rng.permutation(p.n)
+    moved = p.box.wrap(p.positions[perm] + 0.02 * rng.standard_normal((p.n, 2)))
+    shuffled = Packing(moved, p.diameters[perm], p.box)
+    monkeypatch.setattr(minimizers, "DOMAIN_FIRE_MIN_N", 512)
+    monkeypatch.setattr(packing_module, "DOMAIN_DISKS", 128)
+    seen = {}
+    real = packing_module.fire_minimize
+
+    def spy(pos, diam, box, tol, maxit, params, backend):
+        seen["domains"] = params.domain_disks
+        seen["first"] = pos[0].copy()
+        return real(pos, diam, box, tol, maxit, params, backend=backend)
+
+    monkeypatch.setattr(packing_module, "fire_minimize", spy)
+    r = relax(shuffled)
+    assert seen["domains"] == 128
+    assert not np.array_equal(seen["first"], moved[0])  # FIRE saw the Morton order
+    np.testing.assert_array_equal(r.diameters, shuffled.diameters)
+    d = p.box.minimum_image(r.positions - moved)
+    assert np.max(np.hypot(d[:, 0], d[:, 1])) < 0.5
+    f = naive_forces(r.positions, r.diameters, r.box)
+    assert np.sqrt((f**2).sum(1)).max() < 1e-9
+
+
+def test_a_stalled_run_stops_with_the_reason(monkeypatch, tmp_path, capsys):
+    """A run whose best max |F| does not halve within ``stall_iterations`` stops unconverged,
+    says so in one line, and ``pack`` writes nothing; a bad budget is refused first."""
+    from granular_sound.cli.main import main
+    from granular_sound.jamming import fire_driver
+    from granular_sound.jamming.packing import MinimizationFailed
+
+    monkeypatch.setattr(fire_driver, "STALL_CHECK_EVERY", 10)
+    pos, d, box = _start(1024, seed=3)
+    r = fire.fire_minimize(pos, d, box, params=fire.FireParams(stall_iterations=10))
+    assert r.stalled and not r.converged and r.iterations < 3000
+    free = fire.fire_minimize(pos, d, box)
+    assert free.converged and not free.stalled
+    with pytest.raises(MinimizationFailed, match="stalled: its best max \\|F\\| did not halve "
+                                                 "within 10 iterations"):
+        make_packing(1024, seed=3, fire_params=fire.FireParams(stall_iterations=10))
+    out = tmp_path / "p.h5"
+    assert main(["pack", "--n", "1024", "--seed", "3", "--out", str(out),
+                 "--stall-iterations", "10", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "raise --stall-iterations" in err and "nothing written" in err and not out.exists()
+    assert main(["pack", "--n", "64", "--out", str(out), "--stall-iterations", "-1"]) == 2
+    assert "--stall-iterations -1" in capsys.readouterr().err and not out.exists()

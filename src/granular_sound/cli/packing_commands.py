@@ -31,6 +31,10 @@ def pack(
              "control for the box), domain-fire (a control per domain of 8192 disks; numba "
              "backend) or newton (FIRE to 1e-5, then Newton steps on the sparse Hessian; "
              "numba backend)"),
+    stall_iterations: int = typer.Option(
+        100_000, "--stall-iterations",
+        help="stop, writing nothing, when the best max |F| has not halved within this many "
+             "FIRE iterations (0: never)"),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Make a jammed packing by FIRE 2.0 from random positions and write it to HDF5."""
@@ -46,6 +50,12 @@ def pack(
     validate_packing_parameters(n, phi, size_ratio, fraction_large, aspect_ratio, tolerance,
                                 max_iterations)
     check_outputs([("--out", out, "packing")], overwrite=overwrite)
+    from granular_sound.jamming.fire import FireParams
+
+    if isinstance(stall_iterations, bool) or stall_iterations < 0:
+        raise InputError(f"--stall-iterations {stall_iterations}: must be an integer >= 0 "
+                         "(0: never)")
+    fire_params = FireParams(stall_iterations=stall_iterations)
     if backend not in ("numba", "jax"):
         raise InputError(f"--backend {backend!r}: accepted backends are numba and jax")
     check_minimizer(minimizer, "--minimizer")
@@ -67,9 +77,14 @@ def pack(
         get_backend("jax")  # a clear error now if JAX is not installed
     observer = newton_observer = None
     if not quiet:
+        import time
+
+        start = time.perf_counter()
+
         def observer(state):
             typer.echo(f"  FIRE iteration {state.iteration:8d}  max|F| {state.max_force:.3e}  "
-                       f"E/N {state.energy / n:.6e}  dt {state.dt:.3f}", err=True)
+                       f"E/N {state.energy / n:.6e}  dt {state.dt:.3f}  "
+                       f"{time.perf_counter() - start:7.1f} s", err=True)
 
         def newton_observer(step):
             typer.echo(f"  Newton step {step.step:4d}  max|F| {step.max_force:.3e}  "
@@ -77,10 +92,11 @@ def pack(
                        f"  {step.wall_time:.1f} s", err=True)
     try:
         packing = make_packing(n, seed, phi, size_ratio, fraction_large, aspect_ratio, tolerance,
-                               max_iterations, observer=observer, backend=backend,
+                               max_iterations, fire_params, observer=observer, backend=backend,
                                minimizer=minimizer, newton_observer=newton_observer)
     except MinimizationFailed as exc:
-        msg = str(exc).replace("raise max_iterations", "raise --max-iterations")
+        msg = str(exc).replace("raise max_iterations", "raise --max-iterations").replace(
+            "raise stall_iterations", "raise --stall-iterations")
         typer.echo(f"error: {msg}; nothing written", err=True)
         raise typer.Exit(1) from None
     state = analyse(packing)

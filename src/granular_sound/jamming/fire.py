@@ -291,6 +291,7 @@ class _Engine:
     SERIAL_MARGIN = 0.9
 
     def __init__(self, positions, diameters, box: Box, p: FireParams):
+        self.params = p
         self.pos = np.ascontiguousarray(positions, dtype=np.float64).copy()
         n = self.pos.shape[0]
         self.vel = np.zeros_like(self.pos)
@@ -488,7 +489,8 @@ def fire_minimize(
                                        params, observer, observe_every)
     t0 = time.perf_counter()
     eng = _Engine(positions, diameters, box, params or FireParams())
-    return run_engine(eng, box, tolerance, max_iterations, observer, observe_every, t0)
+    return run_engine(eng, box, tolerance, max_iterations, observer, observe_every, t0,
+                      eng.params.stall_iterations)
 
 
 def _other_backend(backend: str):

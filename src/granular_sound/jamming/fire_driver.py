@@ -44,12 +44,18 @@ class FireParams:
     #: each with its own P = F.v check, dt and alpha: a rearrangement resets its own domain
     #: only (``fire._steps_domains``; BENCHMARKS.md, "FIRE with domains").
     domain_disks: int = 0
+    #: a run stalls, and stops unconverged, when its best max |F| has not halved within
+    #: this many iterations (0: never; ``run_engine``). At N = 2^21 with domains the best
+    #: took up to 14000 iterations to halve; with one control it did not in 60000.
+    stall_iterations: int = 100_000
 
     def __post_init__(self):
-        d = self.domain_disks
-        if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
-            raise InputError(f"FireParams.domain_disks = {d!r}: must be an integer >= 0 "
-                             "(0: one global control)")
+        for name in ("domain_disks", "stall_iterations"):
+            d = getattr(self, name)
+            if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
+                raise InputError(f"FireParams.{name} = {d!r}: must be an integer >= 0 "
+                                 "(0: " + ("one global control)" if name == "domain_disks"
+                                           else "never)"))
 
 
 @dataclass
@@ -79,6 +85,11 @@ class FireResult:
     converged: bool
     wall_time: float
     neighbor_builds: int
+    stalled: bool = False
+
+
+#: iterations between two stall checks of ``run_engine``
+STALL_CHECK_EVERY = 1000
 
 
 # Why a block of iterations stopped.
@@ -87,11 +98,14 @@ CONVERGED, MAX_STEPS, REBUILD, STUCK, NONFINITE = 0, 1, 2, 3, 4
 
 def run_engine(eng, box: Box, tolerance: float, max_iterations: int,
                observer: Callable[[FireState], None] | None, observe_every: int,
-               t0: float) -> FireResult:
+               t0: float, stall_iterations: int = 0) -> FireResult:
     """Drive a FIRE engine (``new_state``, ``advance(steps, tolerance) -> status``,
-    ``sync(state)``) to convergence, the budget, or a stop; shared by every backend."""
+    ``sync(state)``) to convergence, the budget, or a stop; shared by every backend.
+    ``stall_iterations`` > 0: stop, stalled, once the best max |F| so far has not halved
+    within that many iterations (checked every ``STALL_CHECK_EVERY``)."""
     state = eng.new_state()
     every = max(1, int(observe_every))
+    best, best_at = np.inf, 0
     while True:
         if observer is not None and state.iteration % every == 0:
             observer(state)
@@ -100,8 +114,16 @@ def run_engine(eng, box: Box, tolerance: float, max_iterations: int,
         steps = max_iterations - state.iteration
         if observer is not None:
             steps = min(steps, every - state.iteration % every)
+        if stall_iterations:
+            steps = min(steps, STALL_CHECK_EVERY)
         status = eng.advance(steps, tolerance)
         eng.sync(state)
+        if stall_iterations:
+            if state.max_force < 0.5 * best:
+                best, best_at = state.max_force, state.iteration
+            elif state.iteration - best_at >= stall_iterations:
+                state.extra["stalled"] = True
+                break
         if status == STUCK:
             state.extra["stuck"] = True
             break
@@ -119,4 +141,5 @@ def run_engine(eng, box: Box, tolerance: float, max_iterations: int,
         converged=state.max_force < tolerance,
         wall_time=time.perf_counter() - t0,
         neighbor_builds=state.neighbor_builds,
+        stalled=bool(state.extra.get("stalled", False)),
     )

@@ -304,4 +304,5 @@ def fire_minimize(
         raise InputError(f"FireParams.domain_disks = {params.domain_disks}: FIRE with domains "
                          "runs on the numba backend only")
     eng = JaxFireEngine(positions, diameters, box, params, unroll)
-    return run_engine(eng, box, tolerance, max_iterations, observer, observe_every, t0)
+    return run_engine(eng, box, tolerance, max_iterations, observer, observe_every, t0,
+                      params.stall_iterations)

@@ -229,10 +229,8 @@ def make_packing(
         observe_every=observe_every, backend=backend,
     )
     if not result.converged:
-        raise MinimizationFailed(
-            f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
-            f"(max |F| = {result.max_force:.3e}); raise max_iterations"
-        )
+        raise MinimizationFailed(_not_converged(result, tolerance, max_iterations,
+                                                fire_params or FireParams()))
     extra = {"minimizer_name": "fire"}
     how = "FIRE 2.0 (semi-implicit Euler)"
     if minimizer == "domain-fire":
@@ -246,6 +244,17 @@ def make_packing(
     if backend != "numba":
         packing.metadata["fire_backend"] = str(backend)
     return packing
+
+
+def _not_converged(result, tolerance: float, max_iterations: int, params: FireParams) -> str:
+    """Why FIRE stopped short of ``tolerance``: a stall or the iteration budget."""
+    if result.stalled:
+        return (f"FIRE stalled: its best max |F| did not halve within "
+                f"{params.stall_iterations} iterations (max |F| = {result.max_force:.3e} "
+                f"after {result.iterations} iterations, tolerance {tolerance:g}); raise "
+                f"stall_iterations")
+    return (f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
+            f"(max |F| = {result.max_force:.3e}); raise max_iterations")
 
 
 def _sorted_packing(positions, diam, box, t0, seed, n, phi, size_ratio, fraction_large,
@@ -308,16 +317,22 @@ def _newton_packing(pos, diam, box, t0, seed, n, phi, size_ratio, fraction_large
 def relax(packing: Packing, tolerance: float = 1e-9, max_iterations: int = 2_000_000,
           backend: str = "numba") -> Packing:
     """Relax a configuration (e.g. a file made elsewhere) by FIRE to ``tolerance``
-    (``backend`` as in :func:`make_packing`)."""
+    (``backend`` as in :func:`make_packing`; with domains where ``minimizer="auto"`` would
+    take them, cut from the disks in Morton order whatever the file's order, which the
+    result keeps)."""
+    domains = DOMAIN_DISKS if resolve_minimizer("auto", packing.n, backend) == "domain-fire" \
+        else 0
+    order = morton_order(packing.positions, packing.box) if domains else \
+        np.arange(packing.n)
     result = fire_minimize(
-        packing.positions, packing.diameters, packing.box, tolerance, max_iterations,
-        backend=backend,
+        packing.positions[order], packing.diameters[order], packing.box, tolerance,
+        max_iterations, FireParams(domain_disks=domains), backend=backend,
     )
+    positions = np.empty_like(result.positions)
+    positions[order] = result.positions
     if not result.converged:
-        raise MinimizationFailed(
-            f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
-            f"(max |F| = {result.max_force:.3e})"
-        )
+        raise MinimizationFailed(_not_converged(result, tolerance, max_iterations,
+                                                FireParams()).rsplit("; raise", 1)[0])
     meta = dict(packing.metadata)
     meta.update(relaxed_iterations=int(result.iterations), tolerance=float(tolerance))
-    return Packing(result.positions, packing.diameters.copy(), packing.box, meta)
+    return Packing(positions, packing.diameters.copy(), packing.box, meta)
