@@ -111,9 +111,10 @@ MODULI_DIRECT_MAX = 100_000  # = statics.elasticity.DIRECT_MAX_PARTICLES (no sci
 FIRE_ITERATIONS_PREFACTOR = 29.8  # iterations = 29.8 N^0.556 (BENCHMARKS.md 1, seeds 0-2)
 FIRE_ITERATIONS_EXPONENT = 0.556
 #: FIRE with domains (the minimiser ``auto`` runs from 2^17 disks on): iterations at 2^18
-#: and their growth with N (BENCHMARKS.md 1, "FIRE with domains")
-DOMAIN_FIRE_ITERATIONS = 20000.0
-DOMAIN_FIRE_EXPONENT = 0.3
+#: (mean of seeds 0-2: 21542) and their growth with N (64008 at 2^21, seed 0:
+#: (64008 / 21542)^(1/3) = 2^0.52 per doubling; BENCHMARKS.md 1, "FIRE with domains")
+DOMAIN_FIRE_ITERATIONS = 21500.0
+DOMAIN_FIRE_EXPONENT = 0.52
 V_L_ESTIMATE = 0.78  # v_L(0) at phi = 0.9 (moduli of the small preset: 0.775)
 #: Resident bytes of one process of the study (interpreter, numpy, scipy, numba, xarray,
 #: dask; peak RSS of the small preset's largest process, BENCHMARKS.md 6) besides the
