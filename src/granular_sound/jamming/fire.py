@@ -6,6 +6,11 @@ are m = 1, so acceleration and force coincide. The state is explicit (``FireStat
 the loop is a generator (``fire_iterate``) so observers (progress bars, logs) plug in
 without touching the algorithm; ``fire_minimize`` runs it to convergence.
 
+With ``FireParams.domain_disks`` > 0 the control (P = F.v, dt, alpha, the restart) runs per
+domain of that many consecutive disks in Morton order (``_steps_domains``; the minimiser
+"domain-fire" of ``jamming.minimizers``): a rearrangement restarts its own domain, not
+the whole box. The forces, the list and the convergence test are the same.
+
 Performance notes (measured figures: BENCHMARKS.md, "Packings"):
 
 - Many iterations run inside one numba call, for as long as the Verlet list stays valid
