@@ -10,6 +10,7 @@ import json
 
 import numpy as np
 import pytest
+from test_packing import naive_forces
 
 from granular_sound.errors import InputError
 from granular_sound.jamming import fire
@@ -22,8 +23,6 @@ from granular_sound.jamming.minimizers import (
 from granular_sound.jamming.mixture import bidisperse_diameters, box_for
 from granular_sound.jamming.packing import analyse, make_packing
 from granular_sound.study.config import preset
-
-from test_packing import naive_forces
 
 
 def _start(n, seed=0):
@@ -152,7 +151,8 @@ def test_relax_uses_domains_in_morton_order_and_keeps_the_file_order(monkeypatch
     """Where ``auto`` takes domains (the threshold lowered here), a configuration in random
     order is relaxed with its domains cut in Morton order and comes back in its own order,
     each row the same disk a little moved, to the criterion."""
-    from granular_sound.jamming import minimizers, packing as packing_module
+    from granular_sound.jamming import minimizers
+    from granular_sound.jamming import packing as packing_module
     from granular_sound.jamming.packing import Packing, relax
 
     p = make_packing(1024, seed=4)

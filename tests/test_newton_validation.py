@@ -99,8 +99,8 @@ def _format(n: int, seeds, table: dict, fire, newton, name: str = "Newton") -> s
                      f"{r['newton']:14.7g} +- {r['newton_se']:<8.2g} "
                      f"{r['diff']:11.3g} +- {r['diff_se']:<9.2g} {r['p']:7.3g} "
                      f"{r['bound']:9.2g}")
-    for name, rs in (("FIRE", fire), (name, newton)):
-        lines.append(f"{name}: wall time per packing {np.mean([r['wall_time'] for r in rs]):.2f}"
+    for who, rs in (("FIRE", fire), (name, newton)):
+        lines.append(f"{who}: wall time per packing {np.mean([r['wall_time'] for r in rs]):.2f}"
                      f" s (mean), FIRE iterations {np.mean([r['fire_iterations'] for r in rs]):.0f}"
                      f" (mean), max |F| <= {max(r['max_force'] for r in rs):.2g}")
     return "\n".join(lines)

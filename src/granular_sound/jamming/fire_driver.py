@@ -50,12 +50,12 @@ class FireParams:
     stall_iterations: int = 100_000
 
     def __post_init__(self):
-        for name in ("domain_disks", "stall_iterations"):
+        for name, zero in (("domain_disks", "one global control"),
+                           ("stall_iterations", "never")):
             d = getattr(self, name)
             if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
                 raise InputError(f"FireParams.{name} = {d!r}: must be an integer >= 0 "
-                                 "(0: " + ("one global control)" if name == "domain_disks"
-                                           else "never)"))
+                                 f"(0: {zero})")
 
 
 @dataclass

@@ -31,15 +31,14 @@ from granular_sound.jamming.contacts import (
     pressure,
 )
 from granular_sound.jamming.fire import FireParams, FireState, fire_minimize, n_domains
+from granular_sound.jamming.minimizers import DOMAIN_DISKS, check_minimizer, resolve_minimizer
 from granular_sound.jamming.mixture import bidisperse_diameters, box_for
 from granular_sound.jamming.neighbors import check_box_for_cutoff
-from granular_sound.jamming.minimizers import DOMAIN_DISKS, check_minimizer, resolve_minimizer
 from granular_sound.jamming.newton import NewtonParams, NewtonStep, factor_bytes, newton_minimize
 from granular_sound.resources import check_memory, packing_bytes
 from granular_sound.version import __version__
 
 PHI_JAMMING = 0.8433  # bidisperse 1:1.4 disks, O'Hern et al. (2003)
-
 
 
 @dataclass
@@ -246,15 +245,18 @@ def make_packing(
     return packing
 
 
-def _not_converged(result, tolerance: float, max_iterations: int, params: FireParams) -> str:
-    """Why FIRE stopped short of ``tolerance``: a stall or the iteration budget."""
+def _not_converged(result, tolerance: float, max_iterations: int, params: FireParams,
+                   hint: bool = True) -> str:
+    """Why FIRE stopped short of ``tolerance``: a stall or the iteration budget (``hint``:
+    and which parameter to raise)."""
     if result.stalled:
-        return (f"FIRE stalled: its best max |F| did not halve within "
-                f"{params.stall_iterations} iterations (max |F| = {result.max_force:.3e} "
-                f"after {result.iterations} iterations, tolerance {tolerance:g}); raise "
-                f"stall_iterations")
-    return (f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
-            f"(max |F| = {result.max_force:.3e}); raise max_iterations")
+        why = (f"FIRE stalled: its best max |F| did not halve within "
+               f"{params.stall_iterations} iterations (max |F| = {result.max_force:.3e} "
+               f"after {result.iterations} iterations, tolerance {tolerance:g})")
+        return why + ("; raise stall_iterations" if hint else "")
+    why = (f"FIRE did not reach max |F| < {tolerance:g} within {max_iterations} iterations "
+           f"(max |F| = {result.max_force:.3e})")
+    return why + ("; raise max_iterations" if hint else "")
 
 
 def _sorted_packing(positions, diam, box, t0, seed, n, phi, size_ratio, fraction_large,
@@ -332,7 +334,7 @@ def relax(packing: Packing, tolerance: float = 1e-9, max_iterations: int = 2_000
     positions[order] = result.positions
     if not result.converged:
         raise MinimizationFailed(_not_converged(result, tolerance, max_iterations,
-                                                FireParams()).rsplit("; raise", 1)[0])
+                                                FireParams(), hint=False))
     meta = dict(packing.metadata)
     meta.update(relaxed_iterations=int(result.iterations), tolerance=float(tolerance))
     return Packing(positions, packing.diameters.copy(), packing.box, meta)

@@ -145,7 +145,8 @@ class StudyConfig:
              f"samples_per_period = {self.samples_per_period!r}: must be >= 8")
         need(self.backend in ("numba", "jax"),
              f"backend = {self.backend!r}: accepted backends are numba and jax")
-        ran = resolve_minimizer(self.minimizer, self.n, self.backend) if self.minimizer in MINIMIZERS else ""
+        ran = (resolve_minimizer(self.minimizer, self.n, self.backend)
+               if self.minimizer in MINIMIZERS else "")
         need(ran not in ("newton", "domain-fire") or self.backend == "numba",
              f"minimizer = {self.minimizer!r} runs {ran} (N = {self.n}), whose FIRE runs on "
              f"the numba backend only, not backend = {self.backend!r}")
