@@ -222,14 +222,15 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
               vpn, w, part, rec, snap, snap_q, snap_v, pre, fpre):
     """One step of the rows of chunk c with records and snapshot (see ``_vv_steps``).
 
-    ``pre``: the forces come from ``fpre`` [2 n] and the chunk's dissipation power is
-    already in ``part[c, _P_POW]`` (a one-vector step, from ``_half_block``)."""
+    ``pre``: the forces come from ``fpre`` [2 n] and the chunk's dissipation power and
+    potential energy are already in ``part[c, _P_POW]`` and ``part[c, _P_PE]`` (a
+    one-vector step, from ``_half_block``)."""
     n = q.shape[0]
     nb = q.shape[2]
     damped = eta != 0.0
     hh = 0.5 * h
     for f in range(N_PART_FIELDS):
-        if f != _P_POW or not pre:
+        if not pre or (f != _P_POW and f != _P_PE):
             for b in range(nb):
                 part[c, f, b] = 0.0
     sx = np.empty(nb)
@@ -252,7 +253,7 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
             _contacts(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw, True)
         else:
             _contacts(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw, False)
-        if rec:
+        if rec and not pre:
             _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe)
         for b in range(nb):
             if pre:
@@ -270,7 +271,8 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
                 part[c, _P_POW, b] += 0.5 * pw[b]  # each contact is seen from both sides
             if rec:
                 part[c, _P_KE, b] += 0.5 * (vx * vx + vy * vy)
-                part[c, _P_PE, b] += 0.25 * pe[b]
+                if not pre:
+                    part[c, _P_PE, b] += 0.25 * pe[b]
                 part[c, _P_F2, b] += ax * ax + ay * ay
                 cs = ph_c[i, b]
                 sn = ph_s[i, b]
@@ -423,7 +425,7 @@ def half_buffer() -> np.ndarray:
 
 @njit(inline="always", fastmath=False)
 def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, buf, fout,
-                finish, nt):
+                finish, nt, energy):
     """Forces of Eq. (1) on the rows of block ``hb`` of a one-vector step, from the half
     list (``half_list``); all state arrays flat (row i at 2 i).
 
@@ -436,7 +438,10 @@ def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, b
     contact between blocks) into ``part[c, _P_POW, 0]`` of its row's chunk (0 undamped).
 
     ``finish``: do the velocity-Verlet update of the rows (``_finish_flat1``, non-temporal
-    stores if ``nt``); else write the forces to ``fout`` [2 n] for ``_vv_chunk``. Reads
+    stores if ``nt``); else write the forces to ``fout`` [2 n] for ``_vv_chunk``.
+    ``energy`` (a record step): also the potential energy q.D q / 2 of the block's contacts,
+    each counted once (a quarter of dq.K dq from each side of a contact between blocks),
+    into ``part[c, _P_PE, 0]``, so the record step needs no second pass over the contacts. Reads
     about half the contact data of ``_row_damped1`` and runs ~20 % fewer instructions per
     row (BENCHMARKS.md).
     """
@@ -448,20 +453,27 @@ def _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, b
         bt[k] = 0.0
     for c in range(i0 // CHUNK, (i1 + CHUNK - 1) // CHUNK):
         part[c, _P_POW, 0] = 0.0
-    if eta != 0.0:
+        part[c, _P_PE, 0] = 0.0
+    if eta != 0.0 and energy:
         _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, bt, fout,
-                   finish, nt, True)
+                   finish, nt, True, True)
+    elif eta != 0.0:
+        _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, bt, fout,
+                   finish, nt, True, False)
+    elif energy:
+        _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, bt, fout,
+                   finish, nt, False, True)
     else:
         _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, bt, fout,
-                   finish, nt, False)
+                   finish, nt, False, False)
 
 
 @njit(inline="always", fastmath=False)
 def _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part, bt, fout,
-               finish, nt, damped):
+               finish, nt, damped, energy):
     """The rows i0..i1-1 of ``_half_block`` with its zeroed buffer row ``bt``. ``damped``
-    is a literal at each call site, so the undamped copy compiles without the damping
-    (vp is not touched)."""
+    and ``energy`` are literals at each call site, so the undamped copy compiles without the
+    damping (vp is not touched) and the lean one without the energy."""
     n = q.shape[0] // 2
     mu = np.uint64(i1 - i0)
     ahead = PREFETCH_BYTES // 16
@@ -480,6 +492,7 @@ def _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part
         fx = bt[2 * li]
         fy = bt[2 * li + 1]
         pw = 0.0
+        pe = 0.0
         for e in range(np.uint64(hoff[i]), np.uint64(hoff[i + 1])):
             j = np.uint32(hnbr[e])
             ex = hnx[e]
@@ -498,7 +511,11 @@ def _half_rows(i0, i1, hoff, hnbr, hnx, hny, ha, eta, h, q, qn, vp, vpn, w, part
             bt[2 * sl + 1] -= gy
             if damped:
                 pw = fma((1.0 if sl < mu else 0.5) * edv, dvn, pw)
+            if energy:
+                pe += (0.5 if sl < mu else 0.25) * _energy(ex, ey, ae, dqx, dqy)
         part[i // CHUNK, _P_POW, 0] += pw
+        if energy:
+            part[i // CHUNK, _P_PE, 0] += pe
         if finish:
             _finish_flat1(i, h, damped, x0, y0, fx, fy, qn, vpn, w, nt)
         else:
@@ -570,11 +587,11 @@ def _vv_steps(offsets, neighbors, nx, ny, a, eta, h, step0, n_steps, sample_ever
             if parallel:
                 for hb in prange(nhb):
                     _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
-                                part, hbuf, hforce, lean, nt)
+                                part, hbuf, hforce, lean, nt, rec)
             else:
                 for hb in range(nhb):
                     _half_block(hb, hoff, hnbr, hnx, hny, ha, eta, h, q1, qn1, vp1, vpn1, w1,
-                                part, hbuf, hforce, lean, nt)
+                                part, hbuf, hforce, lean, nt, rec)
             if nt:
                 store_fence()
         # Lean and record steps in loops of their own: with both in one parallel loop body
