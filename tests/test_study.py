@@ -160,3 +160,25 @@ def test_block_times_rule():
     assert t_cap == cfg["t_cap"]
     t_lo, dt_hi = block_times(cfg, 600, 1371.5, 0.8, 2.8)
     assert t_lo == cfg["t_min"] and dt_hi == pytest.approx(2 * math.pi / (0.8 * 600 * k) / 40)
+
+
+def test_local_cluster_tolerates_starved_processes(tmp_path):
+    """The study's local cluster runs with long comm timeouts and worker TTL
+    (``tasks.LOCAL_CLUSTER_CONFIG``), in its workers too: a study run at low priority on a
+    loaded machine must not lose its scheduler after Dask's default 30 s. Outside the run
+    the caller's Dask settings are back."""
+    import dask
+    import distributed  # noqa: F401 - loads Dask's distributed settings
+
+    from granular_sound.study.tasks import LOCAL_CLUSTER_CONFIG, _run_dask
+
+    def settings(threads=None):
+        import dask
+
+        return {key: dask.config.get(key) for key in LOCAL_CLUSTER_CONFIG}
+
+    before = settings()
+    out = _run_dask([("settings", settings, (), ())], [], None, 1, False, tmp_path)
+    assert out["settings"] == LOCAL_CLUSTER_CONFIG
+    assert dask.utils.parse_timedelta(out["settings"]["distributed.comm.timeouts.tcp"]) >= 300
+    assert settings() == before != LOCAL_CLUSTER_CONFIG

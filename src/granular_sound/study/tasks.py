@@ -455,8 +455,31 @@ def connect(scheduler: str, timeout: float = 5.0):
         raise InputError(f"scheduler {scheduler}: {' '.join(str(exc).split())}") from None
 
 
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.comm.timeouts.connect": "600s",
+    "distributed.comm.timeouts.tcp": "600s",
+    "distributed.scheduler.worker-ttl": "1 hour",
+}
+"""Dask settings of the study's own local cluster: its scheduler, client and workers are
+processes of one machine, and on a machine that other jobs load (or with the study run at
+a low priority) any of them may get no CPU for tens of seconds. Dask's defaults (30 s to
+connect or hear from a comm, 5 min without a worker heartbeat) then cancel every task with
+"scheduler-connection-lost"; these give a starved process ten minutes, an hour for a
+worker. A scheduler given with ``--scheduler`` keeps its own settings."""
+
+
 def _run_dask(tasks, todo, scheduler, workers, progress, root: Path,
               scheduler_timeout: float = 5.0) -> dict:
+    import dask
+
+    if scheduler:
+        return _run_on(tasks, todo, scheduler, workers, progress, root, scheduler_timeout)
+    with dask.config.set(LOCAL_CLUSTER_CONFIG):
+        return _run_on(tasks, todo, scheduler, workers, progress, root, scheduler_timeout)
+
+
+def _run_on(tasks, todo, scheduler, workers, progress, root: Path,
+            scheduler_timeout: float) -> dict:
     from dask.distributed import Client, LocalCluster, as_completed
 
     cluster = None
