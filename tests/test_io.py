@@ -184,6 +184,30 @@ def test_bad_numbers_are_shown_as_plain_numbers(tmp_path):
         load_configuration(tmp_path / "tilt.xyz")
 
 
+@pytest.mark.parametrize("line, why", [("A 3 3 0", "usecols|column"), ("A 3 x 0 1", "'x'"),
+                                       ("A 3 3", "usecols|column")])
+def test_malformed_particle_lines_are_refused(tmp_path, line, why):
+    """A particle line with too few columns or a word where a number belongs: one line of
+    error naming the file, before any packing is made."""
+    head = 'Lattice="5 0 0 0 4 0 0 0 1" Properties=species:S:1:pos:R:3:diameter:R:1'
+    (tmp_path / "bad.xyz").write_text(f"2\n{head}\nA 1 1 0 1\n{line}\n")
+    with pytest.raises(InputError, match="malformed particle line") as info:
+        load_configuration(tmp_path / "bad.xyz")
+    assert "bad.xyz" in str(info.value) and "\n" not in str(info.value)
+    assert __import__("re").search(why, str(info.value))
+
+
+def test_xyz_with_extra_columns_and_hashes_reads_the_named_ones(tmp_path):
+    """Columns are found from Properties= (here velocities between species and pos, and a
+    trailing word), and a '#' in a line is data, not a comment."""
+    head = ('Lattice="5 0 0 0 4 0 0 0 1" '
+            'Properties=species:S:1:velo:R:2:pos:R:3:radius:R:1:tag:S:1')
+    (tmp_path / "x.xyz").write_text(f"2\n{head}\nA 9 9 1 1.5 0 0.5 #a\nB 9 9 3 2.5 0 0.6 b\n")
+    q = load_configuration(tmp_path / "x.xyz")
+    assert np.array_equal(q.positions, [[1.0, 1.5], [3.0, 2.5]])
+    assert np.array_equal(q.diameters, [1.0, 1.2])
+
+
 @pytest.mark.parametrize("writer, name", [(save_packing, "p.xyz"), (write_xyz, "p.h5"),
                                           (write_gsd, "p.xyz")])
 def test_writers_refuse_a_wrong_extension(tmp_path, rect_packing, writer, name):
