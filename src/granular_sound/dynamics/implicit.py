@@ -25,10 +25,9 @@ potential energies, |F|^2 with F = -D q - B v, and the dissipated work summed as
 from __future__ import annotations
 
 import importlib.util
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.linalg import splu
 
 from granular_sound.dynamics import kernels
 from granular_sound.dynamics.backends import get_backend
@@ -46,8 +45,10 @@ from granular_sound.dynamics.implicit_kernels import cn_products, cn_update
 from granular_sound.dynamics.state import StepState
 from granular_sound.errors import ComputationError, InputError
 from granular_sound.operators.contact_operator import ContactOperator
-from granular_sound.operators.matrices import BlockPattern, damping_matrix, hessian_matrix
 from granular_sound.operators.products import apply_d
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 __all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "carried_frequency", "accurate_timestep",
            "accurate_sample_every", "choose_integrator", "factor_bytes_estimate"]
@@ -165,6 +166,8 @@ class _SuperLU:
     at N = 2^14. ``solve(b)``, ``solve_into(b, x)`` as ``_Cholmod``."""
 
     def __init__(self, s: sp.csr_matrix):
+        from scipy.sparse.linalg import splu
+
         self._f = splu(s.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                        options={"SymmetricMode": True})
 
@@ -198,6 +201,11 @@ class CrankNicolson:
         self.fixed = bool(fixed_positions)
         self.backend = get_backend("numba")
         self.r0 = np.ascontiguousarray(positions, dtype=np.float64)
+        # scipy.sparse only here: a Verlet run imports none of it (0.2-0.4 s at start-up)
+        import scipy.sparse as sp
+
+        from granular_sound.operators.matrices import BlockPattern, damping_matrix, hessian_matrix
+
         pattern = BlockPattern.of(op)
         # the products D q, D v, B v of every step are matrix-free
         # (``implicit_kernels.cn_products``); the sparse D and B only build S

@@ -45,9 +45,9 @@ import time
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.sparse as sp
 from numba import njit
 
 from granular_sound.errors import InputError
@@ -56,6 +56,9 @@ from granular_sound.jamming.contacts import Contacts, find_rattlers
 from granular_sound.jamming.fire import FireParams, fire_minimize
 from granular_sound.jamming.neighbors import neighbor_list
 from granular_sound.resources import check_memory
+
+if TYPE_CHECKING:  # imported where used: a packing read or made by FIRE needs none of it
+    import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -293,6 +296,8 @@ def hessian(n: int, contacts: Contacts, active: np.ndarray, shift: float = 0.0) 
         diag = indptr[:-1].copy()  # (2u, 2u) opens row 2u; (2u+1, 2u+1) is second in 2u+1
         diag[1::2] += 1
         data[diag] += shift
+    import scipy.sparse as sp
+
     out = sp.csr_matrix((data, indices.astype(idx), indptr.astype(idx)),
                         shape=(2 * n_act, 2 * n_act))
     out.has_sorted_indices = False
