@@ -31,7 +31,7 @@ def hand_model(**kw) -> CostModel:
                 cn_nb=4, cn_step=0.01, cn_factor=0.1, fire_n=1000, fire_iteration=1e-8,
                 moduli_n=1000, moduli_direct=0.5, moduli_iterative=1e-4, task_fixed=0.5,
                 task_per_disk=1e-6, startup=10.0, analysis_fixed=20.0,
-                analysis_per_value=1e-7)
+                analysis_per_value=1e-7, cn_step_exponent=1.2, cn_factor_exponent=1.5)
     return CostModel(**{**base, **kw})
 
 

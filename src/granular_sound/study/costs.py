@@ -25,8 +25,10 @@ step timings, nb_s the block size timed (the study's) and w(nb) = 1 + VECTOR_FRA
     analysis, figures, report t = analysis_fixed + analysis_per_value V
 
 with EXPLICIT_EXPONENT = 1.05 (the cost per disk is flat from 2^14 to 2^18 and 40-50 %
-higher at 2^21), CN_STEP_EXPONENT = 1.2 (10.3 -> 279 ms from 2^14 to 2^18, nb = 4),
-CN_FACTOR_EXPONENT = 1.5 (0.29 -> 19.0 s), MODULI_DIRECT_EXPONENT = 1.5 (the fill of a
+higher at 2^21), CN_STEP_EXPONENT = 1.13 and CN_FACTOR_EXPONENT = 1.42 (nb = 4: from a
+model's 3.6 ms and 0.125 s at N = 8184 to 0.145 s per step and 18 s at 2^18 on a quiet
+machine, and to 3.1 s and 544 s at 2^21 on one loaded thread, which ran 1.7-2x its quiet
+times at 2^18; BENCHMARKS.md 4b), MODULI_DIRECT_EXPONENT = 1.5 (the fill of a
 sparse LU of a 2D network) and VECTOR_FRACTION = 0.4 (each vector added to a block costs
 0.45-0.53 of a lone one explicitly from nb = 1 to 4, 0.43 from 4 to 8, 0.33-0.57
 implicitly). The explicit step is the fused kernel of ``dynamics.kernels`` (``r``: what
@@ -103,8 +105,8 @@ NONLINEAR_KEYS = ("undamped", "damped", "record", "rebuild")
 NONLINEAR_BYTES_PER_DISK_MODE = 300.0
 
 EXPLICIT_EXPONENT = 1.05  # BENCHMARKS.md 4
-CN_STEP_EXPONENT = 1.2  # BENCHMARKS.md 4b
-CN_FACTOR_EXPONENT = 1.5  # BENCHMARKS.md 4b
+CN_STEP_EXPONENT = 1.13  # BENCHMARKS.md 4b
+CN_FACTOR_EXPONENT = 1.42  # BENCHMARKS.md 4b
 VECTOR_FRACTION = 0.4  # BENCHMARKS.md 4 and 4b
 MODULI_DIRECT_EXPONENT = 1.5
 MODULI_DIRECT_MAX = 100_000  # = statics.elasticity.DIRECT_MAX_PARTICLES (no scipy import)
