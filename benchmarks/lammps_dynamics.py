@@ -2,8 +2,8 @@
 
 LAMMPS is not a dependency of the project. Install it apart, e.g.::
 
-    python -m venv /tmp/lmpvenv && /tmp/lmpvenv/bin/pip install "lammps[mpi]"
-    python benchmarks/lammps_dynamics.py --prefix /tmp/lmpvenv --sizes 14 16 18 --check
+    python -m venv lmpvenv && lmpvenv/bin/pip install "lammps[mpi]"
+    python benchmarks/lammps_dynamics.py --prefix lmpvenv --sizes 14 16 18 --check
 
 (``--prefix`` is the environment holding ``bin/lmp``, ``bin/mpirun`` and ``lib/libmpi.so``;
 its lib folder is put on LD_LIBRARY_PATH so the wheel finds its MPI library.)

@@ -2,8 +2,8 @@
 
 LAMMPS is not a dependency of the project. Install it apart, e.g.::
 
-    python -m venv /tmp/lmpvenv && /tmp/lmpvenv/bin/pip install "lammps[mpi]"
-    python benchmarks/lammps_fire.py --prefix /tmp/lmpvenv --n 4096 16384 65536
+    python -m venv lmpvenv && lmpvenv/bin/pip install "lammps[mpi]"
+    python benchmarks/lammps_fire.py --prefix lmpvenv --n 4096 16384 65536
 
 (``--prefix`` is the environment holding ``bin/lmp``, ``bin/mpirun`` and ``lib/libmpi.so``;
 its lib folder is put on LD_LIBRARY_PATH so the wheel finds its MPI library.)

@@ -1,7 +1,7 @@
 """From a jammed packing to the dispersion and damping of its longest sound waves.
 
     python examples/quickstart.py                # N = 1024, about a minute on two cores
-    python examples/quickstart.py --n 256 --out /tmp/qs
+    python examples/quickstart.py --n 256 --out qs
 
 Every stage of the pipeline through the Python API: a packing (FIRE to max |F|/m < 1e-9),
 its contact network, the continuum sound speeds v(0) from the elastic moduli, standing
