@@ -1,3 +1,5 @@
+import re
+
 import h5py
 import numpy as np
 import pytest
@@ -185,16 +187,18 @@ def test_bad_numbers_are_shown_as_plain_numbers(tmp_path):
 
 
 @pytest.mark.parametrize("line, why", [("A 3 3 0", "usecols|column"), ("A 3 x 0 1", "'x'"),
-                                       ("A 3 3", "usecols|column")])
+                                       ("A 3 3", "usecols|column"), ("", "1 of the 2 lines"),
+                                       ("   ", "1 of the 2 lines")])
 def test_malformed_particle_lines_are_refused(tmp_path, line, why):
-    """A particle line with too few columns or a word where a number belongs: one line of
-    error naming the file, before any packing is made."""
+    """A particle line with too few columns, a word where a number belongs, or blank (which
+    numpy's reader would skip, reading one disk too few): one line of error naming the
+    file, before any packing is made."""
     head = 'Lattice="5 0 0 0 4 0 0 0 1" Properties=species:S:1:pos:R:3:diameter:R:1'
     (tmp_path / "bad.xyz").write_text(f"2\n{head}\nA 1 1 0 1\n{line}\n")
     with pytest.raises(InputError, match="malformed particle line") as info:
         load_configuration(tmp_path / "bad.xyz")
     assert "bad.xyz" in str(info.value) and "\n" not in str(info.value)
-    assert __import__("re").search(why, str(info.value))
+    assert re.search(why, str(info.value))
 
 
 def test_xyz_with_extra_columns_and_hashes_reads_the_named_ones(tmp_path):

@@ -306,13 +306,16 @@ def _load_xyz(path: Path) -> Packing:
         raise InputError(f"{str(path)!r}: Properties= has no diameter or radius column; the "
                          "disks' sizes are needed")
     p0 = cols["pos"][0]
-    try:  # numpy's parser in C: ~10x a loop over the lines (0.15 against 1.4 s at 2^16)
+    try:  # numpy's parser in C: the whole read 0.33 against 0.66 s by a loop at 2^16
         xyd = np.loadtxt(lines[2 : 2 + n], dtype=np.float64, comments=None,
                          usecols=(p0, p0 + 1, dcol), ndmin=2)
     except ValueError as exc:
         why = " ".join(str(exc).split())[:160]
         raise InputError(f"{str(path)!r}: malformed particle line in extended XYZ ({why})"
                          ) from None
+    if xyd.shape[0] != n:  # loadtxt skips blank lines
+        raise InputError(f"{str(path)!r}: malformed particle lines in extended XYZ: "
+                         f"{n - xyd.shape[0]} of the {n} lines after the header are blank")
     pos = np.ascontiguousarray(xyd[:, :2])
     diam = dscale * xyd[:, 2]
     return _checked(path, pos, diam, float(lat[0, 0]), float(lat[1, 1]),
