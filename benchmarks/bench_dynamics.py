@@ -4,6 +4,7 @@
     python benchmarks/bench_dynamics.py --sizes 14 16    # choose log2 N
     python benchmarks/bench_dynamics.py --full           # adds N = 2^21 (the paper's size)
     python benchmarks/bench_dynamics.py --sizes 18 --crystal   # 6 contacts in every row
+    python benchmarks/bench_dynamics.py --sizes 18 --blocks 4 --record-every 1 3
 
 Packings: one jammed packing of ``--base-n`` disks (FIRE, phi = 0.9) tiled periodically
 t_x by t_y times and put in Morton order. A tiled packing is in exact mechanical
@@ -118,9 +119,10 @@ def step_bytes(op, half, nb: int, damped: bool) -> int:
 
 
 def time_steps(op, packing, nb: int, eps: float, min_time: float, parallel: bool,
-               repeats: int = 3) -> float:
-    """Wall seconds per step of the fused kernel (no record steps): the best of ``repeats``
-    timings of ~min_time/repeats seconds each."""
+               repeats: int = 3, every: int = 0) -> float:
+    """Wall seconds per step of the fused kernel (no record steps; with ``every`` > 0 a
+    record every ``every`` steps): the best of ``repeats`` timings of ~min_time/repeats
+    seconds each."""
     # nb distinct modes (as_modes refuses repeats): k index 1, 2, ... per four polarisations
     # x directions; the time of a lean step does not depend on k
     modes = as_modes([(1 + i // 4, "LT"[i % 2], "xy"[(i // 2) % 2]) for i in range(nb)])
@@ -128,8 +130,8 @@ def time_steps(op, packing, nb: int, eps: float, min_time: float, parallel: bool
     r0 = packing.positions[op.active]
     integ = Integrator(op, r0, eps, 0.05, k, False, NumbaBackend(parallel=parallel))
     state, _ = integ.start(initial_velocities(r0, k, e))
-    huge = 1 << 40  # sample_every beyond the run: no record step
-    return probes.best_seconds_per_step(lambda n: integ.advance(state, n, huge), min_time,
+    every = every or 1 << 40  # sample_every beyond the run: no record step
+    return probes.best_seconds_per_step(lambda n: integ.advance(state, n, every), min_time,
                                         repeats)
 
 
@@ -176,10 +178,15 @@ def main(argv=None) -> int:
     ap.add_argument("--t-max", type=float, default=2e4, help="paper-size study t_max (t0)")
     ap.add_argument("--paper-modes", type=int, default=8 * 2 * 2 * 11,
                     help="mode count of the study: k x pol x dir x eps (default 8x2x2x11)")
+    ap.add_argument("--record-every", type=int, nargs="*", default=[],
+                    help="also time one thread with a record step every S steps (the "
+                         "study's blocks record every 3-18 steps; 1: every step a record)")
     ap.add_argument("--crystal", action="store_true",
                     help="time a compressed triangular crystal of 2^log2n disks (Morton "
                          "order; 6 contacts in every row) instead of the jammed packing")
     args = ap.parse_args(argv)
+    if any(e < 1 for e in args.record_every):
+        ap.error(f"--record-every {args.record_every}: accepted are integers >= 1")
     if args.repeats < 1 or args.min_time <= 0:
         ap.error(f"--repeats {args.repeats} / --min-time {args.min_time}: need an integer "
                  ">= 1 and a positive number of seconds")
@@ -222,6 +229,11 @@ def main(argv=None) -> int:
                           f"{bw:.1f} | {bw / tri:.2f} | {bw / same:.2f} |", flush=True)
                 if log2n == max(sizes):
                     per_step_21[(eps, nb)] = (best, op.n)
+                for every in args.record_every:
+                    t = time_steps(op, packing, nb, eps, args.min_time, False, args.repeats,
+                                   every)
+                    print(f"# 2^{log2n}, nb = {nb}, eps {eps:g}, 1 thread, a record every "
+                          f"{every} steps: {t * 1e6:.1f} us/step", flush=True)
         tn, tk = time_force_layouts(op, 1)
         tn8, tk8 = time_force_layouts(op, 8)
         print(f"# 2^{log2n} force_block layouts, us per call: (n, a) per contact "

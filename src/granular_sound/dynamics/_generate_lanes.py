@@ -26,6 +26,10 @@ WIDTH = 100  # the project's line length
 SLOTS = 6
 
 LANE_ARGS = "i, b, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, part, c"
+FORCE_ARGS = "i, b, offsets, neighbors, nx, ny, a, eta, q, vp, part, c, fr"
+# lane widths of the force rows of record steps: groups of four, then single lanes (pairs
+# and groups of eight there would double their compile time for a step in every few)
+FORCE_LANES = (1, 4)
 
 
 @dataclass(frozen=True)
@@ -37,7 +41,9 @@ class Row:
     for a runtime choice on eta != 0, else the only case the row does. ``slots``: the
     first ``SLOTS`` contacts in a loop of fixed length (undamped only). ``finish``: "lane"
     (``_finish_lane`` per lane) or "flat" (``_finish_flat1``, state written flat, with
-    non-temporal stores if ``nt``)."""
+    non-temporal stores if ``nt``) or "force" (no update: the lane's force goes to
+    ``fr[0, b]``, ``fr[1, b]`` and its potential energy, a quarter of the row's sum of
+    dq.K dq, to ``part[c, _P_PE, b]``: the record steps, ``kernels._vv_chunk``)."""
 
     name: str
     args: str
@@ -86,7 +92,11 @@ measured 4-6 % slower); q_next and w come flat (``kernels._flat``), written by
 A damped one-vector row (nb = 1): ``_row_lane1`` on the flat state arrays
 (``kernels._flat``), where row j is at 2 j: the gathers need no multiply by a row
 stride that the compiler cannot know.""", finish="flat"),
-)
+) + tuple(Row(f"_force_lane{n}", FORCE_ARGS, n, "block", None, f"""\
+The forces of lanes b..b+{n - 1} of row i of a record step (``kernels._vv_chunk``): the
+contact loop of ``_row_lane{n}`` with each lane's dq.K dq summed beside it (``_energy``),
+its force written to ``fr`` [2, nb] instead of the update.""", finish="force")
+          for n in FORCE_LANES)
 
 HEADER = f'''\
 """Row kernels of the lean step (``kernels._lean_chunk``): one row's contacts for 1, 2, 4
@@ -104,7 +114,16 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from granular_sound.dynamics.contact_law import _P_POW, _acc, _finish_flat1, _finish_lane
+from granular_sound.dynamics.contact_law import (
+    _P_PE,
+    _P_POW,
+    _acc,
+    _contact,
+    _energy,
+    _finish_flat1,
+    _finish_lane,
+    _pair_force,
+)
 
 SLOTS = {SLOTS}
 """``_row_slots1`` walks the first SLOTS contacts of a row in a loop of fixed length."""
@@ -165,7 +184,8 @@ def _contact_head(kind: str) -> list[str]:
 
 
 def _loop(ln: _Lanes, header: str, kind: str, damped: bool, ind: str) -> list[str]:
-    """The contact loop ``header`` with one ``_acc`` per lane (the template of a lane)."""
+    """The contact loop ``header`` with one ``_acc`` per lane (the template of a lane) and,
+    for a force row, one ``_energy``."""
     body = ind + "    "
     out = [ind + header] + [body + s for s in _contact_head(kind)]
     for l in range(ln.n):
@@ -178,6 +198,8 @@ def _loop(ln: _Lanes, header: str, kind: str, damped: bool, ind: str) -> list[st
             sums = [f"sx{l}", f"sy{l}", f"tx{l}", f"ty{l}", "_"]
             args = ["ex", "ey", "ae", "ce", "0.0", *dq, "0.0", "0.0", *sums[:4], "0.0", "False"]
         out += _wrap(f"{body}{', '.join(sums)} = _acc(", args, body + "    ")
+        if ln.row.finish == "force":
+            out += _wrap(f"{body}pe{l} += _energy(", ["ex", "ey", "ae", *dq], body + "    ")
     return out
 
 
@@ -214,13 +236,20 @@ def _row(row: Row) -> list[str]:
     out += [f"{ind}{ln.index[l]} = b + {l}" for l in range(1, ln.n)]
     out += [f"{ind}x{l} = {ln.at('q', 'i', 0, l)}" for l in range(ln.n)]
     out += [f"{ind}y{l} = {ln.at('q', 'i', 1, l)}" for l in range(ln.n)]
-    out += [ind + ln.chain(s) for s in ("sx", "sy", "tx", "ty")]
+    sums = ("sx", "sy", "tx", "ty") + (("pe",) if row.finish == "force" else ())
+    out += [ind + ln.chain(s) for s in sums]
     out += [f"{ind}lo = np.uint64(offsets[i])", f"{ind}hi = np.uint64(offsets[i + 1])"]
     if row.damped is None:
         out += [ind + "if damped:"] + _branch(ln, True, ind + "    ")
         out += [ind + "else:"] + _branch(ln, False, ind + "    ")
     else:
         out += _branch(ln, row.damped, ind)
+    if row.finish == "force":
+        for l in range(ln.n):
+            out += [f"{ind}part[c, _P_PE, {ln.index[l]}] += 0.25 * pe{l}",
+                    f"{ind}fr[0, {ln.index[l]}] = tx{l} - sx{l}",
+                    f"{ind}fr[1, {ln.index[l]}] = ty{l} - sy{l}"]
+        return out
     for l in range(ln.n):
         force = [f"x{l}", f"y{l}", f"tx{l} - sx{l}", f"ty{l} - sy{l}"]
         if row.finish == "flat":
@@ -233,11 +262,63 @@ def _row(row: Row) -> list[str]:
     return out
 
 
+CN_ARGS = "i, b, offsets, neighbors, nx, ny, a, eta, h, q, v, rhs, bv, fr, damped"
+#: lane widths of the Crank-Nicolson rows: groups of four, then single lanes
+CN_LANES = (1, 4)
+
+
+def _cn_row(n: int) -> list[str]:
+    """``_cn_lane{n}``: the contact pass of ``implicit_kernels.cn_products`` for lanes
+    b..b+n-1 of row i, written out per lane like the rows of the lean step."""
+    ind, body = "    ", "        "
+    lanes = "lane b" if n == 1 else f"lanes b..b+{n - 1}"
+    ix = ["b"] + [f"b{l}" for l in range(1, n)]
+    sums = ("dqx", "dqy", "dvx", "dvy", "bvx", "bvy")
+    out = ["", "", '@njit(inline="always", fastmath=False)', f"def _cn_lane{n}({CN_ARGS}):",
+           f'{ind}"""The products D q, D v and B v of {lanes} of row i of a Crank-Nicolson step',
+           f"{ind}(``implicit_kernels.cn_products``): rhs = v - h D q - (h^2/4) D v - (h/2) B v",
+           f"{ind}and, if ``damped`` (a literal), bv = B v written; (D q)_x, (D q)_y, (B v)_x,",
+           f'{ind}(B v)_y to ``fr`` [4, nb] for the records."""',
+           f"{ind}hh = 0.5 * h", f"{ind}h2 = 0.25 * h * h"]
+    out += [f"{ind}{ix[l]} = b + {l}" for l in range(1, n)]
+    for l in range(n):
+        out += [f"{ind}x{l} = q[i, 0, {ix[l]}]", f"{ind}y{l} = q[i, 1, {ix[l]}]",
+                f"{ind}u{l} = v[i, 0, {ix[l]}]", f"{ind}w{l} = v[i, 1, {ix[l]}]"]
+    out += [ind + " = ".join(f"{s}{l}" for l in range(n)) + " = 0.0" for s in sums]
+    out += [f"{ind}for e in range(offsets[i], offsets[i + 1]):"]
+    out += [body + s for s in ("j = neighbors[e]", "ex = nx[e]", "ey = ny[e]", "ae = a[e]",
+                               "ce = 1.0 + ae")]
+    for l in range(n):
+        b = ix[l]
+        out += [f"{body}rx{l} = x{l} - q[j, 0, {b}]", f"{body}ry{l} = y{l} - q[j, 1, {b}]",
+                f"{body}sq{l}, _, _ = _contact(ex, ey, ce, eta, rx{l}, ry{l}, 0.0, 0.0, False)",
+                f"{body}gx{l}, gy{l} = _pair_force(ex, ey, ae, sq{l}, rx{l}, ry{l})",
+                f"{body}dqx{l} -= gx{l}", f"{body}dqy{l} -= gy{l}",
+                f"{body}ux{l} = u{l} - v[j, 0, {b}]", f"{body}uy{l} = w{l} - v[j, 1, {b}]",
+                f"{body}sv{l}, _, _ = _contact(ex, ey, ce, eta, ux{l}, uy{l}, 0.0, 0.0, False)",
+                f"{body}hx{l}, hy{l} = _pair_force(ex, ey, ae, sv{l}, ux{l}, uy{l})",
+                f"{body}dvx{l} -= hx{l}", f"{body}dvy{l} -= hy{l}",
+                f"{body}if damped:",
+                f"{body}    _, edv{l}, _ = _contact(ex, ey, ce, eta, 0.0, 0.0, ux{l}, uy{l}, True)",
+                f"{body}    bvx{l} += edv{l} * ex", f"{body}    bvy{l} += edv{l} * ey"]
+    for l in range(n):
+        b = ix[l]
+        out += [f"{ind}rhs[i, 0, {b}] = u{l} - h * dqx{l} - h2 * dvx{l} - hh * bvx{l}",
+                f"{ind}rhs[i, 1, {b}] = w{l} - h * dqy{l} - h2 * dvy{l} - hh * bvy{l}",
+                f"{ind}if damped:", f"{ind}    bv[i, 0, {b}] = bvx{l}",
+                f"{ind}    bv[i, 1, {b}] = bvy{l}",
+                f"{ind}fr[0, {b}] = dqx{l}", f"{ind}fr[1, {b}] = dqy{l}",
+                f"{ind}fr[2, {b}] = bvx{l}", f"{ind}fr[3, {b}] = bvy{l}"]
+    return out
+
+
 def render() -> str:
     """The text of ``_lanes.py``."""
     lines = HEADER.rstrip("\n").split("\n")
     for row in ROWS:
         lines += _row(row)
+    for n in CN_LANES:
+        lines += _cn_row(n)
     return "\n".join(lines) + "\n"
 
 

@@ -13,7 +13,16 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from granular_sound.dynamics.contact_law import _P_POW, _acc, _finish_flat1, _finish_lane
+from granular_sound.dynamics.contact_law import (
+    _P_PE,
+    _P_POW,
+    _acc,
+    _contact,
+    _energy,
+    _finish_flat1,
+    _finish_lane,
+    _pair_force,
+)
 
 SLOTS = 6
 """``_row_slots1`` walks the first SLOTS contacts of a row in a loop of fixed length."""
@@ -401,3 +410,338 @@ def _row_damped1(i, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, pa
             v0 - vp[2 * j + 1], sx0, sy0, tx0, ty0, pw0, True)
     part[c, _P_POW, 0] += 0.5 * pw0
     _finish_flat1(i, h, True, x0, y0, tx0 - sx0, ty0 - sy0, qn, vpn, w, nt)
+
+
+@njit(inline="always", fastmath=False)
+def _force_lane1(i, b, offsets, neighbors, nx, ny, a, eta, q, vp, part, c, fr):
+    """The forces of lanes b..b+0 of row i of a record step (``kernels._vv_chunk``): the
+    contact loop of ``_row_lane1`` with each lane's dq.K dq summed beside it (``_energy``),
+    its force written to ``fr`` [2, nb] instead of the update."""
+    damped = eta != 0.0
+    x0 = q[i, 0, b]
+    y0 = q[i, 1, b]
+    sx0 = 0.0
+    sy0 = 0.0
+    tx0 = 0.0
+    ty0 = 0.0
+    pe0 = 0.0
+    lo = np.uint64(offsets[i])
+    hi = np.uint64(offsets[i + 1])
+    if damped:
+        u0 = vp[i, 0, b]
+        v0 = vp[i, 1, b]
+        pw0 = 0.0
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            ce = 1.0 + ae
+            sx0, sy0, tx0, ty0, pw0 = _acc(
+                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b], u0 - vp[j, 0, b],
+                v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0, True)
+            pe0 += _energy(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
+        part[c, _P_POW, b] += 0.5 * pw0
+    else:
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            ce = 1.0 + ae
+            sx0, sy0, tx0, ty0, _ = _acc(
+                ex, ey, ae, ce, 0.0, x0 - q[j, 0, b], y0 - q[j, 1, b], 0.0, 0.0, sx0, sy0, tx0, ty0,
+                0.0, False)
+            pe0 += _energy(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
+    part[c, _P_PE, b] += 0.25 * pe0
+    fr[0, b] = tx0 - sx0
+    fr[1, b] = ty0 - sy0
+
+
+@njit(inline="always", fastmath=False)
+def _force_lane4(i, b, offsets, neighbors, nx, ny, a, eta, q, vp, part, c, fr):
+    """The forces of lanes b..b+3 of row i of a record step (``kernels._vv_chunk``): the
+    contact loop of ``_row_lane4`` with each lane's dq.K dq summed beside it (``_energy``),
+    its force written to ``fr`` [2, nb] instead of the update."""
+    damped = eta != 0.0
+    b1 = b + 1
+    b2 = b + 2
+    b3 = b + 3
+    x0 = q[i, 0, b]
+    x1 = q[i, 0, b1]
+    x2 = q[i, 0, b2]
+    x3 = q[i, 0, b3]
+    y0 = q[i, 1, b]
+    y1 = q[i, 1, b1]
+    y2 = q[i, 1, b2]
+    y3 = q[i, 1, b3]
+    sx0 = sx1 = sx2 = sx3 = 0.0
+    sy0 = sy1 = sy2 = sy3 = 0.0
+    tx0 = tx1 = tx2 = tx3 = 0.0
+    ty0 = ty1 = ty2 = ty3 = 0.0
+    pe0 = pe1 = pe2 = pe3 = 0.0
+    lo = np.uint64(offsets[i])
+    hi = np.uint64(offsets[i + 1])
+    if damped:
+        u0 = vp[i, 0, b]
+        u1 = vp[i, 0, b1]
+        u2 = vp[i, 0, b2]
+        u3 = vp[i, 0, b3]
+        v0 = vp[i, 1, b]
+        v1 = vp[i, 1, b1]
+        v2 = vp[i, 1, b2]
+        v3 = vp[i, 1, b3]
+        pw0 = pw1 = pw2 = pw3 = 0.0
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            ce = 1.0 + ae
+            sx0, sy0, tx0, ty0, pw0 = _acc(
+                ex, ey, ae, ce, eta, x0 - q[j, 0, b], y0 - q[j, 1, b], u0 - vp[j, 0, b],
+                v0 - vp[j, 1, b], sx0, sy0, tx0, ty0, pw0, True)
+            pe0 += _energy(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
+            sx1, sy1, tx1, ty1, pw1 = _acc(
+                ex, ey, ae, ce, eta, x1 - q[j, 0, b1], y1 - q[j, 1, b1], u1 - vp[j, 0, b1],
+                v1 - vp[j, 1, b1], sx1, sy1, tx1, ty1, pw1, True)
+            pe1 += _energy(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1])
+            sx2, sy2, tx2, ty2, pw2 = _acc(
+                ex, ey, ae, ce, eta, x2 - q[j, 0, b2], y2 - q[j, 1, b2], u2 - vp[j, 0, b2],
+                v2 - vp[j, 1, b2], sx2, sy2, tx2, ty2, pw2, True)
+            pe2 += _energy(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2])
+            sx3, sy3, tx3, ty3, pw3 = _acc(
+                ex, ey, ae, ce, eta, x3 - q[j, 0, b3], y3 - q[j, 1, b3], u3 - vp[j, 0, b3],
+                v3 - vp[j, 1, b3], sx3, sy3, tx3, ty3, pw3, True)
+            pe3 += _energy(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3])
+        part[c, _P_POW, b] += 0.5 * pw0
+        part[c, _P_POW, b1] += 0.5 * pw1
+        part[c, _P_POW, b2] += 0.5 * pw2
+        part[c, _P_POW, b3] += 0.5 * pw3
+    else:
+        for e in range(lo, hi):
+            j = np.uint32(neighbors[e])
+            ex = nx[e]
+            ey = ny[e]
+            ae = a[e]
+            ce = 1.0 + ae
+            sx0, sy0, tx0, ty0, _ = _acc(
+                ex, ey, ae, ce, 0.0, x0 - q[j, 0, b], y0 - q[j, 1, b], 0.0, 0.0, sx0, sy0, tx0, ty0,
+                0.0, False)
+            pe0 += _energy(ex, ey, ae, x0 - q[j, 0, b], y0 - q[j, 1, b])
+            sx1, sy1, tx1, ty1, _ = _acc(
+                ex, ey, ae, ce, 0.0, x1 - q[j, 0, b1], y1 - q[j, 1, b1], 0.0, 0.0, sx1, sy1, tx1,
+                ty1, 0.0, False)
+            pe1 += _energy(ex, ey, ae, x1 - q[j, 0, b1], y1 - q[j, 1, b1])
+            sx2, sy2, tx2, ty2, _ = _acc(
+                ex, ey, ae, ce, 0.0, x2 - q[j, 0, b2], y2 - q[j, 1, b2], 0.0, 0.0, sx2, sy2, tx2,
+                ty2, 0.0, False)
+            pe2 += _energy(ex, ey, ae, x2 - q[j, 0, b2], y2 - q[j, 1, b2])
+            sx3, sy3, tx3, ty3, _ = _acc(
+                ex, ey, ae, ce, 0.0, x3 - q[j, 0, b3], y3 - q[j, 1, b3], 0.0, 0.0, sx3, sy3, tx3,
+                ty3, 0.0, False)
+            pe3 += _energy(ex, ey, ae, x3 - q[j, 0, b3], y3 - q[j, 1, b3])
+    part[c, _P_PE, b] += 0.25 * pe0
+    fr[0, b] = tx0 - sx0
+    fr[1, b] = ty0 - sy0
+    part[c, _P_PE, b1] += 0.25 * pe1
+    fr[0, b1] = tx1 - sx1
+    fr[1, b1] = ty1 - sy1
+    part[c, _P_PE, b2] += 0.25 * pe2
+    fr[0, b2] = tx2 - sx2
+    fr[1, b2] = ty2 - sy2
+    part[c, _P_PE, b3] += 0.25 * pe3
+    fr[0, b3] = tx3 - sx3
+    fr[1, b3] = ty3 - sy3
+
+
+@njit(inline="always", fastmath=False)
+def _cn_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, v, rhs, bv, fr, damped):
+    """The products D q, D v and B v of lane b of row i of a Crank-Nicolson step
+    (``implicit_kernels.cn_products``): rhs = v - h D q - (h^2/4) D v - (h/2) B v
+    and, if ``damped`` (a literal), bv = B v written; (D q)_x, (D q)_y, (B v)_x,
+    (B v)_y to ``fr`` [4, nb] for the records."""
+    hh = 0.5 * h
+    h2 = 0.25 * h * h
+    x0 = q[i, 0, b]
+    y0 = q[i, 1, b]
+    u0 = v[i, 0, b]
+    w0 = v[i, 1, b]
+    dqx0 = 0.0
+    dqy0 = 0.0
+    dvx0 = 0.0
+    dvy0 = 0.0
+    bvx0 = 0.0
+    bvy0 = 0.0
+    for e in range(offsets[i], offsets[i + 1]):
+        j = neighbors[e]
+        ex = nx[e]
+        ey = ny[e]
+        ae = a[e]
+        ce = 1.0 + ae
+        rx0 = x0 - q[j, 0, b]
+        ry0 = y0 - q[j, 1, b]
+        sq0, _, _ = _contact(ex, ey, ce, eta, rx0, ry0, 0.0, 0.0, False)
+        gx0, gy0 = _pair_force(ex, ey, ae, sq0, rx0, ry0)
+        dqx0 -= gx0
+        dqy0 -= gy0
+        ux0 = u0 - v[j, 0, b]
+        uy0 = w0 - v[j, 1, b]
+        sv0, _, _ = _contact(ex, ey, ce, eta, ux0, uy0, 0.0, 0.0, False)
+        hx0, hy0 = _pair_force(ex, ey, ae, sv0, ux0, uy0)
+        dvx0 -= hx0
+        dvy0 -= hy0
+        if damped:
+            _, edv0, _ = _contact(ex, ey, ce, eta, 0.0, 0.0, ux0, uy0, True)
+            bvx0 += edv0 * ex
+            bvy0 += edv0 * ey
+    rhs[i, 0, b] = u0 - h * dqx0 - h2 * dvx0 - hh * bvx0
+    rhs[i, 1, b] = w0 - h * dqy0 - h2 * dvy0 - hh * bvy0
+    if damped:
+        bv[i, 0, b] = bvx0
+        bv[i, 1, b] = bvy0
+    fr[0, b] = dqx0
+    fr[1, b] = dqy0
+    fr[2, b] = bvx0
+    fr[3, b] = bvy0
+
+
+@njit(inline="always", fastmath=False)
+def _cn_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, v, rhs, bv, fr, damped):
+    """The products D q, D v and B v of lanes b..b+3 of row i of a Crank-Nicolson step
+    (``implicit_kernels.cn_products``): rhs = v - h D q - (h^2/4) D v - (h/2) B v
+    and, if ``damped`` (a literal), bv = B v written; (D q)_x, (D q)_y, (B v)_x,
+    (B v)_y to ``fr`` [4, nb] for the records."""
+    hh = 0.5 * h
+    h2 = 0.25 * h * h
+    b1 = b + 1
+    b2 = b + 2
+    b3 = b + 3
+    x0 = q[i, 0, b]
+    y0 = q[i, 1, b]
+    u0 = v[i, 0, b]
+    w0 = v[i, 1, b]
+    x1 = q[i, 0, b1]
+    y1 = q[i, 1, b1]
+    u1 = v[i, 0, b1]
+    w1 = v[i, 1, b1]
+    x2 = q[i, 0, b2]
+    y2 = q[i, 1, b2]
+    u2 = v[i, 0, b2]
+    w2 = v[i, 1, b2]
+    x3 = q[i, 0, b3]
+    y3 = q[i, 1, b3]
+    u3 = v[i, 0, b3]
+    w3 = v[i, 1, b3]
+    dqx0 = dqx1 = dqx2 = dqx3 = 0.0
+    dqy0 = dqy1 = dqy2 = dqy3 = 0.0
+    dvx0 = dvx1 = dvx2 = dvx3 = 0.0
+    dvy0 = dvy1 = dvy2 = dvy3 = 0.0
+    bvx0 = bvx1 = bvx2 = bvx3 = 0.0
+    bvy0 = bvy1 = bvy2 = bvy3 = 0.0
+    for e in range(offsets[i], offsets[i + 1]):
+        j = neighbors[e]
+        ex = nx[e]
+        ey = ny[e]
+        ae = a[e]
+        ce = 1.0 + ae
+        rx0 = x0 - q[j, 0, b]
+        ry0 = y0 - q[j, 1, b]
+        sq0, _, _ = _contact(ex, ey, ce, eta, rx0, ry0, 0.0, 0.0, False)
+        gx0, gy0 = _pair_force(ex, ey, ae, sq0, rx0, ry0)
+        dqx0 -= gx0
+        dqy0 -= gy0
+        ux0 = u0 - v[j, 0, b]
+        uy0 = w0 - v[j, 1, b]
+        sv0, _, _ = _contact(ex, ey, ce, eta, ux0, uy0, 0.0, 0.0, False)
+        hx0, hy0 = _pair_force(ex, ey, ae, sv0, ux0, uy0)
+        dvx0 -= hx0
+        dvy0 -= hy0
+        if damped:
+            _, edv0, _ = _contact(ex, ey, ce, eta, 0.0, 0.0, ux0, uy0, True)
+            bvx0 += edv0 * ex
+            bvy0 += edv0 * ey
+        rx1 = x1 - q[j, 0, b1]
+        ry1 = y1 - q[j, 1, b1]
+        sq1, _, _ = _contact(ex, ey, ce, eta, rx1, ry1, 0.0, 0.0, False)
+        gx1, gy1 = _pair_force(ex, ey, ae, sq1, rx1, ry1)
+        dqx1 -= gx1
+        dqy1 -= gy1
+        ux1 = u1 - v[j, 0, b1]
+        uy1 = w1 - v[j, 1, b1]
+        sv1, _, _ = _contact(ex, ey, ce, eta, ux1, uy1, 0.0, 0.0, False)
+        hx1, hy1 = _pair_force(ex, ey, ae, sv1, ux1, uy1)
+        dvx1 -= hx1
+        dvy1 -= hy1
+        if damped:
+            _, edv1, _ = _contact(ex, ey, ce, eta, 0.0, 0.0, ux1, uy1, True)
+            bvx1 += edv1 * ex
+            bvy1 += edv1 * ey
+        rx2 = x2 - q[j, 0, b2]
+        ry2 = y2 - q[j, 1, b2]
+        sq2, _, _ = _contact(ex, ey, ce, eta, rx2, ry2, 0.0, 0.0, False)
+        gx2, gy2 = _pair_force(ex, ey, ae, sq2, rx2, ry2)
+        dqx2 -= gx2
+        dqy2 -= gy2
+        ux2 = u2 - v[j, 0, b2]
+        uy2 = w2 - v[j, 1, b2]
+        sv2, _, _ = _contact(ex, ey, ce, eta, ux2, uy2, 0.0, 0.0, False)
+        hx2, hy2 = _pair_force(ex, ey, ae, sv2, ux2, uy2)
+        dvx2 -= hx2
+        dvy2 -= hy2
+        if damped:
+            _, edv2, _ = _contact(ex, ey, ce, eta, 0.0, 0.0, ux2, uy2, True)
+            bvx2 += edv2 * ex
+            bvy2 += edv2 * ey
+        rx3 = x3 - q[j, 0, b3]
+        ry3 = y3 - q[j, 1, b3]
+        sq3, _, _ = _contact(ex, ey, ce, eta, rx3, ry3, 0.0, 0.0, False)
+        gx3, gy3 = _pair_force(ex, ey, ae, sq3, rx3, ry3)
+        dqx3 -= gx3
+        dqy3 -= gy3
+        ux3 = u3 - v[j, 0, b3]
+        uy3 = w3 - v[j, 1, b3]
+        sv3, _, _ = _contact(ex, ey, ce, eta, ux3, uy3, 0.0, 0.0, False)
+        hx3, hy3 = _pair_force(ex, ey, ae, sv3, ux3, uy3)
+        dvx3 -= hx3
+        dvy3 -= hy3
+        if damped:
+            _, edv3, _ = _contact(ex, ey, ce, eta, 0.0, 0.0, ux3, uy3, True)
+            bvx3 += edv3 * ex
+            bvy3 += edv3 * ey
+    rhs[i, 0, b] = u0 - h * dqx0 - h2 * dvx0 - hh * bvx0
+    rhs[i, 1, b] = w0 - h * dqy0 - h2 * dvy0 - hh * bvy0
+    if damped:
+        bv[i, 0, b] = bvx0
+        bv[i, 1, b] = bvy0
+    fr[0, b] = dqx0
+    fr[1, b] = dqy0
+    fr[2, b] = bvx0
+    fr[3, b] = bvy0
+    rhs[i, 0, b1] = u1 - h * dqx1 - h2 * dvx1 - hh * bvx1
+    rhs[i, 1, b1] = w1 - h * dqy1 - h2 * dvy1 - hh * bvy1
+    if damped:
+        bv[i, 0, b1] = bvx1
+        bv[i, 1, b1] = bvy1
+    fr[0, b1] = dqx1
+    fr[1, b1] = dqy1
+    fr[2, b1] = bvx1
+    fr[3, b1] = bvy1
+    rhs[i, 0, b2] = u2 - h * dqx2 - h2 * dvx2 - hh * bvx2
+    rhs[i, 1, b2] = w2 - h * dqy2 - h2 * dvy2 - hh * bvy2
+    if damped:
+        bv[i, 0, b2] = bvx2
+        bv[i, 1, b2] = bvy2
+    fr[0, b2] = dqx2
+    fr[1, b2] = dqy2
+    fr[2, b2] = bvx2
+    fr[3, b2] = bvy2
+    rhs[i, 0, b3] = u3 - h * dqx3 - h2 * dvx3 - hh * bvx3
+    rhs[i, 1, b3] = w3 - h * dqy3 - h2 * dvy3 - hh * bvy3
+    if damped:
+        bv[i, 0, b3] = bvx3
+        bv[i, 1, b3] = bvy3
+    fr[0, b3] = dqx3
+    fr[1, b3] = dqy3
+    fr[2, b3] = bvx3
+    fr[3, b3] = bvy3

@@ -27,8 +27,11 @@ k_n = 1; state arrays [n, 2, nb] (d0, d0/t0), block index innermost; sums are pe
 
 from __future__ import annotations
 
+import numpy as np
 from numba import njit, prange
 
+from granular_sound.accel.flags import slp_vectorize
+from granular_sound.dynamics._lanes import _cn_lane1, _cn_lane4
 from granular_sound.dynamics.contact_law import (
     _P_F2,
     _P_KE,
@@ -39,8 +42,6 @@ from granular_sound.dynamics.contact_law import (
     _P_UYI,
     _P_UYR,
     N_PART_FIELDS,
-    _contact,
-    _pair_force,
 )
 from granular_sound.dynamics.kernels import _rotate
 from granular_sound.operators.products import CHUNK
@@ -88,55 +89,32 @@ def cn_update(h, q, v, x, bv, damped, parallel, part, out):
 @njit(inline="always", fastmath=False)
 def _products_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c, ph_s,
                     kx, ky, fixed, part, with_work, rec, damped):
+    """The rows of chunk c: their contacts for every lane in SIMD groups of four
+    (``_lanes._cn_lane4``), then single lanes, then per lane the work and record sums."""
     n = q.shape[0]
     nb = q.shape[2]
-    hh = 0.5 * h
-    h2 = 0.25 * h * h
+    n4 = nb - nb % 4
     for f in range(N_PART_FIELDS):
         for b in range(nb):
             part[c, f, b] = 0.0
+    fr = np.empty((4, nb))
     for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        for b in range(0, n4, 4):
+            _cn_lane4(i, b, offsets, neighbors, nx, ny, a, eta, h, q, v, rhs, bv, fr, damped)
+        for b in range(n4, nb):
+            _cn_lane1(i, b, offsets, neighbors, nx, ny, a, eta, h, q, v, rhs, bv, fr, damped)
         for b in range(nb):
-            qx = q[i, 0, b]
-            qy = q[i, 1, b]
-            vx = v[i, 0, b]
-            vy = v[i, 1, b]
-            dqx = 0.0  # (D q)_i
-            dqy = 0.0
-            dvx = 0.0  # (D v)_i
-            dvy = 0.0
-            bvx = 0.0  # (B v)_i
-            bvy = 0.0
-            for e in range(offsets[i], offsets[i + 1]):
-                j = neighbors[e]
-                ex = nx[e]
-                ey = ny[e]
-                ae = a[e]
-                ce = 1.0 + ae
-                rx = qx - q[j, 0, b]
-                ry = qy - q[j, 1, b]
-                sq, _, _ = _contact(ex, ey, ce, eta, rx, ry, 0.0, 0.0, False)
-                gx, gy = _pair_force(ex, ey, ae, sq, rx, ry)
-                dqx -= gx
-                dqy -= gy
-                ux = vx - v[j, 0, b]
-                uy = vy - v[j, 1, b]
-                sv, _, _ = _contact(ex, ey, ce, eta, ux, uy, 0.0, 0.0, False)
-                gx, gy = _pair_force(ex, ey, ae, sv, ux, uy)
-                dvx -= gx
-                dvy -= gy
-                if damped:
-                    _, edv, _ = _contact(ex, ey, ce, eta, 0.0, 0.0, ux, uy, True)
-                    bvx += edv * ex
-                    bvy += edv * ey
-            rhs[i, 0, b] = vx - h * dqx - h2 * dvx - hh * bvx
-            rhs[i, 1, b] = vy - h * dqy - h2 * dvy - hh * bvy
-            if damped:
-                bv[i, 0, b] = bvx
-                bv[i, 1, b] = bvy
-                if with_work:
-                    part[c, _P_POW, b] += vm[i, 0, b] * bvx + vm[i, 1, b] * bvy
+            bvx = fr[2, b]
+            bvy = fr[3, b]
+            if damped and with_work:
+                part[c, _P_POW, b] += vm[i, 0, b] * bvx + vm[i, 1, b] * bvy
             if rec:
+                qx = q[i, 0, b]
+                qy = q[i, 1, b]
+                vx = v[i, 0, b]
+                vy = v[i, 1, b]
+                dqx = fr[0, b]
+                dqy = fr[1, b]
                 part[c, _P_KE, b] += 0.5 * (vx * vx + vy * vy)
                 part[c, _P_PE, b] += 0.5 * (qx * dqx + qy * dqy)
                 fx = dqx + bvx
@@ -166,7 +144,7 @@ def _products_any(c, offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, p
 
 
 @njit(parallel=True, cache=True, fastmath=False)
-def cn_products(offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c, ph_s, kx, ky,
+def _cn_products(offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c, ph_s, kx, ky,
                 fixed, with_work, rec, parallel, part, out):
     """One pass over the contacts of the state (q, v) [n, 2, nb]: rhs = v - h D q -
     (h^2/4) D v - (h/2) B v and bv = B v written ([n, 2, nb]); out [8, nb] the sums over
@@ -193,6 +171,14 @@ def cn_products(offsets, neighbors, nx, ny, a, eta, h, q, v, vm, rhs, bv, ph_c, 
             for c in range(nchunk):
                 s += part[c, f, b]
             out[f, b] = s
+
+
+def cn_products(*args):
+    """``_cn_products`` (the docstring there) compiled with the SLP vectoriser
+    (``accel.flags.slp_vectorize``), which packs the four lanes of ``_lanes._cn_lane4``
+    into SIMD registers."""
+    with slp_vectorize():
+        return _cn_products(*args)
 
 
 __all__ = ["cn_products", "cn_update"]

@@ -40,6 +40,8 @@ from numba import njit, prange
 from granular_sound.accel.flags import slp_vectorize
 from granular_sound.accel.intrinsics import fma, prefetch, store_fence
 from granular_sound.dynamics._lanes import (
+    _force_lane1,
+    _force_lane4,
     _row_damped1,
     _row_lane1,
     _row_lane2,
@@ -57,7 +59,6 @@ from granular_sound.dynamics.contact_law import (
     _P_UYI,
     _P_UYR,
     N_PART_FIELDS,
-    _acc,
     _contact,
     _energy,
     _finish_flat1,
@@ -156,36 +157,17 @@ def fourier_block(r0, q, v, kx, ky, fixed, part, out):
 
 # ------------------------------------------------------------- fused integrator steps
 @njit(inline="always", fastmath=False)
-def _contacts(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw, damped):
-    """(sx, sy, tx, ty) [nb] += the contacts of row i for every lane of the block, by
-    ``_acc`` (the row's force is t - s), and, if ``damped`` (a literal), pw [nb] += eta
-    (n.dv)^2."""
+def _row_forces(i, offsets, neighbors, nx, ny, a, eta, q, vp, part, c, fr):
+    """The forces -(D q + B vp)_i of every lane of row i into ``fr`` [2, nb], a quarter of
+    the row's dq.K dq per lane into ``part[c, _P_PE]`` and, damped, half of its eta
+    (n.dv)^2 into ``part[c, _P_POW]``: the record step's contacts, by the lean step's
+    arithmetic per lane, in SIMD groups of four (``_force_lane4``), then single lanes."""
     nb = q.shape[2]
-    for e in range(offsets[i], offsets[i + 1]):
-        j = neighbors[e]
-        ex = nx[e]
-        ey = ny[e]
-        ae = a[e]
-        ce = 1.0 + ae
-        for b in range(nb):
-            dvx = vp[i, 0, b] - vp[j, 0, b] if damped else 0.0
-            dvy = vp[i, 1, b] - vp[j, 1, b] if damped else 0.0
-            sx[b], sy[b], tx[b], ty[b], pw[b] = _acc(
-                ex, ey, ae, ce, eta, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b], dvx, dvy,
-                sx[b], sy[b], tx[b], ty[b], pw[b], damped)
-
-
-@njit(inline="always", fastmath=False)
-def _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe):
-    """pe [nb] += dq.K dq (``_energy``) over the contacts of row i (record steps)."""
-    nb = q.shape[2]
-    for e in range(offsets[i], offsets[i + 1]):
-        j = neighbors[e]
-        ex = nx[e]
-        ey = ny[e]
-        ae = a[e]
-        for b in range(nb):
-            pe[b] += _energy(ex, ey, ae, q[i, 0, b] - q[j, 0, b], q[i, 1, b] - q[j, 1, b])
+    n4 = nb - nb % 4
+    for b in range(0, n4, 4):
+        _force_lane4(i, b, offsets, neighbors, nx, ny, a, eta, q, vp, part, c, fr)
+    for b in range(n4, nb):
+        _force_lane1(i, b, offsets, neighbors, nx, ny, a, eta, q, vp, part, c, fr)
 
 
 @njit(inline="always", fastmath=False)
@@ -224,55 +206,33 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
 
     ``pre``: the forces come from ``fpre`` [2 n] and the chunk's dissipation power and
     potential energy are already in ``part[c, _P_POW]`` and ``part[c, _P_PE]`` (a
-    one-vector step, from ``_half_block``)."""
+    one-vector step, from ``_half_block``); else from ``_row_forces`` row by row."""
     n = q.shape[0]
     nb = q.shape[2]
     damped = eta != 0.0
     hh = 0.5 * h
     for f in range(N_PART_FIELDS):
-        if not pre or (f != _P_POW and f != _P_PE):
-            for b in range(nb):
-                part[c, f, b] = 0.0
-    sx = np.empty(nb)
-    sy = np.empty(nb)
-    tx = np.empty(nb)
-    ty = np.empty(nb)
-    pw = np.empty(nb)
-    pe = np.empty(nb)
-    for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
         for b in range(nb):
-            sx[b] = 0.0
-            sy[b] = 0.0
-            tx[b] = 0.0
-            ty[b] = 0.0
-            pw[b] = 0.0
-            pe[b] = 0.0
-        if pre:
-            pass
-        elif damped:
-            _contacts(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw, True)
-        else:
-            _contacts(i, offsets, neighbors, nx, ny, a, eta, q, vp, sx, sy, tx, ty, pw, False)
-        if rec and not pre:
-            _contacts_energy(i, offsets, neighbors, nx, ny, a, q, pe)
+            if not pre or (f != _P_POW and f != _P_PE):
+                part[c, f, b] = 0.0
+    fr = np.empty((2, nb))
+    for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+        if not pre:
+            _row_forces(i, offsets, neighbors, nx, ny, a, eta, q, vp, part, c, fr)
         for b in range(nb):
             if pre:
                 ax = fpre[2 * i]
                 ay = fpre[2 * i + 1]
             else:
-                ax = tx[b] - sx[b]
-                ay = ty[b] - sy[b]
+                ax = fr[0, b]
+                ay = fr[1, b]
             vx = fma(hh, ax, w[i, 0, b])  # v_p, the synchronised velocity of the records
             vy = fma(hh, ay, w[i, 1, b])
             qx = q[i, 0, b]
             qy = q[i, 1, b]
             _finish_lane(i, b, h, damped, qx, qy, ax, ay, q, qn, vpn, w)
-            if damped and not pre:
-                part[c, _P_POW, b] += 0.5 * pw[b]  # each contact is seen from both sides
             if rec:
                 part[c, _P_KE, b] += 0.5 * (vx * vx + vy * vy)
-                if not pre:
-                    part[c, _P_PE, b] += 0.25 * pe[b]
                 part[c, _P_F2, b] += ax * ax + ay * ay
                 cs = ph_c[i, b]
                 sn = ph_s[i, b]
@@ -313,11 +273,10 @@ def _lean_chunk(c, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, par
     (``_row_lane1``).
 
     The same arithmetic in the same order per vector as ``_vv_chunk`` (so bitwise the same
-    result, tested). The loop over the block of ``_vv_chunk`` loads and stores its per-row
-    work arrays at every contact and is not vectorised; this is 1.5-2x faster for one
-    vector and 1.5-2.5x faster per vector for blocks of four and eight
-    (benchmarks/bench_dynamics.py, BENCHMARKS.md). The group loop sits inside the row
-    loop, so the contacts of a row are read from memory once for the whole block.
+    result, tested), which takes its forces from the force rows of the same lanes
+    (``_row_forces``) and then makes the records in a loop over the block. The group loop
+    sits inside the row loop, so the contacts of a row are read from memory once for the
+    whole block.
 
     The state rows ``PREFETCH_BYTES`` ahead are prefetched (q, vp to be read; qn, vpn, w to
     be written): with a block of eight a row is 128 bytes in each of five arrays, more
