@@ -138,6 +138,52 @@ def test_killed_study_resumes_only_missing_task(tiny):
     assert lost.exists() and kept.stat().st_mtime_ns == t_kept
 
 
+class _Crash(Exception):
+    pass
+
+
+def test_interrupted_block_resumes_from_its_checkpoint(tiny, monkeypatch):
+    """A block interrupted after a checkpoint leaves a partial run file (complete = 0)
+    beside the checkpoint: the study must not count it as done, and must finish it from
+    the checkpoint with the records of an uninterrupted run, bit for bit."""
+    from granular_sound.dynamics import simulation
+    from granular_sound.dynamics.run_format import run_complete
+    from granular_sound.dynamics.simulation import open_run
+    from granular_sound.study.task_env import finished
+
+    cfg, root, _ = tiny
+    run = run_path(root, 1, 0.2, 2)
+    full = open_run(run)
+    run.unlink()
+    real = simulation.simulate
+    calls = []
+
+    def crash(info):
+        calls.append(info["step"])
+        if len(calls) == 2:
+            raise _Crash
+
+    def interrupted(*args, **kw):
+        return real(*args, **kw, observer=crash, checkpoint_interval=0.0, chunk_steps=40)
+
+    monkeypatch.setattr(simulation, "simulate", interrupted)
+    with pytest.raises(_Crash):
+        reproduce(cfg, root, scheduler="synchronous", progress=False, echo=lambda s: None)
+    monkeypatch.setattr(simulation, "simulate", real)
+    ckpt = run.with_name(run.name + ".ckpt")
+    assert run.exists() and ckpt.exists()
+    assert not run_complete(run) and not finished(run) and open_run(run).attrs["complete"] == 0
+    msgs = []
+    reproduce(cfg, root, scheduler="synchronous", progress=False, echo=msgs.append)
+    n = len(task_list(cfg, root))
+    assert f"{n} tasks, {n - 1} already done" in msgs[0]
+    assert run_complete(run) and finished(run) and not ckpt.exists()
+    done = open_run(run)
+    for name in ("u_l_real", "u_l_imag", "u_t_real", "u_t_imag", "kinetic_energy",
+                 "potential_energy", "dissipated_energy"):
+        np.testing.assert_array_equal(done[name].values, full[name].values)
+
+
 def test_other_config_in_same_folder_refused(tiny):
     from granular_sound.errors import InputError
 

@@ -34,8 +34,8 @@ import numpy as np
 
 from granular_sound.io.atomic import atomic_path
 from granular_sound.study.config import block_times
+from granular_sound.study.task_env import finished, no_worker_client
 from granular_sound.study.task_env import limit_threads as _limit_threads
-from granular_sound.study.task_env import no_worker_client
 
 #: the bounds of the samples' Lanczos estimates are raised by this factor before the step
 #: is bounded by them (Lanczos approaches lambda_max from below)
@@ -102,7 +102,7 @@ def task_frictional_simulate(packing_file: str, fmods: list[dict], kt: float, et
                              threads: int | None = None) -> str:
     """One block of a friction point: L and T waves (part "LT") or R waves (part "R") along
     every direction of ``cfg["dirs"]`` (skipped if done; resumes from its checkpoint)."""
-    if Path(out).exists():
+    if finished(out):
         return out
     _limit_threads(threads)
     from granular_sound.dynamics.rotations import simulate_frictional
@@ -119,7 +119,7 @@ def task_frictional_simulate(packing_file: str, fmods: list[dict], kt: float, et
         simulate_frictional(packing, state, eps, modes, t_max, kt, etat, dt=dt,
                             sample_every=every, amplitude=cfg["amplitude"],
                             fixed_positions=cfg["fixed_positions"], out=out, checkpoint=ckpt,
-                            resume=Path(ckpt).exists(), packing_path=packing_file,
+                            resume=True, packing_path=packing_file,
                             backend=cfg.get("backend", "numba"))
     return out
 

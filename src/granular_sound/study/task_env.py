@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import os
+from pathlib import Path
 
 
 def limit_threads(threads: int | None) -> None:
@@ -24,3 +26,18 @@ def no_worker_client():
         return
     with dask.config.set(scheduler="synchronous"):
         yield
+
+
+def finished(out: str | os.PathLike) -> bool:
+    """Whether a task's output ``out`` is done: the file exists and, for a run file
+    (``.nc``), is complete (``dynamics.run_format.run_complete``). A block interrupted
+    after a checkpoint leaves a partial run file beside the checkpoint; its task is not
+    done, and resumes from the checkpoint."""
+    p = Path(out)
+    if not p.exists():
+        return False
+    if p.suffix != ".nc":
+        return True
+    from granular_sound.dynamics.run_format import run_complete
+
+    return run_complete(p)

@@ -45,6 +45,7 @@ from granular_sound.study.layout import (
     packing_path,
     run_path,
 )
+from granular_sound.study.task_env import finished as _finished
 from granular_sound.study.task_env import limit_threads as _limit_threads
 from granular_sound.study.task_env import no_worker_client as _no_worker_client
 from granular_sound.version import __version__
@@ -119,8 +120,9 @@ def task_simulate(packing_file: str, mods: list[dict], eps: float, k_index: int,
     ``mods`` are the moduli of every sample: t_max and the record interval follow from
     their mean sound speeds, so all samples share one time grid and average together.
     ``costs``: the study's cost model (``study.costs.CostModel``) or None, for
-    :func:`block_steps`' choice of integrator."""
-    if Path(out).exists():
+    :func:`block_steps`' choice of integrator. A partial run file (the block was
+    interrupted) resumes from its checkpoint, or starts again without one."""
+    if _finished(out):
         return out
     _limit_threads(threads)
     with _no_worker_client():
@@ -150,13 +152,13 @@ def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: in
 
         simulate_nonlinear(packing, state, eps, modes, t_max, dt=dt, sample_every=every,
                            amplitude=cfg["amplitude"], out=out, checkpoint=ckpt,
-                           resume=Path(ckpt).exists(), progress=False,
+                           resume=True, progress=False,
                            packing_path=packing_file, skin=cfg.get("skin", 0.1))
         return out
     simulate(packing, state, eps=eps, modes=modes, t_max=t_max, dt=dt, sample_every=every,
              amplitude=cfg["amplitude"], fixed_positions=cfg["fixed_positions"],
              out=out, progress=False, packing_path=packing_file, backend=cfg["backend"],
-             checkpoint=ckpt, resume=Path(ckpt).exists(), integrator=integrator)
+             checkpoint=ckpt, resume=True, integrator=integrator)
     return out
 
 
@@ -205,8 +207,9 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
 
 def task_fig1(cfg: dict, out: str, threads: int | None = None) -> str:
     """The paper's Fig. 1 run: N = fig1_n, T wave at k index fig1_k_index along x,
-    eps = fig1_eps, with velocity snapshots at four times spanning the decay."""
-    if Path(out).exists():
+    eps = fig1_eps, with velocity snapshots at four times spanning the decay (resumes an
+    interrupted run from its checkpoint)."""
+    if _finished(out):
         return out
     _limit_threads(threads)
     with _no_worker_client():
@@ -232,7 +235,7 @@ def _fig1_run(cfg: dict, out: str) -> str:
     times = [round(t / (dt * every)) * dt * every for t in times]
     simulate(p, st, eps=cfg["fig1_eps"], modes=[Mode(cfg["fig1_k_index"], "T", "x")],
              t_max=times[-1], dt=dt, sample_every=every, amplitude=cfg["amplitude"],
-             out=out, progress=False, snapshot_times=times, backend=cfg["backend"])
+             out=out, progress=False, snapshot_times=times, backend=cfg["backend"], resume=True)
     return out
 
 
@@ -339,7 +342,7 @@ def run_tasks(cfg: StudyConfig, root: Path, scheduler: str | None = None,
     if scheduler not in (None, "synchronous"):
         check_scheduler_address(scheduler)
     tasks = task_list(cfg, root, costs)
-    todo = [t for t in tasks if not Path(_output_of(t)).exists()]
+    todo = [t for t in tasks if not _finished(_output_of(t))]
     echo(f"study {root}: {len(tasks)} tasks, {len(tasks) - len(todo)} already done")
     if scheduler == "synchronous":
         try:
