@@ -32,6 +32,11 @@ FORCE_ARGS = "i, b, offsets, neighbors, nx, ny, a, eta, q, vp, part, c, fr"
 FORCE_LANES = (1, 4)
 
 
+def _lane_names(n: int) -> str:
+    """How a docstring names the lanes of an n-lane row."""
+    return "lane b" if n == 1 else f"lanes b..b+{n - 1}"
+
+
 @dataclass(frozen=True)
 class Row:
     """One generated row kernel.
@@ -93,7 +98,7 @@ A damped one-vector row (nb = 1): ``_row_lane1`` on the flat state arrays
 (``kernels._flat``), where row j is at 2 j: the gathers need no multiply by a row
 stride that the compiler cannot know.""", finish="flat"),
 ) + tuple(Row(f"_force_lane{n}", FORCE_ARGS, n, "block", None, f"""\
-The forces of lanes b..b+{n - 1} of row i of a record step (``kernels._vv_chunk``): the
+The forces of {_lane_names(n)} of row i of a record step (``kernels._vv_chunk``): the
 contact loop of ``_row_lane{n}`` with each lane's dq.K dq summed beside it (``_energy``),
 its force written to ``fr`` [2, nb] instead of the update.""", finish="force")
           for n in FORCE_LANES)
@@ -271,7 +276,7 @@ def _cn_row(n: int) -> list[str]:
     """``_cn_lane{n}``: the contact pass of ``implicit_kernels.cn_products`` for lanes
     b..b+n-1 of row i, written out per lane like the rows of the lean step."""
     ind, body = "    ", "        "
-    lanes = "lane b" if n == 1 else f"lanes b..b+{n - 1}"
+    lanes = _lane_names(n)
     ix = ["b"] + [f"b{l}" for l in range(1, n)]
     sums = ("dqx", "dqy", "dvx", "dvy", "bvx", "bvy")
     out = ["", "", '@njit(inline="always", fastmath=False)', f"def _cn_lane{n}({CN_ARGS}):",

@@ -414,7 +414,7 @@ def _row_damped1(i, offsets, neighbors, nx, ny, a, eta, h, q, qn, vp, vpn, w, pa
 
 @njit(inline="always", fastmath=False)
 def _force_lane1(i, b, offsets, neighbors, nx, ny, a, eta, q, vp, part, c, fr):
-    """The forces of lanes b..b+0 of row i of a record step (``kernels._vv_chunk``): the
+    """The forces of lane b of row i of a record step (``kernels._vv_chunk``): the
     contact loop of ``_row_lane1`` with each lane's dq.K dq summed beside it (``_energy``),
     its force written to ``fr`` [2, nb] instead of the update."""
     damped = eta != 0.0

@@ -212,8 +212,8 @@ def _vv_chunk(c, offsets, neighbors, nx, ny, a, eta, h, ph_c, ph_s, kx, ky, fixe
     damped = eta != 0.0
     hh = 0.5 * h
     for f in range(N_PART_FIELDS):
-        for b in range(nb):
-            if not pre or (f != _P_POW and f != _P_PE):
+        if not pre or (f != _P_POW and f != _P_PE):
+            for b in range(nb):
                 part[c, f, b] = 0.0
     fr = np.empty((2, nb))
     for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):

@@ -15,12 +15,13 @@ def run_complete(path: str | os.PathLike) -> bool:
     its checkpoint; that one, a missing file and one that cannot be read give False.
     Reads the file's attributes only."""
     import h5py
+    import numpy as np
 
     try:
         with h5py.File(path, "r") as f:
             fmt = f.attrs.get("format")
-            fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
-            done = f.attrs.get("complete", 0)
-            return fmt == RUN_FORMAT and int(getattr(done, "item", lambda: done)()) == 1
-    except (OSError, ValueError, TypeError):
+            done = np.ravel(f.attrs.get("complete", 0))  # netCDF stores a scalar as [x]
+    except OSError:
         return False
+    fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
+    return fmt == RUN_FORMAT and done.size == 1 and done[0] == 1
