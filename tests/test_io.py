@@ -230,3 +230,34 @@ def test_writers_refuse_an_existing_file_without_overwrite(tmp_path, rect_packin
     assert path.read_bytes() == b"old"
     save_packing(path, rect_packing)  # the library's writers replace by default
     assert load_configuration(path).n == rect_packing.n
+
+
+def test_xyz_fast_reader_gives_the_numbers_of_python_float(tmp_path):
+    """The particle columns come from pandas' C reader when the lines are well formed: every
+    number must be the double Python's float() (correctly rounded) gives, whatever the
+    writer's format (17 digits, fewer, exponents, subnormals, signed zeros), and the same
+    array numpy's reader gives."""
+    from granular_sound.io.formats import _fast_xyz_columns
+
+    rng = np.random.default_rng(3)
+    vals = np.concatenate([rng.random(300) * 10.0 ** rng.integers(-8, 4, 300),
+                           [0.0, -0.0, 5e-324, 2.2250738585072014e-308, 1e-300, 0.1, 1 / 3]])
+    fmts = [lambda v: repr(float(v)), lambda v: f"{v:.17g}", lambda v: f"{v:.6e}",
+            lambda v: f"{v:.15g}", lambda v: f"{v:.3f}"]
+    rows = [f"A {fmts[k % 5](v)} {fmts[(k + 1) % 5](vals[-1 - k])} 0 {1.0 + (k % 7) / 10!r}"
+            for k, v in enumerate(vals)]
+    head = 'Lattice="50 0 0 0 40 0 0 0 1" Properties=species:S:1:pos:R:3:diameter:R:1'
+    path = tmp_path / "f.xyz"
+    path.write_text(f"{len(rows)}\n{head}\n" + "\n".join(rows) + "\n")
+    fast = _fast_xyz_columns(path, len(rows), (1, 2, 4))
+    assert fast is not None
+    want = np.array([[float(w) for w in (r.split()[1], r.split()[2], r.split()[4])]
+                     for r in rows])
+    assert np.array_equal(fast.view(np.int64), want.view(np.int64))  # bits, zeros' signs
+    slow = np.loadtxt(rows, usecols=(1, 2, 4), comments=None)
+    assert np.array_equal(slow.view(np.int64), want.view(np.int64))
+    # lines that are not plainly well formed go to numpy's reader (and its errors)
+    for bad in ("A 1 1 0 1\n\nA 2 2 0 1\n", "A 1 1 0 1\nA 2 2 0\n", "A 1 nan 0 1\nA 2 2 0 1\n",
+                "A 1 1 0 1\n"):
+        path.write_text(f"2\n{head}\n{bad}")
+        assert _fast_xyz_columns(path, 2, (1, 2, 4)) is None

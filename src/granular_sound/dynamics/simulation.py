@@ -200,11 +200,17 @@ def estimate_bounds(op: ContactOperator, eps: float, backend="numba",
     def dot(x, y):
         return be.dot(be.asarray(x), be.asarray(y))
 
+    def negated(f):
+        h = np.asarray(be.to_host(f))
+        if h.flags.writeable and h.dtype == np.float64:
+            return np.negative(h, out=h)
+        return -h
+
     def apply_d(x):
-        return -be.to_host(be.force(data, 0.0, be.asarray(x), zero))
+        return negated(be.force(data, 0.0, be.asarray(x), zero))
 
     def apply_b(x):
-        return -be.to_host(be.force(data, 1.0, zero, be.asarray(x)))
+        return negated(be.force(data, 1.0, zero, be.asarray(x)))
 
     if op.n == 0 or len(op.neighbors) == 0:
         raise InputError("the packing has no contacts between active particles: no dynamics")

@@ -9,9 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from granular_sound.errors import InputError
 from granular_sound.geometry.box import Box
+from granular_sound.geometry.ordering import pair_order
 from granular_sound.jamming.neighbors import neighbor_list
 
 
@@ -54,7 +56,7 @@ def _candidate_pairs(pos, diam, box):
     j = nbr
     half = i < j
     i, j = i[half], j[half]
-    order = np.lexsort((j, i))
+    order = pair_order(i, j, len(pos))
     i, j = i[order], j[order]
     dr = box.minimum_image(pos[i] - pos[j])
     r = np.sqrt(np.einsum("ij,ij->i", dr, dr))
@@ -125,6 +127,18 @@ def contact_forces(n: int, contacts: Contacts) -> np.ndarray:
     """Net contact force on each disk, [n, 2] (k_n d0), from the pair list alone."""
     f = contacts.overlap[:, None] * contacts.normal
     out = np.zeros((n, 2))
-    np.add.at(out, contacts.i, f)
-    np.add.at(out, contacts.j, -f)
+    _scatter_pairs(out, np.ascontiguousarray(contacts.i, dtype=np.int64),
+                   np.ascontiguousarray(contacts.j, dtype=np.int64), np.ascontiguousarray(f))
     return out
+
+
+@njit(cache=True)
+def _scatter_pairs(out, i, j, f):
+    """out[i_k] += f_k for every k in order, then out[j_k] -= f_k: ``np.add.at`` twice, the
+    same sums in the same order (so the same bits), without its per-element overhead."""
+    for k in range(i.shape[0]):
+        out[i[k], 0] += f[k, 0]
+        out[i[k], 1] += f[k, 1]
+    for k in range(j.shape[0]):
+        out[j[k], 0] += -f[k, 0]
+        out[j[k], 1] += -f[k, 1]

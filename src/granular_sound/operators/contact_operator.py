@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from granular_sound.geometry.ordering import morton_keys
+from granular_sound.geometry.ordering import morton_keys, pair_order
 from granular_sound.jamming.contacts import Contacts
 from granular_sound.jamming.packing import Packing, PackingState, analyse
 
@@ -113,7 +113,7 @@ def build_operator(
     nx = np.concatenate([nrm[:, 0], -nrm[:, 0]])
     ny = np.concatenate([nrm[:, 1], -nrm[:, 1]])
     aa = np.concatenate([a, a])
-    order = np.lexsort((cols, rows))
+    order = pair_order(rows, cols, len(active))
     rows, cols, nx, ny, aa = rows[order], cols[order], nx[order], ny[order], aa[order]
     offsets = np.zeros(len(active) + 1, dtype=np.int64)
     np.cumsum(np.bincount(rows, minlength=len(active)), out=offsets[1:])

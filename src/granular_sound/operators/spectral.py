@@ -45,18 +45,28 @@ def lanczos_largest(apply: Callable[[np.ndarray], np.ndarray], start: np.ndarray
     v = np.array(start, dtype=np.float64)
     v /= math.sqrt(dot(v, v))
     v_prev = np.zeros_like(v)
+    tmp = np.empty_like(v)
     alphas, betas = [], []
     beta = 0.0
     for _ in range(int(steps)):
-        w = apply(v) - beta * v_prev
+        # w = A v - beta v_prev; w -= alpha v; v <- w / beta, in place: the same operations
+        # as with temporaries (so the same bits), without a fresh array per operation
+        # (at N = 2^21 each costs its page faults: ~1.5 of the bound's 9 s)
+        w = np.asarray(apply(v), dtype=np.float64)
+        if not w.flags.writeable or np.shares_memory(w, v):
+            w = w.copy()
+        np.multiply(v_prev, beta, out=tmp)
+        np.subtract(w, tmp, out=w)
         alpha = dot(w, v)
-        w -= alpha * v
+        np.multiply(v, alpha, out=tmp)
+        np.subtract(w, tmp, out=w)
         beta = math.sqrt(max(dot(w, w), 0.0))
         alphas.append(alpha)
         betas.append(beta)
         if beta <= 1e-14 * max(abs(alpha), 1.0):
             break
-        v_prev, v = v, w / beta
+        np.divide(w, beta, out=v_prev)
+        v_prev, v = v, v_prev
     if not (np.isfinite(alphas).all() and np.isfinite(betas).all()):
         raise ComputationError("the operator gives NaN or infinite products (a packing with "
                                "NaN positions or coincident disks?): no spectral bound")
