@@ -206,3 +206,30 @@ def test_skin_shrinks_to_fit_a_small_box():
     assert p.box.lx == pytest.approx(side, rel=1e-12)
     forces, _ = harmonic_forces(p.positions, p.diameters, p.box)
     assert 0 < np.abs(forces).max() < 1e-9
+
+
+@pytest.mark.parametrize("gap, refused", [(0.4e-6, True), (0.99e-6, True), (1.5e-6, False),
+                                          (0.5, False)])
+@pytest.mark.parametrize("across", [False, True])
+def test_check_separation_refuses_coincident_disks_across_the_boundary(gap, refused, across):
+    """The one-pass check and the pair path decide alike: a pair closer than
+    COINCIDENT_DISTANCE d0 (also through the periodic boundary) is refused by name, one
+    farther apart passes."""
+    from granular_sound.jamming.contacts import COINCIDENT_DISTANCE, check_separation
+
+    rng = np.random.default_rng(5)
+    box = Box(20.0, 16.0)
+    pos = np.array([[x, y] for x in np.arange(1.0, 20.0, 2.5) for y in np.arange(1.0, 16.0,
+                                                                                  2.5)])
+    pos += rng.uniform(-0.2, 0.2, pos.shape)
+    diam = np.ones(len(pos))
+    k = 7
+    x0 = 20.0 - 0.5 * gap if across else pos[k, 0]
+    pos[k] = [x0, 8.3]
+    pos[k + 1] = [(x0 + gap) % 20.0, 8.3]
+    assert COINCIDENT_DISTANCE == 1e-6
+    if refused:
+        with pytest.raises(InputError, match=f"disks {k} and {k + 1} are at distance"):
+            check_separation(pos, diam, box)
+    else:
+        check_separation(pos, diam, box)

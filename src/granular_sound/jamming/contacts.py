@@ -6,6 +6,7 @@ Rattlers: disks with fewer than d + 1 = 3 contacts, removed iteratively (docs/PH
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -80,8 +81,29 @@ def check_separation(positions: np.ndarray, diameters: np.ndarray, box: Box,
     than COINCIDENT_DISTANCE d0 (``where`` prefixes the message, e.g. the file)."""
     pos = np.ascontiguousarray(positions, dtype=np.float64)
     diam = np.ascontiguousarray(diameters, dtype=np.float64)
+    offsets, nbr = neighbor_list(pos, diam, box, 0.0)
+    limit = COINCIDENT_DISTANCE * float(np.mean(diam)) if len(diam) else 0.0
+    if _all_apart(pos, offsets, nbr, box.lx, box.ly, limit):
+        return  # else the pairs, to name the closest in the error
     i, j, _, r = _candidate_pairs(pos, diam, box)
     _refuse_coincident(i, j, r, diam, where)
+
+
+@njit(cache=True)
+def _all_apart(pos, offsets, nbr, lx, ly, limit):
+    """Whether every pair of the list is at least ``limit`` apart, in one pass without the
+    pair arrays of ``_candidate_pairs``: its minimum image and distance, the same
+    arithmetic, so the same decision as ``_refuse_coincident`` (a NaN distance fails)."""
+    for i in range(pos.shape[0]):
+        for p in range(offsets[i], offsets[i + 1]):
+            j = nbr[p]
+            dx = pos[i, 0] - pos[j, 0]
+            dy = pos[i, 1] - pos[j, 1]
+            dx = dx - lx * math.floor(dx / lx + 0.5)
+            dy = dy - ly * math.floor(dy / ly + 0.5)
+            if not math.sqrt(dx * dx + dy * dy) >= limit:
+                return False
+    return True
 
 
 def find_contacts(positions: np.ndarray, diameters: np.ndarray, box: Box) -> Contacts:
