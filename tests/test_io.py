@@ -249,7 +249,7 @@ def test_xyz_fast_reader_gives_the_numbers_of_python_float(tmp_path):
     head = 'Lattice="50 0 0 0 40 0 0 0 1" Properties=species:S:1:pos:R:3:diameter:R:1'
     path = tmp_path / "f.xyz"
     path.write_text(f"{len(rows)}\n{head}\n" + "\n".join(rows) + "\n")
-    fast = _fast_xyz_columns(path, len(rows), (1, 2, 4))
+    fast = _columns(_fast_xyz_columns, path, len(rows))
     assert fast is not None
     want = np.array([[float(w) for w in (r.split()[1], r.split()[2], r.split()[4])]
                      for r in rows])
@@ -260,4 +260,20 @@ def test_xyz_fast_reader_gives_the_numbers_of_python_float(tmp_path):
     for bad in ("A 1 1 0 1\n\nA 2 2 0 1\n", "A 1 1 0 1\nA 2 2 0\n", "A 1 nan 0 1\nA 2 2 0 1\n",
                 "A 1 1 0 1\n"):
         path.write_text(f"2\n{head}\n{bad}")
-        assert _fast_xyz_columns(path, 2, (1, 2, 4)) is None
+        assert _columns(_fast_xyz_columns, path, 2) is None
+    # and load_configuration reads a whole file so, to the bits (disks 2 d0 apart)
+    grid = [(2.0 * (k % 20) + 1 + rng.random(), 2.0 * (k // 20) + 1 + rng.random())
+            for k in range(200)]
+    rows = [f"A {fmts[k % 5](x)} {fmts[(k + 2) % 5](y)} 0 1.0" for k, (x, y) in
+            enumerate(grid)]
+    path.write_text(f"{len(rows)}\n{head}\n" + "\n".join(rows) + "\n")
+    want = np.array([[float(r.split()[1]), float(r.split()[2])] for r in rows])
+    q = load_configuration(path)
+    assert np.array_equal(q.positions.view(np.int64), want.view(np.int64))
+
+
+def _columns(reader, path, n):
+    with open(path, encoding="utf-8") as fh:
+        fh.readline()
+        fh.readline()
+        return reader(fh, n, (1, 2, 4))

@@ -66,8 +66,8 @@ def _pair_order(i, j, n):
 def pair_order(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
     """The permutation that sorts pairs (i, j) [m] by i, then by j (ties in input order):
     ``np.lexsort((j, i))`` exactly, for row indices 0 <= i < ``n``, in O(m + n) (a counting
-    sort by row, then each row sorted; rows of a contact list hold a few entries): at
-    N = 2^21 ~0.2 s against ~3 s for lexsort's two sorts."""
+    sort by row, then each row sorted; rows of a contact list hold a few entries; the
+    contacts and the operator of a shuffled 2^21 file, BENCHMARKS.md 4d)."""
     i = np.ascontiguousarray(i, dtype=np.int64)
     j = np.ascontiguousarray(j, dtype=np.int64)
     if i.shape != j.shape or i.ndim != 1:

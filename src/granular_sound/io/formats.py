@@ -260,32 +260,21 @@ def _parse_comment(line: str) -> dict:
     return out
 
 
-def _xyz_header(path: Path) -> list[str] | None:
-    """The first two lines of a text file, or None when they cannot be read as text."""
-    try:
-        with open(path, encoding="utf-8") as fh:
-            return [fh.readline().rstrip("\r\n"), fh.readline().rstrip("\r\n")]
-    except (OSError, UnicodeDecodeError):
-        return None
-
-
-def _fast_xyz_columns(path: Path, n: int, usecols: tuple[int, ...]) -> np.ndarray | None:
-    """Columns ``usecols`` [n, len(usecols)] of the n particle lines after the two header
-    lines, read by pandas' C reader (0.8 against 6-7 s for numpy's at N = 2^21; the same
-    numbers to the last bit, tests/test_io.py), or None when the lines are not plainly well
-    formed (too few, a blank or short one, a NaN, a count of fields that changes): the
-    caller then reads them with numpy's reader, whose checks give the errors."""
+def _fast_xyz_columns(fh, n: int, usecols: tuple[int, ...]) -> np.ndarray | None:
+    """Columns ``usecols`` [n, len(usecols)] of the next n particle lines of the open text
+    file ``fh``, read by pandas' C reader (at N = 2^21 the read stage takes 3.0 against
+    7.5 s with numpy's reader, BENCHMARKS.md 4d; the same numbers to the last bit,
+    tests/test_io.py), or None when the lines are not plainly well formed (too few, a blank
+    or short one, a NaN, a count of fields that changes): the caller then reads them with
+    numpy's reader, whose checks give the errors."""
     import csv
 
     import pandas as pd
 
     try:
-        with open(path, encoding="utf-8") as fh:
-            fh.readline()
-            fh.readline()
-            df = pd.read_csv(fh, sep=r"\s+", header=None, nrows=n, usecols=list(usecols),
-                             dtype=np.float64, engine="c", skip_blank_lines=False,
-                             quoting=csv.QUOTE_NONE)
+        df = pd.read_csv(fh, sep=r"\s+", header=None, nrows=n, usecols=list(usecols),
+                         dtype=np.float64, engine="c", skip_blank_lines=False,
+                         quoting=csv.QUOTE_NONE)
         out = df[list(usecols)].to_numpy(dtype=np.float64)
     except (OSError, UnicodeDecodeError, ValueError, KeyError):
         return None
@@ -294,19 +283,26 @@ def _fast_xyz_columns(path: Path, n: int, usecols: tuple[int, ...]) -> np.ndarra
     return out
 
 
-def _load_xyz(path: Path) -> Packing:
-    head = _xyz_header(path)
-    fast = None
-    if head is not None:
-        try:
+def _load_xyz_fast(path: Path) -> Packing | None:
+    """The packing of a plainly well-formed extended XYZ file, or None (any doubt: the
+    header or the lines), for ``_load_xyz`` to read the careful way."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            head = [fh.readline().rstrip("\r\n"), fh.readline().rstrip("\r\n")]
             n = int(head[0].split()[0])
-            fast = _xyz_layout(path, head, n) if n > 0 else None
-        except (IndexError, ValueError, InputError):
-            fast = None
+            if n <= 0:
+                return None
+            usecols, dscale, lat = _xyz_layout(path, head)
+            xyd = _fast_xyz_columns(fh, n, usecols)
+    except (OSError, UnicodeDecodeError, IndexError, ValueError, InputError):
+        return None
+    return None if xyd is None else _xyz_packing(path, dscale, lat, xyd)
+
+
+def _load_xyz(path: Path) -> Packing:
+    fast = _load_xyz_fast(path)
     if fast is not None:
-        xyd = _fast_xyz_columns(path, n, fast[0])
-        if xyd is not None:
-            return _xyz_packing(path, fast[1], fast[2], xyd, n)
+        return fast
     try:
         text = path.read_text()
     except UnicodeDecodeError:
@@ -323,7 +319,7 @@ def _load_xyz(path: Path) -> Packing:
     if len(lines) < n + 2:
         raise InputError(f"{str(path)!r}: extended XYZ file is truncated ({len(lines) - 2} "
                          f"particle lines, header says {n})")
-    usecols, dscale, lat = _xyz_layout(path, lines[:2], n)
+    usecols, dscale, lat = _xyz_layout(path, lines[:2])
     try:  # numpy's parser in C: the whole read 0.33 against 0.66 s by a loop at 2^16
         xyd = np.loadtxt(lines[2 : 2 + n], dtype=np.float64, comments=None,
                          usecols=usecols, ndmin=2)
@@ -334,10 +330,10 @@ def _load_xyz(path: Path) -> Packing:
     if xyd.shape[0] != n:  # loadtxt skips blank lines
         raise InputError(f"{str(path)!r}: malformed particle lines in extended XYZ: "
                          f"{n - xyd.shape[0]} of the {n} lines after the header are blank")
-    return _xyz_packing(path, dscale, lat, xyd, n)
+    return _xyz_packing(path, dscale, lat, xyd)
 
 
-def _xyz_layout(path: Path, lines: list[str], n: int):
+def _xyz_layout(path: Path, lines: list[str]):
     """(the columns x, y, size; the factor from the size column to a diameter; the lattice
     [3, 3]) from the two header lines (InputError for a bad header)."""
     info = _parse_comment(lines[1])
@@ -372,7 +368,7 @@ def _xyz_layout(path: Path, lines: list[str], n: int):
     return (p0, p0 + 1, dcol), dscale, lat
 
 
-def _xyz_packing(path: Path, dscale: float, lat: np.ndarray, xyd: np.ndarray, n: int):
+def _xyz_packing(path: Path, dscale: float, lat: np.ndarray, xyd: np.ndarray) -> Packing:
     pos = np.ascontiguousarray(xyd[:, :2])
     diam = dscale * xyd[:, 2]
     return _checked(path, pos, diam, float(lat[0, 0]), float(lat[1, 1]),

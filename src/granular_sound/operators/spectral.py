@@ -51,7 +51,7 @@ def lanczos_largest(apply: Callable[[np.ndarray], np.ndarray], start: np.ndarray
     for _ in range(int(steps)):
         # w = A v - beta v_prev; w -= alpha v; v <- w / beta, in place: the same operations
         # as with temporaries (so the same bits), without a fresh array per operation
-        # (at N = 2^21 each costs its page faults: ~1.5 of the bound's 9 s)
+        # (each a first touch of 32 MiB at N = 2^21; the stage, BENCHMARKS.md 4d)
         w = np.asarray(apply(v), dtype=np.float64)
         if not w.flags.writeable or np.shares_memory(w, v):
             w = w.copy()
