@@ -228,3 +228,32 @@ def test_local_cluster_tolerates_starved_processes(tmp_path):
     assert out["settings"] == LOCAL_CLUSTER_CONFIG
     assert dask.utils.parse_timedelta(out["settings"]["distributed.comm.timeouts.tcp"]) >= 300
     assert settings() == before != LOCAL_CLUSTER_CONFIG
+
+
+def test_local_cluster_keeps_the_distributed_settings_of_a_fresh_process(tmp_path):
+    """In a process that had not imported distributed before the study's cluster (a study
+    with a fixed integrator measures no cost model first), Dask's distributed settings are
+    all still there after the run, and the analysis's netCDF writer works: the settings of
+    the run's ``dask.config.set`` must not take distributed's defaults with them."""
+    import subprocess
+    import sys
+
+    code = f"""
+import sys
+assert "distributed" not in sys.modules
+from pathlib import Path
+import dask, numpy as np, xarray as xr
+from granular_sound.study.tasks import _run_dask
+out = _run_dask([("one", lambda threads=None: 1, (), ())], [], None, 1, False,
+                Path({str(tmp_path)!r}))
+assert out == {{"one": 1}}
+print(dask.config.get("distributed.comm.timeouts.connect"))
+xr.Dataset({{"x": ("t", np.arange(3.0))}}).to_netcdf({str(tmp_path / "a.nc")!r}, engine="h5netcdf")
+print("written")
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == ["30s", "written"]  # distributed's own default is back
+    with __import__("xarray").open_dataset(tmp_path / "a.nc") as ds:
+        assert ds["x"].values.tolist() == [0.0, 1.0, 2.0]

@@ -473,7 +473,12 @@ worker. A scheduler given with ``--scheduler`` keeps its own settings."""
 
 def _run_dask(tasks, todo, scheduler, workers, progress, root: Path,
               scheduler_timeout: float = 5.0) -> dict:
+    # distributed adds its defaults to dask's configuration when first imported; imported
+    # inside ``dask.config.set`` below, the whole "distributed" section would count as set
+    # there and be removed on leaving it, and the analysis's netCDF writer (xarray asks
+    # dask for a scheduler) would then fail on the missing "distributed.comm" settings
     import dask
+    import distributed  # noqa: F401
 
     if scheduler:
         return _run_on(tasks, todo, scheduler, workers, progress, root, scheduler_timeout)
