@@ -21,6 +21,7 @@ from granular_sound.study.costs import (
     format_estimate,
     list_builds,
     schedule,
+    workers_that_fit,
 )
 from granular_sound.study.tasks import block_steps, study_timestep
 
@@ -46,6 +47,67 @@ def mini_config(**kw) -> StudyConfig:
 
 
 # ------------------------------------------------------------------- the arithmetic
+def test_largest_task_holds_the_factorisation_where_a_block_may_take_crank_nicolson():
+    from granular_sound.dynamics.implicit import factor_bytes_estimate
+    from granular_sound.resources import matrices_bytes
+
+    n = 2**18
+    auto = preset("medium")
+    verlet = StudyConfig(**{**auto.to_dict(), "integrator": "verlet"})
+    cn = StudyConfig(**{**auto.to_dict(), "integrator": "crank-nicolson"})
+    assert auto.may_factorise() and cn.may_factorise() and not verlet.may_factorise()
+    (a, _), (v, _), (c, _) = (x.memory_estimate() for x in (auto, verlet, cn))
+    # the run of the longest block, with the record rule of memory_estimate
+    from granular_sound.resources import moduli_bytes, run_bytes
+    from granular_sound.study.config import V_L_BOUND, V_T_LOWER, block_times
+
+    lx = box_length(n, 0.9)
+    records = max(t / dt + 1 for t, dt in (block_times(auto.to_dict(), k, lx, V_L_BOUND,
+                                                        V_T_LOWER) for k in auto.k_indices))
+    run = run_bytes(n, 4, records)
+    assert v == moduli_bytes(n, False) > run  # without a factor the moduli are the largest
+    assert a == c == pytest.approx(run + factor_bytes_estimate(n) + matrices_bytes(n))
+    assert a > v
+    nonlinear = StudyConfig(**{**auto.to_dict(), "nonlinear": True})
+    assert not nonlinear.may_factorise() and nonlinear.memory_estimate()[0] == v
+
+
+def test_local_cluster_has_no_more_workers_than_fit_in_memory(monkeypatch):
+    cfg = preset("medium")
+    per = costs_mod.PROCESS_BYTES + cfg.memory_estimate()[0]
+    monkeypatch.setenv("GRANULAR_SOUND_MEMORY", str(int(3.5 * per)))
+    have = int(3.5 * per)
+    assert workers_that_fit(cfg, cores=2) == (2, have // 2, "")
+    assert workers_that_fit(cfg, 3) == (3, have // 3, "")  # asked for, and they fit
+    n, nbytes, note = workers_that_fit(cfg, cores=8)
+    assert (n, nbytes) == (3, have // 3) and nbytes >= per
+    assert note.startswith("3 worker(s), not 8") and "GRANULAR_SOUND_MEMORY" in note
+    with pytest.raises(InputError, match=r"workers = 4: .* at most 3 fit"):
+        workers_that_fit(cfg, 4)
+    monkeypatch.setenv("GRANULAR_SOUND_MEMORY", str(int(0.5 * per)))
+    assert workers_that_fit(cfg, cores=8)[:2] == (1, int(0.5 * per))  # never fewer than one
+    # the estimate sizes its cluster by the same rule unless told the workers
+    monkeypatch.setenv("GRANULAR_SOUND_MEMORY", str(int(1.5 * per)))
+    mini = mini_config()
+    est = estimate(cfg, hand_model(), block_steps=block_steps, timestep=study_timestep)
+    assert est["workers"] == 1 and est["workers_note"].startswith("1 worker(s)")
+    assert "(1 worker(s), not" in format_estimate(est).splitlines()[0]
+    told = estimate(mini, hand_model(), block_steps=block_steps, timestep=study_timestep,
+                    workers=2)
+    assert told["workers"] == 2 and told["workers_note"] == ""
+
+
+def test_study_refuses_workers_that_do_not_fit_before_any_work(tmp_path, monkeypatch):
+    from granular_sound.study.tasks import reproduce
+
+    cfg = mini_config()
+    per = costs_mod.PROCESS_BYTES + cfg.memory_estimate()[0]
+    monkeypatch.setenv("GRANULAR_SOUND_MEMORY", str(int(1.5 * per)))
+    with pytest.raises(InputError, match="workers = 2: .* at most 1 fit"):
+        reproduce(cfg, tmp_path / "study", workers=2)
+    assert not (tmp_path / "study").exists()
+
+
 def test_explicit_steps_and_records_on_hand_numbers():
     m = hand_model()
     assert m.explicit_step(1000, 4, 0.0) == pytest.approx(1e-5, rel=1e-12)

@@ -257,3 +257,19 @@ print("written")
     assert res.stdout.split() == ["30s", "written"]  # distributed's own default is back
     with __import__("xarray").open_dataset(tmp_path / "a.nc") as ds:
         assert ds["x"].values.tolist() == [0.0, 1.0, 2.0]
+
+
+def test_local_cluster_workers_get_the_memory_they_were_sized_for(tmp_path):
+    """Each worker of the study's local cluster may hold ``worker_bytes`` (the machine's
+    memory over the workers, ``costs.workers_that_fit``) before Dask's nanny stops it, not
+    Dask's own share, so a task the study has sized its cluster for is not killed."""
+    from granular_sound.study.tasks import _run_dask
+
+    def limit(threads=None):
+        import distributed
+
+        return distributed.get_worker().memory_manager.memory_limit
+
+    out = _run_dask([("limit", limit, (), ())], [], None, 1, False, tmp_path,
+                    worker_bytes=3 * 2**30)
+    assert out["limit"] == 3 * 2**30

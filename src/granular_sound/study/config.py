@@ -22,6 +22,7 @@ from granular_sound.resources import (
     analysis_bytes,
     check_memory,
     format_bytes,
+    matrices_bytes,
     moduli_bytes,
     packing_bytes,
     run_bytes,
@@ -229,8 +230,12 @@ class StudyConfig:
             t_max, sample_dt = block_times(c, k, lx, V_L_BOUND, V_T_LOWER)
             records.append(t_max / sample_dt + 1)
         # NOTE: 100_000 = statics.elasticity.DIRECT_MAX_PARTICLES (not imported: scipy)
-        task = max(packing_bytes(self.n), moduli_bytes(self.n, self.n <= 100_000),
-                   run_bytes(self.n, nb, max(records)))
+        run = run_bytes(self.n, nb, max(records))
+        if self.may_factorise():  # a Crank-Nicolson block holds the factor of S and D, B
+            from granular_sound.dynamics.implicit import factor_bytes_estimate
+
+            run += factor_bytes_estimate(self.n) + matrices_bytes(self.n)
+        task = max(packing_bytes(self.n), moduli_bytes(self.n, self.n <= 100_000), run)
         if self.fig1:
             task = max(task, packing_bytes(self.fig1_n))
         n_time = max(records)
@@ -238,6 +243,11 @@ class StudyConfig:
         analysis = analysis_bytes(values, len(self.eps) * len(self.pols) * len(records),
                                   n_time)
         return task, analysis
+
+    def may_factorise(self) -> bool:
+        """Whether a block of this study may run by Crank-Nicolson (``integrator`` auto or
+        crank-nicolson, linear dynamics), so that its task holds a sparse factorisation."""
+        return self.integrator in ("auto", "crank-nicolson") and not self.nonlinear
 
     def describe_memory(self) -> str:
         task, analysis = self.memory_estimate()

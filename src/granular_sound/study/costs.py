@@ -90,7 +90,7 @@ from granular_sound.study.config import StudyConfig, block_times, box_length
 from granular_sound.version import __version__
 
 __all__ = ["CostModel", "measure_costs", "study_costs", "estimate", "format_estimate",
-           "list_builds", "COSTS_NAME", "V_L_ESTIMATE"]
+           "list_builds", "workers_that_fit", "COSTS_NAME", "V_L_ESTIMATE"]
 
 COSTS_NAME = "costs.json"
 COSTS_FORMAT = "granular-sound cost model"
@@ -646,6 +646,35 @@ def study_costs(root: str | os.PathLike, nb: int = 4,
 
 
 # --------------------------------------------------------------------- projection
+def workers_that_fit(cfg: StudyConfig, requested: int | None = None,
+                     cores: int | None = None) -> tuple[int, int | None, str]:
+    """(workers, bytes per worker, note) of the study's local cluster: ``requested``, else
+    the CPU count (``cores``), but no more processes than can each run the study's largest
+    task at once (``PROCESS_BYTES`` + :meth:`StudyConfig.memory_estimate`, a Crank-Nicolson
+    block's factorisation included) in the memory of ``resources.available_memory``. The
+    bytes per worker are that memory over the workers (None when it is unknown): the limit
+    at which Dask's nanny stops a worker, never below the largest task. ``note`` says why
+    there are fewer workers than cores ('' when there are not). A ``requested`` count that
+    does not fit is refused (InputError), before any work."""
+    task, _ = cfg.memory_estimate()
+    per = PROCESS_BYTES + task
+    n = requested or cores or os.cpu_count() or 1
+    have, source = available_memory()
+    if have is None:
+        return n, None, ""
+    fit = max(1, int(have // per))
+    if n <= fit:
+        return n, int(have // n), ""
+    if requested:
+        raise InputError(
+            f"workers = {requested}: each worker may run a task of up to {format_bytes(per)}, "
+            f"so {requested} need {format_bytes(requested * per)}; {source} is "
+            f"{format_bytes(have)}: at most {fit} fit (or set GRANULAR_SOUND_MEMORY)")
+    return fit, int(have // fit), (
+        f"{fit} worker(s), not {n}: each may run a task of up to {format_bytes(per)} and "
+        f"{source} is {format_bytes(have)}")
+
+
 def schedule(jobs: list[tuple[str, float, tuple]], workers: int) -> dict[str, tuple]:
     """{key: (start, end)} of ``jobs`` (key, seconds, dependency keys) run by ``workers``
     workers, each taking the earliest-submitted job whose dependencies are done (the order
@@ -763,6 +792,9 @@ def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
     w = (os.cpu_count() or 1) if workers is None else workers
     if isinstance(w, bool) or not isinstance(w, int) or w < 1:
         raise InputError(f"workers = {workers!r}: must be an integer >= 1")
+    workers_note = ""
+    if workers is None:  # as the study sizes its local cluster
+        w, _, workers_note = workers_that_fit(cfg)
     n = cfg.n
     nb = len(cfg.pols) * len(cfg.dirs)
     lx = box_length(n, cfg.phi, cfg.size_ratio, cfg.fraction_large)
@@ -839,6 +871,7 @@ def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
     have, source = available_memory()
     return {
         "preset": cfg.preset, "n": n, "samples": cfg.samples, "workers": w,
+        "workers_note": workers_note,
         "threads_per_worker": model.threads, "total_seconds": total,
         "total_seconds_loaded": loaded, "background_load": background_load, "cores": cores,
         "peak_memory_bytes": peak_all, "peak_process_bytes": peak_process,
@@ -863,7 +896,8 @@ def format_estimate(est: dict) -> str:
     """The estimate as a Markdown table, one row per stage, and its totals."""
     m = est["cost_model"]
     lines = [f"study {est['preset']} (N = {est['n']}, {est['samples']} samples): projected "
-             f"on {est['workers']} workers of {est['threads_per_worker']} thread",
+             f"on {est['workers']} workers of {est['threads_per_worker']} thread"
+             + (f" ({est['workers_note']})" if est.get("workers_note") else ""),
              "",
              "| stage | tasks | work (worker-s) | window (s) | peak memory |",
              "|---|---|---|---|---|"]

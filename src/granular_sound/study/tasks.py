@@ -351,7 +351,15 @@ def run_tasks(cfg: StudyConfig, root: Path, scheduler: str | None = None,
             raise
         except KeyboardInterrupt:
             raise StudyInterrupted(root) from None
-    return _run_dask(tasks, todo, scheduler, workers, progress, root, scheduler_timeout)
+    worker_bytes = None
+    if scheduler is None:  # the local cluster: as many workers as fit in memory
+        from granular_sound.study.costs import workers_that_fit
+
+        workers, worker_bytes, note = workers_that_fit(cfg, workers)
+        if note:
+            echo(f"local cluster: {note}")
+    return _run_dask(tasks, todo, scheduler, workers, progress, root, scheduler_timeout,
+                     worker_bytes)
 
 
 def _progress(total: int, enabled: bool):
@@ -472,7 +480,7 @@ worker. A scheduler given with ``--scheduler`` keeps its own settings."""
 
 
 def _run_dask(tasks, todo, scheduler, workers, progress, root: Path,
-              scheduler_timeout: float = 5.0) -> dict:
+              scheduler_timeout: float = 5.0, worker_bytes: int | None = None) -> dict:
     # distributed adds its defaults to dask's configuration when first imported; imported
     # inside ``dask.config.set`` below, the whole "distributed" section would count as set
     # there and be removed on leaving it, and the analysis's netCDF writer (xarray asks
@@ -483,11 +491,15 @@ def _run_dask(tasks, todo, scheduler, workers, progress, root: Path,
     if scheduler:
         return _run_on(tasks, todo, scheduler, workers, progress, root, scheduler_timeout)
     with dask.config.set(LOCAL_CLUSTER_CONFIG):
-        return _run_on(tasks, todo, scheduler, workers, progress, root, scheduler_timeout)
+        return _run_on(tasks, todo, scheduler, workers, progress, root, scheduler_timeout,
+                       worker_bytes)
 
 
 def _run_on(tasks, todo, scheduler, workers, progress, root: Path,
-            scheduler_timeout: float) -> dict:
+            scheduler_timeout: float, worker_bytes: int | None = None) -> dict:
+    """Submit every task to the scheduler (or to a local cluster of ``workers`` one-thread
+    processes, each allowed ``worker_bytes`` of memory by Dask's nanny: "auto", the
+    machine's memory over the workers, when None) and wait for all of them."""
     from dask.distributed import Client, LocalCluster, as_completed
 
     cluster = None
@@ -498,6 +510,7 @@ def _run_on(tasks, todo, scheduler, workers, progress, root: Path,
         n = workers or max(1, os.cpu_count() or 1)
         with _sigint_ignored():
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   memory_limit=worker_bytes or "auto",
                                    dashboard_address=None, silence_logs=40)
         client = Client(cluster)
         threads = 1
@@ -550,6 +563,10 @@ def reproduce(cfg: StudyConfig, root: str | Path, scheduler: str | None = None,
     if not (isinstance(scheduler_timeout, int | float) and scheduler_timeout > 0
             and math.isfinite(scheduler_timeout)):
         raise InputError(f"scheduler timeout = {scheduler_timeout!r}: must be a number > 0 (s)")
+    if scheduler is None:  # an explicit worker count that does not fit, before any work
+        from granular_sound.study.costs import workers_that_fit
+
+        workers_that_fit(cfg, workers)
     if scheduler not in (None, "synchronous"):
         connect(scheduler, scheduler_timeout).close()  # answers, before any folder is made
     root = Path(root).absolute()
