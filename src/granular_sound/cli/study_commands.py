@@ -125,8 +125,8 @@ def _estimate(cfg, out: Path, workers: int | None, scheduler: str | None,
             model = CostModel.load(stored)
         typer.echo(f"cost model: {stored} (measured {model.created})", err=True)
     else:
-        typer.echo("cost model: timing this machine's kernels (a few seconds; not stored)",
-                   err=True)
+        typer.echo("cost model: timing this machine's kernels (a few seconds once numba has "
+                   "compiled them: the first time, minutes; not stored)", err=True)
         model = measure_costs(nb=len(cfg.pols) * len(cfg.dirs))
     est = project(cfg, model, block_steps=block_steps, timestep=study_timestep,
                   workers=workers, measure=not stored.exists() and cfg.integrator == "auto",
