@@ -75,8 +75,13 @@ def test_largest_task_holds_the_factorisation_where_a_block_may_take_crank_nicol
 def test_local_cluster_has_no_more_workers_than_fit_in_memory(monkeypatch):
     cfg = preset("medium")
     per = costs_mod.PROCESS_BYTES + cfg.memory_estimate()[0]
-    monkeypatch.setenv("GRANULAR_SOUND_MEMORY", str(int(3.5 * per)))
-    have = int(3.5 * per)
+    have = int(3.5 * per)  # the rule alone, whatever this machine has
+
+    def memory(nbytes):
+        monkeypatch.setattr(costs_mod, "available_memory",
+                            lambda: (int(nbytes), "GRANULAR_SOUND_MEMORY"))
+
+    memory(have)
     assert workers_that_fit(cfg, cores=2) == (2, have // 2, "")
     assert workers_that_fit(cfg, 3) == (3, have // 3, "")  # asked for, and they fit
     n, nbytes, note = workers_that_fit(cfg, cores=8)
@@ -84,10 +89,10 @@ def test_local_cluster_has_no_more_workers_than_fit_in_memory(monkeypatch):
     assert note.startswith("3 worker(s), not 8") and "GRANULAR_SOUND_MEMORY" in note
     with pytest.raises(InputError, match=r"workers = 4: .* at most 3 fit"):
         workers_that_fit(cfg, 4)
-    monkeypatch.setenv("GRANULAR_SOUND_MEMORY", str(int(0.5 * per)))
+    memory(0.5 * per)
     assert workers_that_fit(cfg, cores=8)[:2] == (1, int(0.5 * per))  # never fewer than one
     # the estimate sizes its cluster by the same rule unless told the workers
-    monkeypatch.setenv("GRANULAR_SOUND_MEMORY", str(int(1.5 * per)))
+    memory(1.5 * per)
     mini = mini_config()
     est = estimate(cfg, hand_model(), block_steps=block_steps, timestep=study_timestep)
     assert est["workers"] == 1 and est["workers_note"].startswith("1 worker(s)")
