@@ -36,10 +36,14 @@ def _fits(folder: Path) -> dict:
     if not path.is_file():
         raise SystemExit(f"error: {str(path)!r} does not exist: run the study to its end first")
     out = {}
-    with xr.open_dataset(path) as ds:
-        names = ("fit_omega", "fit_gamma", "fit_omega_err", "fit_gamma_err", "fit_t_max")
-        arr = {v: ds[v].values for v in names + ("fit_ok",)}
-        eps, pols, ks = ds["eps"].values, ds["pol"].values, ds["k"].values
+    names = ("fit_omega", "fit_gamma", "fit_omega_err", "fit_gamma_err", "fit_t_max")
+    try:
+        with xr.open_dataset(path) as ds:
+            arr = {v: ds[v].values for v in names + ("fit_ok",)}
+            eps, pols, ks = ds["eps"].values, ds["pol"].values, ds["k"].values
+    except (OSError, ValueError, KeyError) as exc:
+        raise SystemExit(f"error: {str(path)!r} is not a study's analysis file "
+                         f"(granular-sound reproduce writes one): {exc}") from None
     for ie, e in enumerate(eps):
         for ip, p in enumerate(pols):
             for ik, k in enumerate(ks):
@@ -49,6 +53,14 @@ def _fits(folder: Path) -> dict:
     if not out:
         raise SystemExit(f"error: {str(path)!r} has no fit with fit_ok")
     return out
+
+
+def _relative(x: float, x0: float) -> float:
+    """|x - x0| / |x0|; 0 when both are 0, infinite when only x0 is (a Gamma fitted at its
+    bound 0)."""
+    if x0 == 0:
+        return 0.0 if x == 0 else math.inf
+    return abs(x - x0) / abs(x0)
 
 
 def compare(new: dict, ref: dict) -> list[dict]:
@@ -61,7 +73,7 @@ def compare(new: dict, ref: dict) -> list[dict]:
             "gamma": ga, "gamma_ref": ga0, "omega_err": dom0, "gamma_err": dga0,
             "d_omega_se": abs(om - om0) / dom0 if dom0 > 0 else math.inf,
             "d_gamma_se": abs(ga - ga0) / dga0 if dga0 > 0 else math.inf,
-            "d_omega_rel": abs(om - om0) / abs(om0), "d_gamma_rel": abs(ga - ga0) / abs(ga0),
+            "d_omega_rel": _relative(om, om0), "d_gamma_rel": _relative(ga, ga0),
             "fit_t_max": tmax,
         })
     return rows
@@ -106,8 +118,11 @@ def main(argv=None) -> int:
           f"/ SE = {worst_g['d_gamma_se']:.2f} (eps {worst_g['eps']:g}, {worst_g['pol']}, "
           f"k = {worst_g['k']:.4f}); {len(over)} beyond {a.limit:g} SE")
     if a.json:
-        a.json.write_text(json.dumps({"rows": rows, "limit": a.limit, "beyond": len(over),
-                                      "only_new": only_new, "only_ref": only_ref}, indent=1))
+        from granular_sound.io.atomic import atomic_path
+
+        with atomic_path(a.json) as tmp:
+            tmp.write_text(json.dumps({"rows": rows, "limit": a.limit, "beyond": len(over),
+                                       "only_new": only_new, "only_ref": only_ref}, indent=1))
     return 0 if not over else 1
 
 
