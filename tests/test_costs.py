@@ -16,12 +16,13 @@ from granular_sound.study import costs as costs_mod
 from granular_sound.study.config import StudyConfig, box_length, preset
 from granular_sound.study.costs import (
     COSTS_NAME,
+    ClusterPlan,
     CostModel,
+    cluster_plan,
     estimate,
     format_estimate,
     list_builds,
     schedule,
-    workers_that_fit,
 )
 from granular_sound.study.tasks import block_steps, study_timestep
 
@@ -49,7 +50,7 @@ def mini_config(**kw) -> StudyConfig:
 # ------------------------------------------------------------------- the arithmetic
 def test_largest_task_holds_the_factorisation_where_a_block_may_take_crank_nicolson():
     from granular_sound.dynamics.implicit import factor_bytes_estimate
-    from granular_sound.resources import matrices_bytes
+    from granular_sound.resources import MATRIX_BYTES_PER_DISK
 
     n = 2**18
     auto = preset("medium")
@@ -66,40 +67,71 @@ def test_largest_task_holds_the_factorisation_where_a_block_may_take_crank_nicol
                                                         V_T_LOWER) for k in auto.k_indices))
     run = run_bytes(n, 4, records)
     assert v == moduli_bytes(n, False) > run  # without a factor the moduli are the largest
-    assert a == c == pytest.approx(run + factor_bytes_estimate(n) + matrices_bytes(n))
+    # D and B (CSR) and the factor of S beside the run, which counts the packing once
+    assert a == c == pytest.approx(run + factor_bytes_estimate(n) + MATRIX_BYTES_PER_DISK * n)
     assert a > v
     nonlinear = StudyConfig(**{**auto.to_dict(), "nonlinear": True})
     assert not nonlinear.may_factorise() and nonlinear.memory_estimate()[0] == v
 
 
+def _memory(monkeypatch, nbytes):
+    """The memory the cluster rule sees, whatever this machine has."""
+    monkeypatch.setattr(costs_mod, "available_memory",
+                        lambda: (int(nbytes), "GRANULAR_SOUND_MEMORY"))
+
+
 def test_local_cluster_has_no_more_workers_than_fit_in_memory(monkeypatch):
     cfg = preset("medium")
-    per = costs_mod.PROCESS_BYTES + cfg.memory_estimate()[0]
-    have = int(3.5 * per)  # the rule alone, whatever this machine has
+    big = costs_mod.PROCESS_BYTES + cfg.memory_estimate()[0]
+    small = costs_mod.PROCESS_BYTES + cfg.memory_estimate(factorise=False)[0]
+    assert small < big  # a Crank-Nicolson block holds its factorisation besides a run
+    have = int(3 * big + 0.5 * small)  # three workers for any task, no room for a fourth
+    _memory(monkeypatch, have)
+    assert cluster_plan(cfg, cores=2) == ClusterPlan(2, (have // 2,) * 2, 2, "")
+    assert cluster_plan(cfg, 3) == ClusterPlan(3, (have // 3,) * 3, 3, "")  # asked for
+    plan = cluster_plan(cfg, cores=8)
+    assert plan[:3] == (3, (have // 3,) * 3, 3) and not plan.mixed
+    assert plan.note.startswith("3 worker(s), not 8") and "GRANULAR_SOUND_MEMORY" in plan.note
+    with pytest.raises(InputError, match=r"workers = 4: .* at most 3 fit \(3 for the largest"):
+        cluster_plan(cfg, 4)
+    _memory(monkeypatch, 0.5 * big)
+    assert cluster_plan(cfg, cores=8)[:3] == (1, (int(0.5 * big),), 1)  # never fewer than one
 
-    def memory(nbytes):
-        monkeypatch.setattr(costs_mod, "available_memory",
-                            lambda: (int(nbytes), "GRANULAR_SOUND_MEMORY"))
 
-    memory(have)
-    assert workers_that_fit(cfg, cores=2) == (2, have // 2, "")
-    assert workers_that_fit(cfg, 3) == (3, have // 3, "")  # asked for, and they fit
-    n, nbytes, note = workers_that_fit(cfg, cores=8)
-    assert (n, nbytes) == (3, have // 3) and nbytes >= per
-    assert note.startswith("3 worker(s), not 8") and "GRANULAR_SOUND_MEMORY" in note
-    with pytest.raises(InputError, match=r"workers = 4: .* at most 3 fit"):
-        workers_that_fit(cfg, 4)
-    memory(0.5 * per)
-    assert workers_that_fit(cfg, cores=8)[:2] == (1, int(0.5 * per))  # never fewer than one
+def test_cores_left_beside_the_factorising_workers_get_workers_for_the_other_tasks(monkeypatch):
+    cfg = preset("medium")
+    big = costs_mod.PROCESS_BYTES + cfg.memory_estimate()[0]
+    small = costs_mod.PROCESS_BYTES + cfg.memory_estimate(factorise=False)[0]
+    assert big / 3 < small < big
+    have = int(2 * big + small + 0.5 * (big - small))  # room for 2 of one kind, 1 of the other
+    _memory(monkeypatch, have)
+    plan = cluster_plan(cfg, cores=8)  # 2 for any task, then 1 more for the others
+    assert (plan.workers, plan.factorising) == (3, 2) and plan.mixed
+    spare = (have - 2 * big - small) / 3
+    assert plan.budgets == (int(big + spare),) * 2 + (int(small + spare),)
+    assert have - 3 <= sum(plan.budgets) <= have
+    assert plan.note.startswith("3 workers, not 8: 2 may run a block that holds a "
+                                "Crank-Nicolson factorisation")
+    assert cluster_plan(cfg, cores=3)[::2] == (3, 2)
+    assert cluster_plan(cfg, cores=2) == ClusterPlan(2, (have // 2,) * 2, 2, "")
+    with pytest.raises(InputError, match=r"workers = 4: .* at most 3 fit \(2 for the largest"):
+        cluster_plan(cfg, 4)
+    # a study that never factorises has one kind of worker, as many as fit
+    verlet = StudyConfig(**{**cfg.to_dict(), "integrator": "verlet"})
+    assert cluster_plan(verlet, cores=8)[::2] == (int(have // small), int(have // small))
     # the estimate sizes its cluster by the same rule unless told the workers
-    memory(1.5 * per)
-    mini = mini_config()
+    monkeypatch.setattr(costs_mod.os, "cpu_count", lambda: 2)
+    _memory(monkeypatch, big + 0.5 * small)
     est = estimate(cfg, hand_model(), block_steps=block_steps, timestep=study_timestep)
-    assert est["workers"] == 1 and est["workers_note"].startswith("1 worker(s)")
+    assert est["workers"] == est["factorising_workers"] == 1
+    assert est["workers_note"].startswith("1 worker(s)")
     assert "(1 worker(s), not" in format_estimate(est).splitlines()[0]
-    told = estimate(mini, hand_model(), block_steps=block_steps, timestep=study_timestep,
-                    workers=2)
-    assert told["workers"] == 2 and told["workers_note"] == ""
+    _memory(monkeypatch, big + 1.2 * small)
+    est = estimate(cfg, hand_model(), block_steps=block_steps, timestep=study_timestep)
+    assert (est["workers"], est["factorising_workers"]) == (2, 1)
+    told = estimate(mini_config(), hand_model(), block_steps=block_steps,
+                    timestep=study_timestep, workers=2)
+    assert told["workers"] == told["factorising_workers"] == 2 and told["workers_note"] == ""
 
 
 def test_study_refuses_workers_that_do_not_fit_before_any_work(tmp_path, monkeypatch):
@@ -304,6 +336,26 @@ def test_schedule_of_hand_jobs():
         schedule(jobs, 0)
 
 
+def test_schedule_places_the_factorising_jobs_on_their_workers():
+    jobs = [("f1", 4.0, ()), ("f2", 4.0, ()), ("v1", 1.0, ()), ("v2", 1.0, ()),
+            ("v3", 1.0, ("f1",))]
+    mixed = schedule(jobs, 2, 1, {"f1", "f2"})
+    # worker 1 may not take f2: it runs v1, v2, waits for f1 to end, then takes v3
+    assert mixed == {"f1": (0.0, 4.0), "v1": (0.0, 1.0), "v2": (1.0, 2.0),
+                     "f2": (4.0, 8.0), "v3": (4.0, 5.0)}
+    assert schedule(jobs, 2) == {"f1": (0.0, 4.0), "f2": (0.0, 4.0), "v1": (4.0, 5.0),
+                                 "v2": (4.0, 5.0), "v3": (5.0, 6.0)}
+    assert schedule(jobs, 2, 2, {"f1", "f2"}) == schedule(jobs, 2)
+    # only the factorising workers left to run what is left: the others stop
+    assert schedule([("f", 2.0, ()), ("g", 1.0, ("f",))], 3, 1, {"f", "g"}) == {
+        "f": (0.0, 2.0), "g": (2.0, 3.0)}
+    for bad in (0, 3, True):
+        with pytest.raises(InputError, match="factorising workers"):
+            schedule(jobs, 2, bad, {"f1"})
+    with pytest.raises(ValueError, match="never finish"):
+        schedule([("a", 1.0, ("missing",))], 2, 1, set())
+
+
 def test_estimate_adds_up_on_a_hand_model():
     cfg = mini_config(samples=2)
     m = hand_model()
@@ -374,13 +426,16 @@ def test_estimate_refuses_bad_input_before_any_work(tmp_path, capsys, monkeypatc
         raise AssertionError("measured before the input was checked")
 
     monkeypatch.setattr(costs_mod, "measure_costs", boom)
+    monkeypatch.setenv("GRANULAR_SOUND_MEMORY", "20G")
     bad_toml = tmp_path / "bad.toml"
     bad_toml.write_text(mini_config().to_toml().replace("samples = 1", "samples = 0"))
     for args in (["--json"], ["--estimate", "--dump-config"],
                  ["--estimate", "--workers", "0"], ["--estimate", "--backend", "jax"],
                  ["--estimate", "--scheduler", "tcp://127.0.0.1:1"],
                  ["--estimate", "--config", str(bad_toml)],
-                 ["--estimate", "--preset", "huge"]):
+                 ["--estimate", "--preset", "huge"],
+                 # paper: a worker for any task 11.5 GB, for the others 7.95: 2 fit in 20 GB
+                 ["--estimate", "--preset", "paper", "--workers", "3"]):
         code = main(["reproduce", *args, "--out", str(tmp_path / "st")])
         err = capsys.readouterr().err
         assert code == 2 and err.strip().count("\n") == 0 and err.startswith("error: "), \

@@ -3,6 +3,7 @@ that holds even at N = 1024."""
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -259,17 +260,79 @@ print("written")
         assert ds["x"].values.tolist() == [0.0, 1.0, 2.0]
 
 
+def _worker(*_, threads=None):
+    """(memory limit, resources) of the Dask worker running the task."""
+    import distributed
+
+    w = distributed.get_worker()
+    return w.memory_manager.memory_limit, dict(w.state.total_resources)
+
+
 def test_local_cluster_workers_get_the_memory_they_were_sized_for(tmp_path):
-    """Each worker of the study's local cluster may hold ``worker_bytes`` (the machine's
-    memory over the workers, ``costs.workers_that_fit``) before Dask's nanny stops it, not
-    Dask's own share, so a task the study has sized its cluster for is not killed."""
+    """Each worker of the study's local cluster may hold its budget of the cluster plan
+    (``costs.cluster_plan``) before Dask's nanny stops it, not Dask's own share, so a task
+    the study has sized its cluster for is not killed."""
+    from granular_sound.study.costs import ClusterPlan
     from granular_sound.study.tasks import _run_dask
 
-    def limit(threads=None):
-        import distributed
+    out = _run_dask([("w", _worker, (), ())], [], None, 1, False, tmp_path,
+                    plan=ClusterPlan(1, (3 * 2**30,), 1, ""))
+    assert out["w"] == (3 * 2**30, {})
 
-        return distributed.get_worker().memory_manager.memory_limit
 
-    out = _run_dask([("limit", limit, (), ())], [], None, 1, False, tmp_path,
-                    worker_bytes=3 * 2**30)
-    assert out["limit"] == 3 * 2**30
+def test_a_mixed_cluster_runs_the_factorising_tasks_on_their_workers(tmp_path):
+    """With workers of two budgets, each task is submitted once its dependencies are done
+    and asks for what ``place`` says: the tasks asking for FACTORISE run on the larger
+    worker (the only one that has it), the others anywhere, in dependency order."""
+    from granular_sound.study.costs import ClusterPlan
+    from granular_sound.study.tasks import FACTORISE, _run_dask
+
+    def after(x, threads=None):
+        return ("after", x)
+
+    tasks = [("a", _worker, (), ()), ("f1", _worker, ("a",), ("a",)), ("b", after, ("a",), ("a",)),
+             ("f2", _worker, (), ()), ("c", _worker, (), ())]
+    asked = []
+
+    def place(task, results):
+        asked.append((task[0], sorted(results)))
+        return {FACTORISE: 1} if task[0].startswith("f") else None
+
+    plan = ClusterPlan(2, (3 * 2**30, 2**30), 1, "")
+    out = _run_dask(tasks, [], None, None, False, tmp_path, plan=plan, place=place)
+    assert out["f1"] == out["f2"] == (3 * 2**30, {FACTORISE: 1})
+    assert out["b"] == ("after", out["a"])  # the dependency's result, not its future
+    assert {k for k, _ in asked} == {t[0] for t in tasks}
+    assert dict(asked)["f1"] == dict(asked)["b"] == ["a"]  # placed once "a" was done
+    assert all(v[0] in (3 * 2**30, 2**30) for k, v in out.items() if k != "b")
+
+
+def test_placement_asks_for_a_factorisation_only_for_a_crank_nicolson_block(tmp_path,
+                                                                          monkeypatch):
+    """The placement decides as the block itself will (``block_plan`` with its packing's
+    box), and a block already done, or a task that is not a block, asks for nothing."""
+    from test_costs import hand_model
+
+    from granular_sound.io.formats import load_configuration
+    from granular_sound.study import tasks as tasks_mod
+    from granular_sound.study.tasks import FACTORISE, _placement, block_plan
+
+    cfg = preset("tiny").to_dict() | {"integrator": "auto"}
+    pack = str(Path(__file__).parent / "data" / "ref1024" / "packing.xyz")
+    mods = [{"v_l": 0.78, "v_t": 0.3}, {"v_l": 0.76, "v_t": 0.31}]
+    results = {"pack-0": pack, "moduli-0": mods[0], "moduli-1": mods[1]}
+    lx = load_configuration(pack).box.lx
+    implicit, explicit = hand_model(cn_step=1e-9, cn_factor=0.0), hand_model(cn_step=1.0)
+
+    def block(model):
+        args = ("pack-0", ["moduli-0", "moduli-1"], 0.2, 1, cfg, model, str(tmp_path / "r.nc"))
+        return ("sim-0-0.2-1", tasks_mod.task_simulate, args, ("pack-0", "moduli-0", "moduli-1"))
+
+    assert block_plan(cfg, mods, 0.2, 1, lx, implicit)[3] == "crank-nicolson"
+    assert block_plan(cfg, mods, 0.2, 1, lx, explicit)[3] == "verlet"
+    assert _placement(implicit)(block(implicit), results) == {FACTORISE: 1}
+    assert _placement(explicit)(block(explicit), results) is None
+    pack_task = ("pack-0", tasks_mod.task_pack, (cfg, 0, pack), ())
+    assert _placement(implicit)(pack_task, results) is None
+    monkeypatch.setattr(tasks_mod, "_finished", lambda out: True)  # the block is done
+    assert _placement(implicit)(block(implicit), results) is None

@@ -91,7 +91,13 @@ def _estimate(cfg, out: Path, workers: int | None, scheduler: str | None,
     import json
     import os
 
-    from granular_sound.study.costs import COSTS_NAME, CostModel, format_estimate, measure_costs
+    from granular_sound.study.costs import (
+        COSTS_NAME,
+        CostModel,
+        cluster_plan,
+        format_estimate,
+        measure_costs,
+    )
     from granular_sound.study.costs import estimate as project
     from granular_sound.study.tasks import block_steps, check_scheduler_address, study_timestep
 
@@ -118,6 +124,8 @@ def _estimate(cfg, out: Path, workers: int | None, scheduler: str | None,
                              "number of workers of that cluster (nothing is contacted)")
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {str(out)!r} exists and is not a folder")
+    # a local cluster of --workers as the study would size it (refused where it would be)
+    plan = cluster_plan(cfg, workers) if scheduler is None and workers is not None else None
     stored = out / COSTS_NAME
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None  # before any timing
     if stored.exists():
@@ -130,7 +138,7 @@ def _estimate(cfg, out: Path, workers: int | None, scheduler: str | None,
         model = measure_costs(nb=len(cfg.pols) * len(cfg.dirs))
     est = project(cfg, model, block_steps=block_steps, timestep=study_timestep,
                   workers=workers, measure=not stored.exists() and cfg.integrator == "auto",
-                  background_load=load)
+                  background_load=load, plan=plan)
     if as_json:
         typer.echo(json.dumps(est, indent=1, default=float))
     else:

@@ -120,12 +120,13 @@ def choose_integrator(n: int, n_explicit: int, n_implicit: int, costs=None, *, n
 def factor_bytes_estimate(n_active: int, solver: str | None = None) -> int:
     """Bytes the factorisation of S needs for n active disks, for the memory check before
     work: c n2 log2(n2) + 32 MiB with n2 = 2 n (the fill of a 2D contact network under a
-    fill-reducing ordering). CHOLMOD (the default solver): c = 90 B, against what it holds
-    after factorising 47, 155, 513 MiB at N = 2^14, 2^16, 2^18 (estimate 74, 223, 885 MiB;
-    ``benchmarks/bench_implicit.py``), the margin for the factorisation's own peak; 8.3 GB
-    at 2^21. SuperLU (minimum degree, no supernodes): c = 360 B."""
+    fill-reducing ordering). CHOLMOD (the default solver): c = 60 B, against what it holds
+    after factorising 47, 155, 513 MiB at N = 2^14, 2^16, 2^18 (estimate 60, 159, 602 MiB;
+    ``benchmarks/bench_implicit.py``); 5.6 GB at 2^21, where a whole Crank-Nicolson run of
+    four modes (packing, operator, D and B, this factorisation and its solves) peaked at
+    8.6 GB (BENCHMARKS.md 6). SuperLU (minimum degree, no supernodes): c = 360 B."""
     n2 = 2 * max(int(n_active), 2)
-    c = 360 if (solver or default_solver()) == "superlu" else 90
+    c = 360 if (solver or default_solver()) == "superlu" else 60
     return int(c * n2 * np.log2(n2)) + 32 * 2**20
 
 

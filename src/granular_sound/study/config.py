@@ -19,10 +19,10 @@ from granular_sound.errors import InputError
 from granular_sound.jamming.minimizers import MINIMIZERS, resolve_minimizer
 from granular_sound.jamming.mixture import bidisperse_diameters, box_for
 from granular_sound.resources import (
+    MATRIX_BYTES_PER_DISK,
     analysis_bytes,
     check_memory,
     format_bytes,
-    matrices_bytes,
     moduli_bytes,
     packing_bytes,
     run_bytes,
@@ -218,9 +218,12 @@ class StudyConfig:
         """The friction points (k_t/k_n, eta_t/eta_n) as float pairs, in the given order."""
         return [(float(a), float(b)) for a, b in self.friction]
 
-    def memory_estimate(self, lx: float | None = None) -> tuple[float, float]:
+    def memory_estimate(self, lx: float | None = None, factorise: bool | None = None
+                        ) -> tuple[float, float]:
         """(bytes of the largest task, bytes of the analysis), estimated from the sizes and
-        the sampling rule (:func:`block_times`) with sound speeds V_L_BOUND, V_T_LOWER."""
+        the sampling rule (:func:`block_times`) with sound speeds V_L_BOUND, V_T_LOWER.
+        ``factorise``: whether a block holding a Crank-Nicolson factorisation counts (None:
+        :meth:`may_factorise`; False: the largest task of every other kind)."""
         if lx is None:
             lx = box_length(self.n, self.phi, self.size_ratio, self.fraction_large)
         nb = len(self.pols) * len(self.dirs)
@@ -231,10 +234,8 @@ class StudyConfig:
             records.append(t_max / sample_dt + 1)
         # NOTE: 100_000 = statics.elasticity.DIRECT_MAX_PARTICLES (not imported: scipy)
         run = run_bytes(self.n, nb, max(records))
-        if self.may_factorise():  # a Crank-Nicolson block holds the factor of S and D, B
-            from granular_sound.dynamics.implicit import factor_bytes_estimate
-
-            run += factor_bytes_estimate(self.n) + matrices_bytes(self.n)
+        if self.may_factorise() if factorise is None else factorise:
+            run += factorisation_bytes(self.n)
         task = max(packing_bytes(self.n), moduli_bytes(self.n, self.n <= 100_000), run)
         if self.fig1:
             task = max(task, packing_bytes(self.fig1_n))
@@ -339,6 +340,17 @@ def block_times(cfg: dict, k_index: int, lx: float, v_l: float, v_t: float):
     # never coarser than 1 t0, so spectra reach omega = pi / t0 (above the band top)
     sample_dt = min(2 * math.pi / (v_l * k) / cfg["samples_per_period"], 1.0)
     return t_max, sample_dt
+
+
+def factorisation_bytes(n: float) -> float:
+    """What a Crank-Nicolson block of ``n`` disks holds besides its run (``run_bytes``,
+    which counts the packing read and analysed): D and B as CSR and the sparse factor of
+    S (``dynamics.implicit.factor_bytes_estimate``). At n = 2^21 (four modes) PROCESS_BYTES
+    of the study + run_bytes + this is 11.5 GB; the whole run peaked at 8.6 GB
+    (BENCHMARKS.md 6)."""
+    from granular_sound.dynamics.implicit import factor_bytes_estimate
+
+    return factor_bytes_estimate(int(n)) + float(n) * MATRIX_BYTES_PER_DISK
 
 
 def box_length(n: int, phi: float, size_ratio: float = 1.4, fraction_large: float = 0.5

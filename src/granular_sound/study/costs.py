@@ -74,6 +74,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 from granular_sound.errors import InputError
 from granular_sound.io.atomic import atomic_path
@@ -81,16 +82,20 @@ from granular_sound.jamming.minimizers import resolve_minimizer
 from granular_sound.resources import (
     available_memory,
     format_bytes,
-    matrices_bytes,
     moduli_bytes,
     packing_bytes,
     run_bytes,
 )
-from granular_sound.study.config import StudyConfig, block_times, box_length
+from granular_sound.study.config import (
+    StudyConfig,
+    block_times,
+    box_length,
+    factorisation_bytes,
+)
 from granular_sound.version import __version__
 
 __all__ = ["CostModel", "measure_costs", "study_costs", "estimate", "format_estimate",
-           "list_builds", "workers_that_fit", "COSTS_NAME", "V_L_ESTIMATE"]
+           "list_builds", "cluster_plan", "ClusterPlan", "schedule", "COSTS_NAME", "V_L_ESTIMATE"]
 
 COSTS_NAME = "costs.json"
 COSTS_FORMAT = "granular-sound cost model"
@@ -646,58 +651,95 @@ def study_costs(root: str | os.PathLike, nb: int = 4,
 
 
 # --------------------------------------------------------------------- projection
-def workers_that_fit(cfg: StudyConfig, requested: int | None = None,
-                     cores: int | None = None) -> tuple[int, int | None, str]:
-    """(workers, bytes per worker, note) of the study's local cluster: ``requested``, else
-    the CPU count (``cores``), but no more processes than can each run the study's largest
-    task at once (``PROCESS_BYTES`` + :meth:`StudyConfig.memory_estimate`, a Crank-Nicolson
-    block's factorisation included) in the memory of ``resources.available_memory``. The
-    bytes per worker are that memory over the workers (None when it is unknown): the limit
-    at which Dask's nanny stops a worker, never below the largest task. ``note`` says why
-    there are fewer workers than cores ('' when there are not). A ``requested`` count that
-    does not fit is refused (InputError), before any work."""
-    task, _ = cfg.memory_estimate()
-    per = PROCESS_BYTES + task
+class ClusterPlan(NamedTuple):
+    """The study's local cluster: ``budgets``, the bytes each worker may hold before Dask's
+    nanny stops it (one per worker; None when the machine's memory is unknown), of which
+    the first ``factorising`` may run a block that holds a Crank-Nicolson factorisation
+    (all of them when each fits the study's largest task), and ``note``: why the cluster
+    is not one such worker per core ('' when it is)."""
+
+    workers: int
+    budgets: tuple[int, ...] | None
+    factorising: int
+    note: str
+
+    @property
+    def mixed(self) -> bool:
+        """Whether some workers may not hold a factorisation (the blocks that do are then
+        placed on the others: ``study.tasks``)."""
+        return self.factorising < self.workers
+
+
+def cluster_plan(cfg: StudyConfig, requested: int | None = None,
+                 cores: int | None = None) -> ClusterPlan:
+    """The workers of the study's local cluster and the memory of each: ``requested``, else
+    the CPU count (``cores``), as far as they fit in the memory of
+    ``resources.available_memory``. Each task is estimated as ``PROCESS_BYTES`` +
+    :meth:`StudyConfig.memory_estimate`: the largest (a Crank-Nicolson block with its
+    factorisation, when the study may run one) and the largest of every other kind. As
+    many workers as can each hold the largest task (at least one) may run any task; the
+    cores left get workers for the other tasks, as many as fit beside them. The memory
+    left over is shared evenly. A ``requested`` count that does not fit is refused
+    (InputError), before any work."""
+    big = PROCESS_BYTES + cfg.memory_estimate()[0]
+    small = PROCESS_BYTES + cfg.memory_estimate(factorise=False)[0]
     n = requested or cores or os.cpu_count() or 1
     have, source = available_memory()
     if have is None:
-        return n, None, ""
-    fit = max(1, int(have // per))
-    if n <= fit:
-        return n, int(have // n), ""
-    if requested:
+        return ClusterPlan(n, None, n, "")
+    b = min(n, max(1, int(have // big)))
+    s = 0 if small >= big or b * big > have else min(n - b, int((have - b * big) // small))
+    w = b + s
+    if requested and w < requested:
         raise InputError(
-            f"workers = {requested}: each worker may run a task of up to {format_bytes(per)}, "
-            f"so {requested} need {format_bytes(requested * per)}; {source} is "
-            f"{format_bytes(have)}: at most {fit} fit (or set GRANULAR_SOUND_MEMORY)")
-    return fit, int(have // fit), (
-        f"{fit} worker(s), not {n}: each may run a task of up to {format_bytes(per)} and "
-        f"{source} is {format_bytes(have)}")
+            f"workers = {requested}: a worker that may run the largest task needs "
+            f"{format_bytes(big)}, one for the other tasks {format_bytes(small)}; {source} "
+            f"is {format_bytes(have)}: at most {w} fit ({b} for the largest tasks; or set "
+            "GRANULAR_SOUND_MEMORY)")
+    if s == 0:
+        note = "" if b == n else (f"{b} worker(s), not {n}: each may run a task of up to "
+                                  f"{format_bytes(big)} and {source} is {format_bytes(have)}")
+        return ClusterPlan(b, (int(have // b),) * b, b, note)
+    spare = (have - b * big - s * small) / w
+    budgets = (int(big + spare),) * b + (int(small + spare),) * s
+    note = (f"{w} workers{'' if w == n else f', not {n}'}: {b} may run a block that holds "
+            f"a Crank-Nicolson factorisation (tasks of up to {format_bytes(big)}), {s} "
+            f"every other task (up to {format_bytes(small)}); {source} is "
+            f"{format_bytes(have)}")
+    return ClusterPlan(w, budgets, b, note)
 
 
-def schedule(jobs: list[tuple[str, float, tuple]], workers: int) -> dict[str, tuple]:
+def schedule(jobs: list[tuple[str, float, tuple]], workers: int, factorising: int | None = None,
+             factorises: frozenset[str] | set[str] = frozenset()) -> dict[str, tuple]:
     """{key: (start, end)} of ``jobs`` (key, seconds, dependency keys) run by ``workers``
     workers, each taking the earliest-submitted job whose dependencies are done (the order
-    in which the study submits its tasks to Dask)."""
+    in which the study submits its tasks to Dask) and that it may run: the jobs in
+    ``factorises`` only the first ``factorising`` workers (None: all of them)."""
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise InputError(f"workers = {workers!r}: must be an integer >= 1")
-    free = [0.0] * workers
+    big = workers if factorising is None else factorising
+    if isinstance(big, bool) or not isinstance(big, int) or not 1 <= big <= workers:
+        raise InputError(f"factorising workers = {factorising!r}: must be an integer in "
+                         f"[1, {workers}]")
+    free = [(0.0, w) for w in range(workers)]
     done: dict[str, tuple] = {}
     pending = list(jobs)
     while pending:
-        t = heapq.heappop(free)
-        i = next((j for j, (_, _, deps) in enumerate(pending)
-                  if all(d in done and done[d][1] <= t for d in deps)), None)
-        if i is None:
-            later = [done[d][1] for _, _, deps in pending for d in deps
-                     if d in done and done[d][1] > t]
+        t, w = heapq.heappop(free)
+        i = next((j for j, (key, _, deps) in enumerate(pending)
+                  if (w < big or key not in factorises)
+                  and all(d in done and done[d][1] <= t for d in deps)), None)
+        if i is None:  # wait for the next job to end or another worker to start one
+            later = [end for _, end in done.values() if end > t] + [f for f, _ in free if f > t]
             if not later:
-                raise ValueError("jobs whose dependencies never finish")
-            heapq.heappush(free, min(later))
+                if w < big:
+                    raise ValueError("jobs whose dependencies never finish")
+                continue  # a worker that may run none of the jobs left
+            heapq.heappush(free, (min(later), w))
             continue
         key, seconds, _ = pending.pop(i)
         done[key] = (t, t + float(seconds))
-        heapq.heappush(free, t + float(seconds))
+        heapq.heappush(free, (t + float(seconds), w))
     return done
 
 
@@ -765,10 +807,11 @@ def _fig1_seconds(cfg: StudyConfig, model: CostModel, timestep: Callable, v_t: f
 def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
              timestep: Callable, workers: int | None = None, v_l: float = V_L_ESTIMATE,
              v_t: float = 0.30, measure: bool = False,
-             background_load: float | None = None) -> dict:
-    """The projected wall time and peak memory of the study ``cfg`` run by a local cluster
-    of ``workers`` one-thread workers (default: the CPU count), stage by stage; nothing is
-    run. ``block_steps`` and ``timestep`` are the study's own rules
+             background_load: float | None = None, plan: ClusterPlan | None = None) -> dict:
+    """The projected wall time and peak memory of the study ``cfg`` run by ``workers``
+    one-thread workers that may each run any task, or by the local cluster ``plan``
+    (:func:`cluster_plan`; the default when ``workers`` is None: the study's own), stage by
+    stage; nothing is run. ``block_steps`` and ``timestep`` are the study's own rules
     (``study.tasks.block_steps``, ``study.tasks.study_timestep``: this module sits below
     the task graph); sound speeds ``v_l``, ``v_t`` stand in for the moduli not yet known.
     ``measure``: the study will measure its model first (adds its seconds).
@@ -786,15 +829,16 @@ def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
     tasks, ``seconds`` of work summed over its tasks, ``start_seconds`` / ``end_seconds``
     of the stage in the projected schedule, ``peak_memory_bytes``), ``blocks`` (per
     eps x wave index: integrator, dt, steps, records, seconds per sample) and the model."""
-    from granular_sound.dynamics.implicit import factor_bytes_estimate
-
     cfg.validate(memory=False)
-    w = (os.cpu_count() or 1) if workers is None else workers
-    if isinstance(w, bool) or not isinstance(w, int) or w < 1:
+    if isinstance(workers, bool) or not (workers is None or isinstance(workers, int)
+                                         and workers >= 1):
         raise InputError(f"workers = {workers!r}: must be an integer >= 1")
-    workers_note = ""
-    if workers is None:  # as the study sizes its local cluster
-        w, _, workers_note = workers_that_fit(cfg)
+    if plan is None and workers is None:  # as the study sizes its local cluster
+        plan = cluster_plan(cfg)
+    if plan is not None:
+        w, factorising, workers_note = plan.workers, plan.factorising, plan.note
+    else:
+        w, factorising, workers_note = workers, workers, ""
     n = cfg.n
     nb = len(cfg.pols) * len(cfg.dirs)
     lx = box_length(n, cfg.phi, cfg.size_ratio, cfg.fraction_large)
@@ -820,12 +864,15 @@ def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
             else:
                 stage_of[key] = f"simulate ({b['integrator']})"
             if b["integrator"] == "crank-nicolson":
-                nbytes[key] += factor_bytes_estimate(n) + matrices_bytes(n)
+                nbytes[key] += factorisation_bytes(n)
     if cfg.fig1:
         fig1_s, fig1_b = _fig1_seconds(cfg, model, timestep, v_t)
-        jobs.append(("fig1", fig1_s, ()))
+        # a cluster of two kinds of workers submits each task once its dependencies are
+        # done (``study.tasks``): Fig. 1 before the blocks, which wait for the moduli
+        jobs.insert(2 * cfg.samples if factorising < w else len(jobs), ("fig1", fig1_s, ()))
         stage_of["fig1"], nbytes["fig1"] = "fig1", fig1_b
-    times = schedule(jobs, w)
+    factorises = {k for k, st in stage_of.items() if st == "simulate (crank-nicolson)"}
+    times = schedule(jobs, w, factorising, factorises)
     setup = model.startup + (model.measure_seconds if measure else 0.0)
     makespan = max(end for _, end in times.values())
     _, analysis_b = cfg.memory_estimate(lx)
@@ -871,7 +918,7 @@ def estimate(cfg: StudyConfig, model: CostModel, *, block_steps: Callable,
     have, source = available_memory()
     return {
         "preset": cfg.preset, "n": n, "samples": cfg.samples, "workers": w,
-        "workers_note": workers_note,
+        "factorising_workers": factorising, "workers_note": workers_note,
         "threads_per_worker": model.threads, "total_seconds": total,
         "total_seconds_loaded": loaded, "background_load": background_load, "cores": cores,
         "peak_memory_bytes": peak_all, "peak_process_bytes": peak_process,

@@ -12,6 +12,11 @@ then, in the calling process: analysis (``analysis.nc``), figures (``figures/``)
 ``summary.json`` and ``report.md``. A killed study resumes where it stopped; a worker that
 dies loses only its task (Dask reschedules it).
 
+The local cluster is sized by memory (``study.costs.cluster_plan``). When only some of its
+workers may hold a Crank-Nicolson factorisation, each task is submitted once its
+dependencies are done, and a block that will run by Crank-Nicolson (:func:`block_plan`, as
+the block itself decides) asks for the FACTORISE resource that only those workers have.
+
 Distributed runs: the study folder is made absolute before any task is sent (a worker's
 working folder is not the client's); the scheduler address is checked (its scheme, and an
 answer within ``scheduler_timeout`` seconds); a probe run on every worker reads a file the
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
 import os
 import signal
@@ -137,14 +143,7 @@ def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: in
 
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     packing, state = load_packing(packing_file, allow_relax=False)
-    v_l = sum(m["v_l"] for m in mods) / len(mods)
-    v_t = sum(m["v_t"] for m in mods) / len(mods)
-    t_max, sample_dt = block_times(cfg, k_index, packing.box.lx, v_l, v_t)
-    period_l = 2 * math.pi * packing.box.lx / (v_l * 2 * math.pi * k_index)
-    dt, every, integrator = block_steps(cfg, eps, t_max, sample_dt, period_l, costs)
-    # a whole number of record intervals, the last at or before t_max (simulate accepts no
-    # other): the same steps as the rule "floor(t_max / interval)" of earlier versions
-    t_max = max(1, int(math.floor(t_max / (every * dt) * (1 + 1e-12)))) * (every * dt)
+    t_max, dt, every, integrator = block_plan(cfg, mods, eps, k_index, packing.box.lx, costs)
     modes = [Mode(k_index, pol, d) for pol in cfg["pols"] for d in cfg["dirs"]]
     ckpt = str(out) + ".ckpt"
     if cfg.get("nonlinear"):
@@ -160,6 +159,22 @@ def _simulate_block(packing_file: str, mods: list[dict], eps: float, k_index: in
              out=out, progress=False, packing_path=packing_file, backend=cfg["backend"],
              checkpoint=ckpt, resume=True, integrator=integrator)
     return out
+
+
+def block_plan(cfg: dict, mods: list[dict], eps: float, k_index: int, lx: float,
+               costs=None) -> tuple[float, float, int, str]:
+    """(t_max, dt, sample_every, integrator) of the block at ``eps`` and ``k_index`` in a
+    box of side ``lx``: its times from the mean sound speeds of the samples' moduli
+    ``mods`` (:func:`block_times`), its steps by :func:`block_steps`, and t_max a whole
+    number of record intervals, the last at or before the rule's t_max (simulate accepts
+    no other; the same steps as the rule "floor(t_max / interval)" of earlier versions)."""
+    v_l = sum(m["v_l"] for m in mods) / len(mods)
+    v_t = sum(m["v_t"] for m in mods) / len(mods)
+    t_max, sample_dt = block_times(cfg, k_index, lx, v_l, v_t)
+    period_l = 2 * math.pi * lx / (v_l * 2 * math.pi * k_index)
+    dt, every, integrator = block_steps(cfg, eps, t_max, sample_dt, period_l, costs)
+    t_max = max(1, int(math.floor(t_max / (every * dt) * (1 + 1e-12)))) * (every * dt)
+    return t_max, dt, every, integrator
 
 
 def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
@@ -351,15 +366,44 @@ def run_tasks(cfg: StudyConfig, root: Path, scheduler: str | None = None,
             raise
         except KeyboardInterrupt:
             raise StudyInterrupted(root) from None
-    worker_bytes = None
+    plan = None
     if scheduler is None:  # the local cluster: as many workers as fit in memory
-        from granular_sound.study.costs import workers_that_fit
+        from granular_sound.study.costs import cluster_plan
 
-        workers, worker_bytes, note = workers_that_fit(cfg, workers)
-        if note:
-            echo(f"local cluster: {note}")
+        plan = cluster_plan(cfg, workers)
+        workers = plan.workers
+        if plan.note:
+            echo(f"local cluster: {plan.note}")
+    place = _placement(costs) if plan is not None and plan.mixed else None
     return _run_dask(tasks, todo, scheduler, workers, progress, root, scheduler_timeout,
-                     worker_bytes)
+                     plan, place)
+
+
+FACTORISE = "FACTORISE"
+"""The Dask worker resource of the workers of a mixed local cluster that may hold a
+Crank-Nicolson factorisation (``study.costs.cluster_plan``); a block that runs by
+Crank-Nicolson asks for one unit of it, so only those workers run it."""
+
+
+def _placement(costs) -> Callable[[tuple, dict], dict | None]:
+    """The Dask resources a task asks for once its dependencies are done (``results``:
+    {key: result}): a block that will run by Crank-Nicolson (:func:`block_plan`, with the
+    box of its packing file) asks for FACTORISE; every other task for nothing."""
+    def place(task: tuple, results: dict) -> dict | None:
+        key, fn, args, deps = task
+        if fn is not task_simulate:
+            return None
+        pack_key, mkeys, eps, k_index, cfg, _, out = args
+        if _finished(out):
+            return None
+        from granular_sound.io.formats import load_configuration
+
+        lx = load_configuration(results[pack_key]).box.lx
+        mods = [results[m] for m in mkeys]
+        scheme = block_plan(cfg, mods, eps, k_index, lx, costs)[3]
+        return {FACTORISE: 1} if scheme == "crank-nicolson" else None
+
+    return place
 
 
 def _progress(total: int, enabled: bool):
@@ -480,7 +524,7 @@ worker. A scheduler given with ``--scheduler`` keeps its own settings."""
 
 
 def _run_dask(tasks, todo, scheduler, workers, progress, root: Path,
-              scheduler_timeout: float = 5.0, worker_bytes: int | None = None) -> dict:
+              scheduler_timeout: float = 5.0, plan=None, place=None) -> dict:
     # distributed adds its defaults to dask's configuration when first imported; imported
     # inside ``dask.config.set`` below, the whole "distributed" section would count as set
     # there and be removed on leaving it, and the analysis's netCDF writer (xarray asks
@@ -492,41 +536,81 @@ def _run_dask(tasks, todo, scheduler, workers, progress, root: Path,
         return _run_on(tasks, todo, scheduler, workers, progress, root, scheduler_timeout)
     with dask.config.set(LOCAL_CLUSTER_CONFIG):
         return _run_on(tasks, todo, scheduler, workers, progress, root, scheduler_timeout,
-                       worker_bytes)
+                       plan, place)
+
+
+def _local_cluster(workers: int | None, plan=None):
+    """The study's local cluster: one-thread worker processes, ``plan.budgets`` bytes each
+    before Dask's nanny stops one (``study.costs.cluster_plan``; "auto", the machine's
+    memory over the workers, without a plan), the first ``plan.factorising`` of them with
+    the FACTORISE resource when the plan is mixed."""
+    from distributed import Nanny, Scheduler, SpecCluster
+    from distributed.worker_memory import parse_memory_limit
+
+    log = logging.getLogger("distributed.worker.memory")
+    n = plan.workers if plan is not None else (workers or max(1, os.cpu_count() or 1))
+    quiet = logging.ERROR
+    specs = {}
+    for i in range(n):
+        options = {"nthreads": 1, "host": "127.0.0.1", "dashboard": False,
+                   "dashboard_address": None, "silence_logs": quiet,
+                   "memory_limit": (plan.budgets[i] if plan is not None and plan.budgets
+                                    else parse_memory_limit("auto", 1, n, logger=log))}
+        if plan is not None and plan.mixed and i < plan.factorising:
+            options["resources"] = {FACTORISE: 1}
+        specs[i] = {"cls": Nanny, "options": options}
+    # the scheduler's HTTP server (metrics, no dashboard) on a free port, not on 8787
+    scheduler = {"cls": Scheduler, "options": {"host": "127.0.0.1", "dashboard": False,
+                                               "dashboard_address": "127.0.0.1:0"}}
+    return SpecCluster(workers=specs, scheduler=scheduler, silence_logs=quiet)
 
 
 def _run_on(tasks, todo, scheduler, workers, progress, root: Path,
-            scheduler_timeout: float, worker_bytes: int | None = None) -> dict:
-    """Submit every task to the scheduler (or to a local cluster of ``workers`` one-thread
-    processes, each allowed ``worker_bytes`` of memory by Dask's nanny: "auto", the
-    machine's memory over the workers, when None) and wait for all of them."""
-    from dask.distributed import Client, LocalCluster, as_completed
+            scheduler_timeout: float, plan=None, place=None) -> dict:
+    """Submit every task to the scheduler (or to the local cluster of ``workers`` or
+    ``plan``, :func:`_local_cluster`) and wait for all of them. Without ``place`` every
+    task is submitted at once, its dependencies as futures; with it, each once its
+    dependencies are done, asking for the Dask resources ``place(task, results)``."""
+    from dask.distributed import Client, as_completed
 
     cluster = None
     if scheduler:
         client = connect(scheduler, scheduler_timeout)
         threads = None
     else:
-        n = workers or max(1, os.cpu_count() or 1)
         with _sigint_ignored():
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                   memory_limit=worker_bytes or "auto",
-                                   dashboard_address=None, silence_logs=40)
+            cluster = _local_cluster(workers, plan)
         client = Client(cluster)
         threads = 1
     futures: dict = {}
+    waiting = list(tasks)
+
+    def submit_ready(done: dict) -> list:
+        ready = [t for t in waiting if place is None or all(d in done for d in t[3])]
+        for task in ready:
+            key, fn, args, deps = task
+            resources = None
+            if place is not None:
+                resources = place(task, {d: done[d] for d in deps})
+            futures[key] = client.submit(fn, *_resolve(args, deps, futures), threads=threads,
+                                         key=key, pure=False, retries=2,
+                                         resources=resources)
+            waiting.remove(task)
+        return [futures[t[0]] for t in ready]
+
     try:
         _probe_workers(client, root, scheduler or "(local cluster)", scheduler_timeout)
-        for key, fn, args, deps in tasks:
-            futures[key] = client.submit(fn, *_resolve(args, deps, futures), threads=threads,
-                                         key=key, pure=False, retries=2)
+        done: dict = {}
+        running = as_completed(submit_ready(done))
         todo_keys = {t[0] for t in todo}
         with _progress(len(todo), progress) as bar:
             job = bar.add_task("tasks", total=len(todo))
-            for fut in as_completed(list(futures.values())):
-                fut.result()  # re-raise a task's error here
+            for fut in running:
+                done[fut.key] = fut.result()  # re-raise a task's error here
                 if fut.key in todo_keys:
                     bar.advance(job)
+                if waiting:
+                    running.update(submit_ready(done))
         return {k: f.result() for k, f in futures.items()}
     except KeyboardInterrupt:
         with contextlib.suppress(Exception):
@@ -564,9 +648,9 @@ def reproduce(cfg: StudyConfig, root: str | Path, scheduler: str | None = None,
             and math.isfinite(scheduler_timeout)):
         raise InputError(f"scheduler timeout = {scheduler_timeout!r}: must be a number > 0 (s)")
     if scheduler is None:  # an explicit worker count that does not fit, before any work
-        from granular_sound.study.costs import workers_that_fit
+        from granular_sound.study.costs import cluster_plan
 
-        workers_that_fit(cfg, workers)
+        cluster_plan(cfg, workers)
     if scheduler not in (None, "synchronous"):
         connect(scheduler, scheduler_timeout).close()  # answers, before any folder is made
     root = Path(root).absolute()
