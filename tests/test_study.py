@@ -40,6 +40,31 @@ def test_outputs_written(tiny):
     assert "k_L^IR" in report and "Omega_T^IR < Omega_L^IR" in report
 
 
+def test_attenuation_inset_label_sits_above_its_curves(tiny, tmp_path):
+    """Figs. 6 and 7: the inset's label is inside the inset, above every point it shows
+    (as a title above the inset it sat on the main panel's points)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import xarray as xr
+
+    from granular_sound.study import figures as F
+
+    _, root, summary = tiny
+    with xr.open_dataset(root / "analysis.nc") as ds, F.paper_style():
+        for pol, v0 in (("L", summary["v_l0"]), ("T", summary["v_t0"])):
+            fig = F.fig_speed_attenuation(ds, pol, v0, tmp_path / f"f{pol}")
+            fig.canvas.draw()
+            inset = fig.axes[1].child_axes[0]
+            (label,) = inset.texts
+            box = label.get_window_extent()
+            frame = inset.get_window_extent()
+            assert frame.x0 <= box.x0 and box.x1 <= frame.x1 and box.y1 <= frame.y1
+            points = np.concatenate([line.get_xydata() for line in inset.lines])
+            y_top = inset.transData.transform(points)[:, 1].max()
+            assert box.y0 > y_top, (pol, box.y0, y_top)
+
+
 def test_claims_this_n_cannot_resolve_are_not_resolved(tiny):
     """The legend reserves "reproduced" / "not reproduced" for what the data decide: a row
     whose last column says this N or k range cannot resolve the claim is "not resolved"."""

@@ -254,7 +254,12 @@ def fig_speed_attenuation(ds, pol: str, v0: float, stem):
         ax2.legend(loc="upper left")
         inset.set_xscale("log")
         inset.set_yscale("log")
-        inset.set_title("Gamma/Omega^3", fontsize=6)
+        # the label inside the inset, in a band added above its curves: as a title above
+        # the inset it would sit on the main panel's points
+        lo, hi = inset.get_ylim()
+        inset.set_ylim(lo, hi * (hi / lo) ** 0.3)
+        inset.text(0.95, 0.95, "Gamma/Omega^3", transform=inset.transAxes, ha="right",
+                   va="top", fontsize=6)
         inset.tick_params(labelsize=5)
         _save(fig, stem)
         return fig
