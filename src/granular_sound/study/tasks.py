@@ -388,7 +388,10 @@ Crank-Nicolson asks for one unit of it, so only those workers run it."""
 def _placement(costs) -> Callable[[tuple, dict], dict | None]:
     """The Dask resources a task asks for once its dependencies are done (``results``:
     {key: result}): a block that will run by Crank-Nicolson (:func:`block_plan`, with the
-    box of its packing file) asks for FACTORISE; every other task for nothing."""
+    box of its packing file, read once per file) asks for FACTORISE; every other task for
+    nothing."""
+    boxes: dict[str, float] = {}
+
     def place(task: tuple, results: dict) -> dict | None:
         key, fn, args, deps = task
         if fn is not task_simulate:
@@ -398,7 +401,10 @@ def _placement(costs) -> Callable[[tuple, dict], dict | None]:
             return None
         from granular_sound.io.formats import load_configuration
 
-        lx = load_configuration(results[pack_key]).box.lx
+        path = results[pack_key]
+        if path not in boxes:
+            boxes[path] = load_configuration(path).box.lx
+        lx = boxes[path]
         mods = [results[m] for m in mkeys]
         scheme = block_plan(cfg, mods, eps, k_index, lx, costs)[3]
         return {FACTORISE: 1} if scheme == "crank-nicolson" else None
