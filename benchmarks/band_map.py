@@ -13,11 +13,13 @@ exact VAF is the mean of the modes' cos(Omega t) (or their damped forms); a run'
 mean of ``dynamics.schemes.scheme_vaf`` of each mode (the scheme's exact discrete VAF), on
 the records t = p h, over 8 periods of a T wave (21 L periods, v_L / v_T = 2.6), at
 ``spp`` steps per period of Omega. Both are fitted by ``analysis.fitting.fit_vaf`` (Eq. 7
-and the damped harmonic oscillator), the run's pole mapped by ``map_pole``; the columns
+and the damped harmonic oscillator), the run's fit mapped as the analysis maps it
+(``integrator_map.map_fit``: Eq. 7's pole by the closed form, the oscillator refitted with
+the scheme's own VAF of one mode, exact for one mode); the columns
 are |Omega / Omega_exact - 1| and |Gamma / Gamma_exact - 1| of the mapped fit against the
 fit of the exact VAF, for
 
-- ``pole``: the analysis as it is (one pole mapped);
+- ``pole``: the analysis as it is (one fit mapped);
 - ``lines``: every mode's discrete line moved to its continuous frequency by the undamped
   map of the scheme, its width scaled by the map's derivative (what
   ``integrator_map.map_spectrum`` does to a spectrum's frequency axis), then fitted: the
@@ -34,7 +36,7 @@ import argparse
 import numpy as np
 
 from granular_sound.analysis.fitting import fit_vaf
-from granular_sound.analysis.integrator_map import map_pole
+from granular_sound.analysis.integrator_map import map_fit
 from granular_sound.dynamics.schemes import discrete_rates, scheme_vaf
 
 V_RATIO = 2.6  # v_L / v_T: a block runs 8 T periods, 21 periods of its L wave
@@ -92,7 +94,7 @@ def row(width, beta, spp, model, m, seed) -> list[float]:
     run = np.mean([scheme_vaf(h, a, b, p, "crank-nicolson")
                    for a, b in zip(lam, bet, strict=True)], axis=0)
     f = fit_vaf(t, run, model=model)
-    out = list(rel(map_pole(f, h, "crank-nicolson"), ref))
+    out = list(rel(map_fit(f, t, run, h, "crank-nicolson"), ref))
     # every line to its continuous frequency by the undamped map, width by its derivative
     s_lines = []
     for a, b in zip(lam, bet, strict=True):
