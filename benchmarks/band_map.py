@@ -123,6 +123,12 @@ def main() -> None:
     ap.add_argument("--modes", type=int, default=400)
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
+    if min(a.spp) < 4:
+        ap.error(f"--spp {min(a.spp):g}: steps per period must be >= 4")
+    if min(a.width) < 0 or min(a.beta) < 0:
+        ap.error("--width and --beta must be >= 0")
+    if a.modes < 1:
+        ap.error(f"--modes {a.modes}: must be >= 1")
     print(f"model line: {a.modes} modes, fit model {a.model}; relative errors of the mapped "
           "fit against the fit of the exact VAF (Omega / Gamma)")
     print("| width | beta | steps per period | pole (the analysis) | lines | sdirk4 |")

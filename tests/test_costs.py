@@ -440,6 +440,8 @@ def test_estimate_refuses_bad_input_before_any_work(tmp_path, capsys, monkeypatc
         err = capsys.readouterr().err
         assert code == 2 and err.strip().count("\n") == 0 and err.startswith("error: "), \
             (args, err)
+        if "paper" in args:  # refused for its workers, as reproduce would be
+            assert err.startswith("error: workers = 3: ") and "at most 2 fit" in err, err
     assert not (tmp_path / "st").exists()
 
 
