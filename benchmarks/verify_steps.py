@@ -7,8 +7,8 @@ For each eps, wave index and integrator: the block (L and T along x) at the step
 ``study.tasks.block_steps`` gives it, and velocity Verlet at dt ~ 0.00707 (a tenth of the
 older rule's 0.0707) on the same record grid; both analysed (both fit models, the exact
 integrator map). Prints a markdown table of the relative differences of the mapped Omega
-and Gamma and the largest VAF difference (for Crank-Nicolson after the time scaling of its
-main line, ``tests/test_step_accuracy.py``), with both runs' wall times. The fine runs are
+and Gamma and the largest VAF difference (for Crank-Nicolson of its VAF mapped pole by
+pole, ``tests/test_step_accuracy.py``), with both runs' wall times. The fine runs are
 kept in DIR and reused when rerun.
 """
 

@@ -120,23 +120,24 @@ from granular_sound.dynamics.implicit import accurate_timestep, carried_frequenc
 
 
 def test_simulate_with_crank_nicolson_end_to_end(crystal, tmp_path):
-    # the default implicit step on the crystal (60 steps per period of the L mode),
-    # analysed: the mapped dho fit is the exact mode; resume after a stop is bitwise
+    # the default implicit step on the crystal (30 steps per period of the L mode),
+    # analysed: the dho fit of the records mapped pole by pole is the exact mode; resume
+    # after a stop is bitwise
     p, st = crystal
     eps = 0.2
     out = tmp_path / "cn.nc"
     ds = simulate(p, st, eps, [(1, "L", "x"), (1, "T", "x")], t_max=300.0, out=out,
                   fixed_positions=True, progress=False, integrator="crank-nicolson")
     assert ds.attrs["scheme"] == "crank-nicolson"
-    # 60 steps per carried period (shortened by < 1 % to end on t_max); explicit: 0.08
+    # 30 steps per carried period (shortened by < 1 % to end on t_max); explicit: 0.08
     assert ds.attrs["dt"] == pytest.approx(
-        2 * math.pi / (60 * ds.attrs["carried_frequency"]), rel=1e-2)
+        2 * math.pi / (30 * ds.attrs["carried_frequency"]), rel=1e-2)
     assert ds.attrs["dt"] > 0.2
     an, _ = analyze_runs([out], model="dho")
     k = float(an.k.values[0])
     for ip, pol in enumerate(an.pol.values):
         omega, gamma = crystal_mode(np.array([k, 0.0]), str(pol), eps, SPACING)
-        assert str(an.fit_map.values[0, ip, 0]) == "exact"
+        assert str(an.fit_map.values[0, ip, 0]) == "pencil"
         assert float(an.fit_omega.values[0, ip, 0]) == pytest.approx(omega, abs=1e-7)
         assert float(an.fit_gamma.values[0, ip, 0]) == pytest.approx(gamma, abs=1e-7)
     # stopped after 40 steps by an observer, then resumed: the same file bit for bit
@@ -165,8 +166,8 @@ def test_the_default_implicit_step_follows_the_carried_frequency(crystal):
     omega_c = carried_frequency(op, initial_velocities(r0, k, pol, 1.0))
     exact, _ = crystal_mode(k[0], "L", 0.0, SPACING)
     assert omega_c == pytest.approx(exact, rel=1e-9)  # a crystal's wave is one mode
-    assert accurate_timestep(omega_c) == pytest.approx(2 * np.pi / (60 * exact), rel=1e-2)
-    assert accurate_timestep(omega_c) <= 2 * np.pi / (60 * exact)
+    assert accurate_timestep(omega_c) == pytest.approx(2 * np.pi / (30 * exact), rel=1e-2)
+    assert accurate_timestep(omega_c) <= 2 * np.pi / (30 * exact)
 
 
 def test_cli_refuses_an_unknown_integrator(tmp_path, capsys):

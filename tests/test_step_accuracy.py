@@ -1,13 +1,16 @@
 """The steps chosen by accuracy against velocity Verlet at a tenth of the older step.
 
 Each integrator at the study's step of a block (``study.tasks.block_steps``: Verlet at 120
-steps per L period bounded by 0.4 of its stability limit, Crank-Nicolson at 60) is run
-beside Verlet at dt = 0.00707 (a tenth of the older rule's 0.0707) on the same record
-grid; after the analysis' exact integrator map the fitted Omega must agree within 1e-4 and
-Gamma within 1e-3 (relative, both fit models), the VAFs within 5e-3 (Verlet) or, after the
-known time scaling of Crank-Nicolson's main line, 1e-2. The same check on
-N = 65536 (three lowest wave indices and one near k = 0.3, eps in {0, 0.2, 1}) runs under
-the ``validate`` marker.
+steps per L period bounded by 0.4 of its stability limit, Crank-Nicolson at
+``implicit.STEPS_PER_PERIOD``) is run beside Verlet at dt = 0.00707 (a tenth of the older
+rule's 0.0707) on the same record grid; after the analysis' exact integrator map (Verlet:
+the fitted pole; Crank-Nicolson: the VAF, pole by pole) the fitted Omega must agree within
+1e-4 and Gamma within 1e-3 (relative, both fit models), the VAFs within 5e-3. At eps = 0
+the Crank-Nicolson VAF keeps the undamped part of the wave's weight above Omega dt = 2,
+which the scheme carries at compressed frequencies near its Nyquist frequency and the map
+leaves as recorded (docs/PHYSICS.md): there the curves are held to 0.2, the fits to the
+same limits as everywhere. The same check on N = 65536 (three lowest wave indices and one
+near k = 0.3, eps in {0, 0.2, 1}) runs under the ``validate`` marker.
 """
 
 from __future__ import annotations
@@ -50,16 +53,16 @@ def _block_runs(packing, state, eps, k_index, integrator, folder):
 
 
 def _compare(run, ref, integrator):
-    """Largest relative differences of the mapped fits, and of the VAFs. Crank-Nicolson
-    carries a line of frequency Omega on the time axis scaled by
-    f = (2 / (Omega h)) atan(Omega h / 2) (its map is analytic in the pole: Omega and Gamma
-    scale alike), so its VAF is compared with the fine one at t f: the curve's known phase
-    error taken out, which at 60 steps per period reaches ~1e-2 by the end of a run."""
+    """Largest relative differences of the mapped fits, and of the VAFs (Crank-Nicolson's
+    mapped by ``integrator_map.unmap_vaf``, as its fits are)."""
+    from granular_sound.analysis.integrator_map import unmap_vaf
+
     worst = {}
+    how = "pencil" if integrator == "crank-nicolson" else "exact"
     for model in ("paper", "dho"):
         a, _ = analyze_runs([run], model=model)
         b, _ = analyze_runs([ref], model=model)
-        assert (a["fit_map"].values == "exact").all() and (b["fit_map"].values == "exact").all()
+        assert (a["fit_map"].values == how).all() and (b["fit_map"].values == "exact").all()
         for name in ("fit_omega", "fit_gamma"):
             x, y = a[name].values.ravel(), b[name].values.ravel()
             assert np.isfinite(x).all() and np.isfinite(y).all()
@@ -70,14 +73,10 @@ def _compare(run, ref, integrator):
             diff = 0.0
             for pol in a["pol"].values:
                 c = a["vaf"].sel(pol=pol).values.ravel()
-                c_ref = b["vaf"].sel(pol=pol).values.ravel()
-                scale = 1.0
                 if integrator == "crank-nicolson":
-                    x = float(b["fit_omega"].sel(pol=pol).values.ravel()[0]) * h
-                    scale = 2.0 * math.atan(0.5 * x) / x
-                on = t * scale <= t[-1]
-                ref_at = np.interp(t[on] * scale, b["time"].values, c_ref)
-                diff = max(diff, float(np.max(np.abs(c[on] - ref_at))))
+                    c = unmap_vaf(t, c, h)
+                c_ref = b["vaf"].sel(pol=pol).values.ravel()
+                diff = max(diff, float(np.max(np.abs(c - c_ref))))
             worst["vaf"] = diff
     return worst
 
@@ -88,13 +87,12 @@ def _run_dt(path):
     return float(open_run(path).attrs["dt"])
 
 
-def _check(worst, integrator):
-    """Fits: Omega 1e-4, Gamma 1e-3 relative. VAFs: 5e-3 absolute for Verlet; 1e-2 for
-    Crank-Nicolson after the time scaling of its main line (the rest of the band, carried
-    at slightly other scalings, keeps a few 1e-3: docs/PHYSICS.md)."""
+def _check(worst, integrator, eps):
+    """Fits: Omega 1e-4, Gamma 1e-3 relative. VAFs: 5e-3 absolute; 0.2 for Crank-Nicolson
+    at eps = 0 (the module docstring)."""
     for key, value in worst.items():
         if key == "vaf":
-            limit = 5e-3 if integrator == "verlet" else 1e-2
+            limit = 0.2 if integrator == "crank-nicolson" and eps == 0 else 5e-3
         else:
             limit = 1e-4 if "omega" in key else 1e-3
         assert value < limit, (key, value, worst)
@@ -105,7 +103,7 @@ def _check(worst, integrator):
 def test_study_steps_match_fine_verlet(packing1024, tmp_path, integrator, eps):
     p, st = packing1024
     run, ref = _block_runs(p, st, eps, 2, integrator, tmp_path)
-    _check(_compare(run, ref, integrator), integrator)
+    _check(_compare(run, ref, integrator), integrator, eps)
 
 
 @pytest.mark.validate
@@ -119,4 +117,4 @@ def test_study_steps_match_fine_verlet_at_65536_validate(tmp_path, integrator, e
     top = round(0.3 * p.box.lx / (2 * math.pi))
     for k_index in (1, 2, 3, top):
         run, ref = _block_runs(p, st, eps, k_index, integrator, tmp_path)
-        _check(_compare(run, ref, integrator), integrator)
+        _check(_compare(run, ref, integrator), integrator, eps)

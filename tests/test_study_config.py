@@ -90,7 +90,7 @@ def test_auto_integrator_takes_the_implicit_step_only_where_it_pays():
     assert block_steps(cfg, 0.2, 40000.0, 1.0, 1400.0)[2] == "verlet"
     cfg = preset("tiny").to_dict() | {"integrator": "crank-nicolson"}
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 100.0)
-    assert (dt, every, scheme) == (1.66, 1, "crank-nicolson")  # 60 steps per L period
+    assert (dt, every, scheme) == (3.33, 1, "crank-nicolson")  # 30 steps per L period
     # Verlet at the same block: 120 steps per L period (0.833), under 0.4 dt_lim (0.165)
     cfg["integrator"] = "verlet"
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 100.0)

@@ -27,7 +27,9 @@ Pipeline of :func:`analyze_runs` (paper Sec. III):
    FFT grid; fit of the mean VAF on the group's own times (Eq. 7 or the exact DHO,
    :func:`granular_sound.fitting.fit_vaf`), then mapped from the integrator's discrete
    dynamics back to Eq. (1) (:mod:`granular_sound.analysis.integrator_map`: exact for one
-   mode; ``fit_map`` says how, ``fit_omega_raw``/``fit_gamma_raw`` keep the raw fit; off
+   mode; a group of Crank-Nicolson runs at one step is instead fitted on its VAF mapped
+   pole by pole, ``integrator_map.unmap_vaf``, exact for a sum of modes; ``fit_map`` says
+   how, ``fit_omega_raw``/``fit_gamma_raw`` keep the raw fit, ``vaf`` the records; off
    with ``integrator_map=False``), and the spectrum's frequency axis likewise
    (``spectrum_map``); phase speed Omega/k, pi Gamma/Omega, Gamma/Omega^3.
 4. Per (eps, pol): the IR limit k_IR, Omega_IR of Eq. (8) from the ok fits.
@@ -81,7 +83,13 @@ from granular_sound.analysis.fitting import (
     ir_ratio,
     phase_speed,
 )
-from granular_sound.analysis.integrator_map import map_fit, map_pole, map_spectrum, run_scheme
+from granular_sound.analysis.integrator_map import (
+    map_fit,
+    map_pole,
+    map_spectrum,
+    run_scheme,
+    unmap_vaf,
+)
 from granular_sound.dynamics.run_format import RUN_FORMAT
 from granular_sound.errors import GranularSoundWarning, InputError
 from granular_sound.io.atomic import atomic_path, check_output
@@ -461,6 +469,20 @@ def _mapped(res, t_g, c, runs: list[RunRecord], members) -> tuple:
     return map_pole(res, dt, scheme), "pole"
 
 
+def _unmapped_vaf(t_g, c, runs: list[RunRecord], members):
+    """Eq. (1)'s VAF of a group whose members all ran Crank-Nicolson at one step, from its
+    records (``integrator_map.unmap_vaf``), or None (other integrators, mixed steps,
+    records it cannot decompose: the fit is then mapped by ``_mapped``)."""
+    schemes = {run_scheme(runs[r].attrs) for r, _ in members}
+    dts = [float(runs[r].attrs["dt"]) for r, _ in members]
+    if schemes != {"crank-nicolson"} or max(dts) - min(dts) > 1e-12 * max(dts):
+        return None
+    try:
+        return unmap_vaf(t_g, c, dts[0], "crank-nicolson")
+    except InputError:
+        return None
+
+
 def _mapped_spectrum(sp, runs: list[RunRecord], members) -> tuple:
     """(group spectrum with its frequency axis mapped to Eq. (1), how): "axis" when every
     member shares one scheme and step (``integrator_map.map_spectrum``), else unmapped."""
@@ -704,16 +726,14 @@ def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, win
             sp, spectrum_map[key] = _mapped_spectrum(sp, runs, members)
         group_spectra[key] = sp
         sp_d_omega[key], sp_nyquist[key] = sp.d_omega, sp.nyquist
-        res = fit_vaf(
-            t_g,
-            ens.mean,
-            model=model,
-            t_min=t_min,
-            t_max=t_max,
-            envelope_fraction=envelope_fraction,
-        )
+        fit_kw = dict(model=model, t_min=t_min, t_max=t_max,
+                      envelope_fraction=envelope_fraction)
+        res = fit_vaf(t_g, ens.mean, **fit_kw)
         fit_raw["omega"][key], fit_raw["gamma"][key] = res.omega, res.gamma
-        if integrator_map:
+        c_eq1 = _unmapped_vaf(t_g, ens.mean, runs, members) if integrator_map else None
+        if c_eq1 is not None:
+            res, fit_map[key] = fit_vaf(t_g, c_eq1, **fit_kw), "pencil"
+        elif integrator_map:
             res, fit_map[key] = _mapped(res, t_g, ens.mean, runs, members)
         for f in fields:
             fit[f][key] = getattr(res, f)
@@ -785,7 +805,8 @@ def _analyze(paths, out, model, t_min, t_max, envelope_fraction, pad_factor, win
         "fit_gamma_raw": var(d3, fit_raw["gamma"], "fitted Gamma of the records (scheme)", "1/t0"),
         "fit_map": xr.Variable(d3, fit_map.astype(str), attrs={
             "long_name": "how the fit was mapped from the integrator to Eq. (1): exact "
-                         "(refit through the scheme), pole (closed-form pole map) or none"}),
+                         "(refit through the scheme), pole (closed-form pole map), pencil "
+                         "(Crank-Nicolson records mapped pole by pole, then fitted) or none"}),
         "spectrum_map": xr.Variable(d3, spectrum_map.astype(str), attrs={
             "long_name": "how the spectrum's frequency axis was mapped from the integrator "
                          "to Eq. (1): axis (integrator_map.map_spectrum) or none"}),

@@ -20,6 +20,15 @@ Spectra (Eq. 6): the frequency axis is mapped by the undamped form of the same m
 sin(Omega' dt/2) = Omega dt/2, Crank-Nicolson at tan(Omega' dt/2) = Omega dt/2; the power
 is carried with its density, S(Omega) dOmega = S'(Omega') dOmega' (``map_spectrum``). The
 line of an undamped mode lands on Omega exactly; a damped one to O((Gamma dt)^2).
+
+VAFs of Crank-Nicolson runs (``unmap_vaf``): a wave in a disordered packing is a line of
+many modes, and mapping its one fitted pole leaves the error of a spread line, ~0.05
+(Omega dt)^2 in Gamma (BENCHMARKS 4c). The records are instead written as a sum of
+exponentials by the matrix pencil method, C'(t_p) = sum_k b_k z_k^p + r_p (``vaf_poles``),
+every pole z_k is mapped by the scheme's own inverse, and the mapped sum plus the
+residual r is Eq. (1)'s VAF, fitted as it is. Crank-Nicolson keeps each mode's amplitude
+(its eigenvectors are those of Eq. (1)), so a sum of K modes comes back exactly with K
+poles; a line of many modes, to the residual's mapping error.
 """
 
 from __future__ import annotations
@@ -35,7 +44,31 @@ from granular_sound.dynamics.schemes import check_scheme, continuous_rates, sche
 from granular_sound.errors import InputError
 
 __all__ = ["map_fit", "map_pole", "run_scheme", "step_numbers", "frequency_map",
-           "map_spectrum"]
+           "map_spectrum", "vaf_poles", "unmap_vaf", "PENCIL_RANK", "PENCIL_RTOL",
+           "PENCIL_WIDTH", "PENCIL_RESIDUAL", "MAP_BAND", "MAX_GROWTH"]
+
+PENCIL_RANK = 32
+"""Most exponentials ``vaf_poles`` fits to a VAF."""
+PENCIL_RTOL = 1e-6
+"""Singular values of the records' Hankel matrix below this fraction of the largest are
+noise to ``vaf_poles`` (the rank it keeps). Far below it the extra poles fit round-off
+with amplitudes that cancel, and mapping them amplifies the cancellation."""
+PENCIL_RESIDUAL = 0.1
+"""``unmap_vaf`` accepts a decomposition whose residual is at most this fraction of max |c|
+and whose amplitudes sum to at most max |c| / this (larger sums cancel, and their mapping
+error with them); else it halves the rank, and below two poles it refuses (the caller maps
+the fit instead). The residual stays as recorded, so its size bounds what is not mapped."""
+PENCIL_WIDTH = 1024
+"""The largest pencil parameter: columns of the Hankel matrix, minus one (half the records
+below it)."""
+MAX_GROWTH = 1e3
+"""A fitted pole that grows by more than this factor over the records (|z|^(n-1)) fits
+the residual, not a mode (Eq. (1) has none that grows): ``unmap_vaf`` keeps it as
+recorded."""
+MAP_BAND = 0.5
+"""``unmap_vaf`` maps the poles at |arg z| <= MAP_BAND pi per step (Omega' dt <= pi/2,
+Omega dt <= 2); those nearer the step's Nyquist frequency, where the map is steep and a
+fitted pole is not a mode, stay as recorded."""
 
 
 def step_numbers(t: np.ndarray, dt: float, rtol: float = 1e-6) -> np.ndarray:
@@ -185,3 +218,84 @@ def map_spectrum(omega: np.ndarray, power: np.ndarray, dt: float,
     for row in range(flat.shape[0]):
         out[row, valid] = np.interp(w_d[valid], omega, flat[row]) * jac[valid]
     return out.reshape(power.shape)
+
+
+def vaf_poles(c, rank: int = PENCIL_RANK, rtol: float = PENCIL_RTOL,
+              width: int = PENCIL_WIDTH) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The records c [n] (uniform in time) as sum_k b_k z_k^p + r_p, p = 0 .. n-1, by the
+    matrix pencil method (Hua & Sarkar 1990): the SVD of the Hankel matrix
+    H[i, j] = c[i + j] [(n - L) x (L + 1)], L = min(``width``, n // 2), keeps the K <=
+    ``rank`` singular vectors above ``rtol`` times the largest; the z_k are the eigenvalues
+    of V0^+ V1 (V without its last / first row), the b_k the least-squares amplitudes over
+    all n records. Returns (z [K], b [K], r [n]) (complex; r = c - the sum)."""
+    c = np.asarray(c)
+    n = c.shape[-1]
+    if c.ndim != 1 or n < 8:
+        raise InputError(f"records: c must be one series of >= 8 values, got shape {c.shape}")
+    if isinstance(rank, bool) or not isinstance(rank, int | np.integer) or rank < 1:
+        raise InputError(f"rank = {rank!r}: must be an integer >= 1")
+    if not (math.isfinite(rtol) and 0.0 <= rtol < 1.0):
+        raise InputError(f"rtol = {rtol!r}: must be a number in [0, 1)")
+    if isinstance(width, bool) or not isinstance(width, int | np.integer) or width < 2:
+        raise InputError(f"width = {width!r}: must be an integer >= 2")
+    if not np.all(np.isfinite(c)):
+        raise InputError("records: c holds a value that is not finite")
+    y = c.astype(np.complex128)
+    if not np.any(y):
+        return np.zeros(0, complex), np.zeros(0, complex), y
+    w = min(int(width), n // 2)
+    hank = np.lib.stride_tricks.sliding_window_view(y, w + 1)
+    _, sv, vh = np.linalg.svd(hank, full_matrices=False)
+    k = int(min(rank, w - 1, np.count_nonzero(sv > rtol * sv[0])))
+    v = vh[:k].conj().T
+    z = np.linalg.eigvals(np.linalg.pinv(v[:-1]) @ v[1:])
+    basis = np.power.outer(z, np.arange(n)).T  # [n, K]: z_k^p
+    b = np.linalg.lstsq(basis, y, rcond=None)[0]
+    return z, b, y - basis @ b
+
+
+def unmap_vaf(t, c, dt: float, scheme: str = "crank-nicolson", *,
+              rank: int = PENCIL_RANK, rtol: float = PENCIL_RTOL,
+              width: int = PENCIL_WIDTH) -> np.ndarray:
+    """Eq. (1)'s VAF [n] at the record times t [n] (uniform from t = 0, on the step grid
+    of a run of step ``dt``; records every ``e`` steps) from the run's VAF c [n] (see the
+    module): C = c + sum_k b_k (exp(s_k t) - z_k^p) over the poles of ``vaf_poles`` with
+    |arg z_k| <= MAP_BAND pi e that do not grow (``MAX_GROWTH``), mapped per step by the
+    inverse Cayley transform s = (2/dt) (z^(1/e) - 1) / (z^(1/e) + 1). Real for real
+    records. Crank-Nicolson only: velocity Verlet carries each mode with amplitudes off by O(dt^2) and a transient root,
+    which a pole map does not restore (its fits are mapped by ``map_fit``). The rank is
+    halved until the decomposition passes ``PENCIL_RESIDUAL``; InputError if none does."""
+    check_scheme(scheme)
+    if scheme != "crank-nicolson":
+        raise InputError(f"integrator {scheme!r}: unmap_vaf maps Crank-Nicolson records "
+                         "only (map Verlet's fits with map_fit)")
+    t = np.asarray(t, dtype=np.float64)
+    c = np.asarray(c)
+    if t.ndim != 1 or c.shape != t.shape or t.size < 8:
+        raise InputError(f"records: t [n >= 8] and c [n], got t {t.shape}, c {c.shape}")
+    p = step_numbers(t, dt)
+    every = int(p[1] - p[0])
+    if p[0] != 0 or every < 1 or np.any(np.diff(p) != every):
+        raise InputError("records: unmap_vaf needs uniform record times from t = 0")
+    scale = float(np.max(np.abs(c)))
+    if scale == 0.0:
+        return np.zeros_like(c)
+    k = rank
+    while True:
+        z, b, r = vaf_poles(c, k, rtol, width)
+        if (np.max(np.abs(r)) <= PENCIL_RESIDUAL * scale
+                and np.sum(np.abs(b)) <= scale / PENCIL_RESIDUAL):
+            break
+        if k <= 2:
+            raise InputError("records: no sum of exponentials fits this VAF to "
+                             f"{PENCIL_RESIDUAL:g} of its size (map its fit instead)")
+        k = max(2, min(k, z.size) // 2)
+    step_z = z ** (1.0 / every)  # principal root: |arg| <= pi / every
+    with np.errstate(over="ignore"):
+        grows = np.abs(z) ** (t.size - 1) > MAX_GROWTH
+    mapped = (np.abs(np.angle(step_z)) <= MAP_BAND * np.pi) & ~grows
+    s = (2.0 / dt) * (step_z[mapped] - 1.0) / (step_z[mapped] + 1.0)
+    q = np.arange(t.size)
+    out = c.astype(np.complex128) + (np.exp(np.outer(t, s))
+                                     - np.power.outer(z[mapped], q).T) @ b[mapped]
+    return out if np.iscomplexobj(c) else out.real

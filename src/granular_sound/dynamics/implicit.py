@@ -53,12 +53,12 @@ if TYPE_CHECKING:
 __all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "carried_frequency", "accurate_timestep",
            "accurate_sample_every", "choose_integrator", "factor_bytes_estimate"]
 
-STEPS_PER_PERIOD = 60
+STEPS_PER_PERIOD = 30
 """Default accuracy target: steps per period of the highest frequency a block carries. The
-raw frequency error of one mode is then (Omega dt)^2 / 12 = 9e-4 relative, which the
-analysis maps back exactly (``analysis.integrator_map``); what is left, from the spread of
-the band around Omega, is below 1e-4 in Omega and 1e-3 in Gamma
-(tests/test_step_accuracy.py)."""
+raw frequency error of one mode is then (Omega dt)^2 / 12 = 3.7e-3 relative; the analysis
+maps the records back to Eq. (1) pole by pole (``analysis.integrator_map.unmap_vaf``),
+exactly for a sum of modes, and what is left of a disordered packing's line is below 1e-4
+in Omega and 1e-3 in Gamma (tests/test_step_accuracy.py, BENCHMARKS.md)."""
 
 
 def carried_frequency(op: ContactOperator, v0: np.ndarray) -> float:
