@@ -29,6 +29,17 @@ def exact_vaf(t, lam, beta):
     return np.real((sp * np.exp(sp * t) - sm * np.exp(sm * t)) / (sp - sm))
 
 
+def _records(dt, lam, beta, w, steps):
+    """A Crank-Nicolson run's VAF of the weighted modes (each exact, ``scheme_vaf``)."""
+    return sum(wi * scheme_vaf(dt, li, bi, steps, CN)
+               for li, bi, wi in zip(lam, beta, w, strict=True))
+
+
+def _eq1(t, lam, beta, w):
+    """Eq. (1)'s VAF of the same modes."""
+    return sum(wi * exact_vaf(t, li, bi) for li, bi, wi in zip(lam, beta, w, strict=True))
+
+
 def _line(n_modes, omega0, width, gamma, seed=0):
     """(lam [n], beta [n], weights [n]) of a line of modes: Gaussian in frequency."""
     rng = np.random.default_rng(seed)
@@ -56,8 +67,8 @@ def test_a_sum_of_modes_comes_back_exactly_and_records_every_second_step():
     dt, every = 0.7, 2
     steps = np.arange(0, 1200, every)
     t = steps * dt
-    rec = sum(wi * scheme_vaf(dt, li, bi, steps, CN) for li, bi, wi in zip(lam, beta, w))
-    want = sum(wi * exact_vaf(t, li, bi) for li, bi, wi in zip(lam, beta, w))
+    rec = _records(dt, lam, beta, w, steps)
+    want = _eq1(t, lam, beta, w)
     z, b, r = vaf_poles(rec)
     assert z.size == 12 and np.max(np.abs(r)) < 1e-10  # two poles per mode, nothing left
     np.testing.assert_allclose(unmap_vaf(t, rec, dt), want, rtol=0, atol=1e-9)
@@ -72,8 +83,8 @@ def test_a_line_of_many_modes_fits_as_eq1_does(spp):
     dt = 2 * math.pi / (spp * 0.3)
     steps = np.arange(int(8 * spp * 0.3 / 0.004 / (2 * math.pi) * 2))
     t = steps * dt
-    rec = sum(wi * scheme_vaf(dt, li, bi, steps, CN) for li, bi, wi in zip(lam, beta, w))
-    want = sum(wi * exact_vaf(t, li, bi) for li, bi, wi in zip(lam, beta, w))
+    rec = _records(dt, lam, beta, w, steps)
+    want = _eq1(t, lam, beta, w)
     ref = fit_vaf(t, want, model="dho")
     got = fit_vaf(t, unmap_vaf(t, rec, dt), model="dho")
     one_pole = map_fit(fit_vaf(t, rec, model="dho"), t, rec, dt, CN)

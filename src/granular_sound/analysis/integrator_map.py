@@ -259,12 +259,13 @@ def unmap_vaf(t, c, dt: float, scheme: str = "crank-nicolson", *,
               width: int = PENCIL_WIDTH) -> np.ndarray:
     """Eq. (1)'s VAF [n] at the record times t [n] (uniform from t = 0, on the step grid
     of a run of step ``dt``; records every ``e`` steps) from the run's VAF c [n] (see the
-    module): C = c + sum_k b_k (exp(s_k t) - z_k^p) over the poles of ``vaf_poles`` with
-    |arg z_k| <= MAP_BAND pi e that do not grow (``MAX_GROWTH``), mapped per step by the
-    inverse Cayley transform s = (2/dt) (z^(1/e) - 1) / (z^(1/e) + 1). Real for real
-    records. Crank-Nicolson only: velocity Verlet carries each mode with amplitudes off by O(dt^2) and a transient root,
-    which a pole map does not restore (its fits are mapped by ``map_fit``). The rank is
-    halved until the decomposition passes ``PENCIL_RESIDUAL``; InputError if none does."""
+    module): C = c + sum_k b_k (exp(s_k t) - z_k^p) over the poles z_k of ``vaf_poles``
+    whose per-step root w_k = z_k^(1/e) has |arg w_k| <= MAP_BAND pi and that do not grow
+    (``MAX_GROWTH``), mapped by the inverse Cayley transform s = (2/dt) (w - 1) / (w + 1).
+    Real for real records. Crank-Nicolson only: velocity Verlet carries each mode with
+    amplitudes off by O(dt^2) and a transient root, which a pole map does not restore (its
+    fits are mapped by ``map_fit``). The rank is halved until the decomposition passes
+    ``PENCIL_RESIDUAL``; InputError if none does."""
     check_scheme(scheme)
     if scheme != "crank-nicolson":
         raise InputError(f"integrator {scheme!r}: unmap_vaf maps Crank-Nicolson records "
