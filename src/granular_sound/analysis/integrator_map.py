@@ -264,8 +264,11 @@ def unmap_vaf(t, c, dt: float, scheme: str = "crank-nicolson", *,
     (``MAX_GROWTH``), mapped by the inverse Cayley transform s = (2/dt) (w - 1) / (w + 1).
     Real for real records. Crank-Nicolson only: velocity Verlet carries each mode with
     amplitudes off by O(dt^2) and a transient root, which a pole map does not restore (its
-    fits are mapped by ``map_fit``). The rank is halved until the decomposition passes
-    ``PENCIL_RESIDUAL``; InputError if none does."""
+    fits are mapped by ``map_fit``), and its map of a pole is not analytic in the pole: a
+    fitted pole standing for a spread line of modes would map with the wrong width
+    (0.37 (Omega dt)^2 of Gamma, ``dynamics.simulation.VERLET_GAMMA_ERROR``), whereas
+    Crank-Nicolson's Cayley map moves every mode of a cluster alike. The rank is halved
+    until the decomposition passes ``PENCIL_RESIDUAL``; InputError if none does."""
     check_scheme(scheme)
     if scheme != "crank-nicolson":
         raise InputError(f"integrator {scheme!r}: unmap_vaf maps Crank-Nicolson records "

@@ -121,27 +121,32 @@ def continuous_rates(h, omega_d, gamma_d, scheme: str = "verlet"):
     return omega, gamma
 
 
-def scheme_vaf(h: float, lam: float, beta: float, steps, scheme: str = "verlet") -> np.ndarray:
-    """The scheme's normalised VAF v_p / v_0 of one mode at the step numbers ``steps``.
-
-    Starts as the runs do: x_0 = 0, v_0 = 1 (for Verlet vp_0 = 1, a_0 = -beta, so
-    w_{-1/2} = 1 + beta h / 2). Exact (eigendecompositions; no stepping), so it costs the
-    same at any p.
-    """
+def scheme_modes(h: float, lam: float, beta: float,
+                 scheme: str = "verlet") -> tuple[np.ndarray, np.ndarray]:
+    """(mu, coef) with the scheme's VAF of one mode v_p / v_0 = sum_j coef_j mu_j^p (p >= 1;
+    complex [2] for Crank-Nicolson, [3] for Verlet, its transient root included). Started
+    as the runs are: x_0 = 0, v_0 = 1 (for Verlet vp_0 = 1, a_0 = -beta, so
+    w_{-1/2} = 1 + beta h / 2). Eq. (1)'s own VAF is sum over s_+- of
+    +-s exp(s t) / (s_+ - s_-): Crank-Nicolson keeps those amplitudes, Verlet's differ by
+    O(h^2). InputError for a critically damped mode (Crank-Nicolson's two terms merge)."""
     check_scheme(scheme)
-    steps = np.asarray(steps)
     if scheme == "crank-nicolson":
         s = _generator_poles(lam, beta)
         if abs(s[0] - s[1]) < 1e-12 * max(1.0, abs(s[0])):
             raise InputError(f"lambda = {lam}, beta = {beta}: a critically damped mode")
-        mu = (1 + 0.5 * h * s) / (1 - 0.5 * h * s)
-        p = steps.astype(np.int64)
-        return np.real((s[0] * mu[0] ** p - s[1] * mu[1] ** p) / (s[0] - s[1]))
+        return (1 + 0.5 * h * s) / (1 - 0.5 * h * s), np.array([s[0], -s[1]]) / (s[0] - s[1])
     m = one_step_matrix(h, lam, beta)
     mu, vec = np.linalg.eig(m)
     s0 = np.array([0.0, 1.0, 1.0 + 0.5 * h * beta])
     ev = np.array([-0.5 * h * lam, -0.5 * h * beta, 1.0])
-    coef = (ev @ vec) * np.linalg.solve(vec, s0.astype(complex))
-    # integer powers: mu_3 = 0 (beta = 0) gives 0^0 = 1, 0^p = 0
-    powers = np.power.outer(mu, steps.astype(np.int64))
+    return mu, (ev @ vec) * np.linalg.solve(vec, s0.astype(complex))
+
+
+def scheme_vaf(h: float, lam: float, beta: float, steps, scheme: str = "verlet") -> np.ndarray:
+    """The scheme's normalised VAF v_p / v_0 of one mode at the step numbers ``steps``
+    (``scheme_modes``). Exact (eigendecompositions; no stepping), so it costs the same at
+    any p."""
+    mu, coef = scheme_modes(h, lam, beta, scheme)
+    # integer powers: Verlet's mu_3 = 0 (beta = 0) gives 0^0 = 1, 0^p = 0
+    powers = np.power.outer(mu, np.asarray(steps).astype(np.int64))
     return np.real(coef @ powers)
