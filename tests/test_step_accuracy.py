@@ -5,10 +5,11 @@ steps per L period bounded by 0.4 of its stability limit, Crank-Nicolson at
 ``implicit.STEPS_PER_PERIOD``) is run beside Verlet at dt = 0.00707 (a tenth of the older
 rule's 0.0707) on the same record grid; after the analysis' exact integrator map (Verlet:
 the fitted pole; Crank-Nicolson: the VAF, pole by pole) the fitted Omega must agree within
-1e-4 and Gamma within 1e-3 (relative, both fit models), the VAFs within 5e-3. At eps = 0
+1e-4 and Gamma within 1e-3 (relative, both fit models), the VAFs within 5e-3 over the
+fit window (the reference's, paper model). At eps = 0
 the Crank-Nicolson VAF keeps the undamped part of the wave's weight above Omega dt = 2,
 which the scheme carries at compressed frequencies near its Nyquist frequency and the map
-leaves as recorded (docs/PHYSICS.md): there the curves are held to 0.2, the fits to the
+leaves as recorded (docs/PHYSICS.md): there the curves are held to 5e-2, the fits to the
 same limits as everywhere. The same check on N = 65536 (three lowest wave indices and one
 near k = 0.3, eps in {0, 0.2, 1}) runs under the ``validate`` marker.
 """
@@ -53,8 +54,8 @@ def _block_runs(packing, state, eps, k_index, integrator, folder):
 
 
 def _compare(run, ref, integrator):
-    """Largest relative differences of the mapped fits, and of the VAFs (Crank-Nicolson's
-    mapped by ``integrator_map.unmap_vaf``, as its fits are)."""
+    """Largest relative differences of the mapped fits, and of the VAFs over the fit window
+    (Crank-Nicolson's mapped by ``integrator_map.unmap_vaf``, as its fits are)."""
     from granular_sound.analysis.integrator_map import unmap_vaf
 
     worst = {}
@@ -76,7 +77,10 @@ def _compare(run, ref, integrator):
                 if integrator == "crank-nicolson":
                     c = unmap_vaf(t, c, h)
                 c_ref = b["vaf"].sel(pol=pol).values.ravel()
-                diff = max(diff, float(np.max(np.abs(c - c_ref))))
+                lo = float(b["fit_t_min"].sel(pol=pol).values.ravel()[0])
+                hi = float(b["fit_t_max"].sel(pol=pol).values.ravel()[0])
+                window = (t >= lo - 1e-9) & (t <= hi + 1e-9)
+                diff = max(diff, float(np.max(np.abs(c - c_ref)[window])))
             worst["vaf"] = diff
     return worst
 
@@ -88,11 +92,11 @@ def _run_dt(path):
 
 
 def _check(worst, integrator, eps):
-    """Fits: Omega 1e-4, Gamma 1e-3 relative. VAFs: 5e-3 absolute; 0.2 for Crank-Nicolson
+    """Fits: Omega 1e-4, Gamma 1e-3 relative. VAFs: 5e-3 absolute; 5e-2 for Crank-Nicolson
     at eps = 0 (the module docstring)."""
     for key, value in worst.items():
         if key == "vaf":
-            limit = 0.2 if integrator == "crank-nicolson" and eps == 0 else 5e-3
+            limit = 5e-2 if integrator == "crank-nicolson" and eps == 0 else 5e-3
         else:
             limit = 1e-4 if "omega" in key else 1e-3
         assert value < limit, (key, value, worst)
