@@ -2,10 +2,11 @@
 
     python benchmarks/band_map.py [--spp 60 40 30 20 15] [--width 0.005 0.01 0.02]
 
-The analysis maps a fitted pole (Omega', Gamma') of a run back to Eq. (1) by the exact map
-of one mode (``analysis.integrator_map.map_pole``). A wave in a disordered packing is a
-line of many modes spread around Omega, each carried exactly by the scheme, so what is
-left after the map is the error of mapping one fitted pole of a spread line. This script
+The analysis maps a run back to Eq. (1) by the exact map of one mode
+(``analysis.integrator_map``). A wave in a disordered packing is a line of many modes
+spread around Omega, each carried exactly by the scheme, so mapping one fitted pole leaves
+the error of a spread line, and mapping the records pole by pole what the pencil's poles do
+not resolve. This script
 measures it on a model line, without a packing: M modes at frequencies Omega = 1 + w tan(.)
 / 2 (a Lorentzian of half-width w/2, cut at |Omega - 1| < 0.5), equal weights, either
 undamped (a line broadened by scattering, eps = 0) or each with beta = 0.03 (damped). The
@@ -19,7 +20,11 @@ the scheme's own VAF of one mode, exact for one mode); the columns
 are |Omega / Omega_exact - 1| and |Gamma / Gamma_exact - 1| of the mapped fit against the
 fit of the exact VAF, for
 
-- ``pole``: the analysis as it is (one fit mapped);
+- ``pencil``: the analysis as it is for Crank-Nicolson runs (``integrator_map.unmap_vaf``:
+  the records written as a sum of exponentials by the matrix pencil method, every pole
+  mapped back, then fitted);
+- ``pole``: one fit mapped (the analysis of Verlet runs, and of Crank-Nicolson records the
+  pencil cannot decompose);
 - ``lines``: every mode's discrete line moved to its continuous frequency by the undamped
   map of the scheme, its width scaled by the map's derivative (what
   ``integrator_map.map_spectrum`` does to a spectrum's frequency axis), then fitted: the
@@ -36,7 +41,7 @@ import argparse
 import numpy as np
 
 from granular_sound.analysis.fitting import fit_vaf
-from granular_sound.analysis.integrator_map import map_fit
+from granular_sound.analysis.integrator_map import map_fit, unmap_vaf
 from granular_sound.dynamics.schemes import discrete_rates, scheme_vaf
 
 V_RATIO = 2.6  # v_L / v_T: a block runs 8 T periods, 21 periods of its L wave
@@ -93,8 +98,9 @@ def row(width, beta, spp, model, m, seed) -> list[float]:
     ref = fit_vaf(t, exact_vaf(t, lam, bet), model=model)
     run = np.mean([scheme_vaf(h, a, b, p, "crank-nicolson")
                    for a, b in zip(lam, bet, strict=True)], axis=0)
+    out = list(rel(fit_vaf(t, unmap_vaf(t, run, h), model=model), ref))
     f = fit_vaf(t, run, model=model)
-    out = list(rel(map_fit(f, t, run, h, "crank-nicolson"), ref))
+    out += list(rel(map_fit(f, t, run, h, "crank-nicolson"), ref))
     # every line to its continuous frequency by the undamped map, width by its derivative
     s_lines = []
     for a, b in zip(lam, bet, strict=True):
@@ -131,14 +137,14 @@ def main() -> None:
         ap.error(f"--modes {a.modes}: must be >= 1")
     print(f"model line: {a.modes} modes, fit model {a.model}; relative errors of the mapped "
           "fit against the fit of the exact VAF (Omega / Gamma)")
-    print("| width | beta | steps per period | pole (the analysis) | lines | sdirk4 |")
-    print("|---|---|---|---|---|---|")
+    print("| width | beta | steps per period | pencil (the analysis) | pole | lines | sdirk4 |")
+    print("|---|---|---|---|---|---|---|")
     for width in a.width:
         for beta in a.beta:
             for spp in a.spp:
                 e = row(width, beta, spp, a.model, a.modes, a.seed)
-                print(f"| {width:g} | {beta:g} | {spp:g} | {e[0]:.1e} / {e[1]:.1e} | "
-                      f"{e[2]:.1e} / {e[3]:.1e} | {e[4]:.1e} / {e[5]:.1e} |", flush=True)
+                cells = " | ".join(f"{e[i]:.1e} / {e[i + 1]:.1e}" for i in range(0, 8, 2))
+                print(f"| {width:g} | {beta:g} | {spp:g} | {cells} |", flush=True)
 
 
 if __name__ == "__main__":
