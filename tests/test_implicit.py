@@ -188,3 +188,98 @@ def test_both_solvers_give_the_same_run(packing256):
     np.testing.assert_allclose(ra, rb, rtol=1e-9, atol=1e-12 * np.abs(ra).max())
     with pytest.raises(InputError, match="solver 'mkl'"):
         CrankNicolson(op, p.positions[op.active], 0.3, 1.5, a.k, solver="mkl")
+
+
+# ---------------------------------------------------- failures: refused first, or stopped
+from granular_sound.dynamics import implicit  # noqa: E402
+from granular_sound.errors import ComputationError, IntegrationDiverged  # noqa: E402
+from granular_sound.resources import available_memory  # noqa: E402
+
+CN_RUN = dict(t_max=300.0, fixed_positions=True, progress=False, integrator="crank-nicolson")
+CN_MODES = [(1, "L", "x"), (1, "T", "x")]
+
+
+def test_a_factorisation_that_would_not_fit_is_refused_before_any_work(crystal, tmp_path,
+                                                                       monkeypatch):
+    # memory for the run but not for the factor of S (estimated first): refused in one
+    # line that names the factorisation; a file already at the output is left as it was
+    p, st = crystal
+    op = build_operator(p, st)
+    need = implicit.factor_bytes_estimate(op.n)
+    monkeypatch.setenv("GRANULAR_SOUND_MEMORY", str(need // 2))
+    assert available_memory()[0] == need // 2
+    out = tmp_path / "cn.nc"
+    out.write_bytes(b"an earlier run")
+
+    def no_factor(*args, **kw):
+        raise AssertionError("factorised before the memory check")
+
+    monkeypatch.setattr(implicit, "_Cholmod", no_factor)
+    monkeypatch.setattr(implicit, "_SuperLU", no_factor)
+    with pytest.raises(InputError, match=r"the sparse factorisation of the implicit step for "
+                       rf"{op.n} active disks needs about .* GRANULAR_SOUND_MEMORY is") as e:
+        simulate(p, st, 0.2, CN_MODES, out=out, overwrite=True, **CN_RUN)
+    assert "\n" not in str(e.value)
+    assert out.read_bytes() == b"an earlier run"
+    assert not out.with_name(out.name + ".ckpt").exists()
+    # the same run by Verlet (no factor) fits in that memory
+    ds = simulate(p, st, 0.2, CN_MODES, t_max=20.0, fixed_positions=True, progress=False,
+                  out=tmp_path / "vv.nc")
+    assert ds.attrs["scheme"] == "verlet"
+
+
+def test_a_failed_factorisation_stops_with_a_clear_error(crystal, tmp_path, monkeypatch):
+    p, st = crystal
+
+    class Refuses:
+        def __init__(self, s):
+            raise RuntimeError("CHOLMOD: matrix not positive definite")
+
+    monkeypatch.setattr(implicit, "_Cholmod", Refuses)
+    monkeypatch.setattr(implicit, "_SuperLU", Refuses)
+    out = tmp_path / "cn.nc"
+    with pytest.raises(ComputationError, match=r"the factorisation of S = I \+ h B/2 \+ h\^2 "
+                       r"D/4 failed \(dt = .*\): CHOLMOD: matrix not positive definite"):
+        simulate(p, st, 0.2, CN_MODES, out=out, **CN_RUN)
+    assert not out.exists()
+
+
+def test_a_failed_solve_stops_the_run_and_keeps_the_last_checkpoint(crystal, tmp_path,
+                                                                   monkeypatch):
+    # the solver returns NaN from its 25th solve (step 25) on: the chunk of steps 21-30
+    # records them, the run stops with the error, and the checkpoint of step 20 stays;
+    # resumed with a working solver, the run is the uninterrupted one bit for bit
+    p, st = crystal
+    clean = simulate(p, st, 0.2, CN_MODES, out=tmp_path / "clean.nc", **CN_RUN)
+    assert clean.attrs["n_steps"] > 40
+    calls = {"n": 0}
+    solvers = {}
+    for name in ("_Cholmod", "_SuperLU"):
+        cls = getattr(implicit, name)
+        solvers[name] = cls.solve_into
+
+        def failing(self, b, x, real=cls.solve_into):
+            calls["n"] += 1
+            real(self, b, x)
+            if calls["n"] >= 25:
+                x[...] = np.nan
+
+        monkeypatch.setattr(cls, "solve_into", failing)
+    out = tmp_path / "cn.nc"
+    ckpt = out.with_name(out.name + ".ckpt")
+    with pytest.raises(IntegrationDiverged, match=r"the implicit solve gave non-finite "
+                       r"velocities by step 30 .*the last checkpoint is kept"):
+        simulate(p, st, 0.2, CN_MODES, out=out, chunk_steps=10, checkpoint_interval=0.0,
+                 **CN_RUN)
+    assert ckpt.exists()
+    resumed = {"n": 0}
+    for name, real in solvers.items():
+        def counting(self, b, x, real=real):
+            resumed["n"] += 1
+            real(self, b, x)
+
+        monkeypatch.setattr(getattr(implicit, name), "solve_into", counting)
+    done = simulate(p, st, 0.2, CN_MODES, out=out, resume=True, **CN_RUN)
+    assert resumed["n"] == clean.attrs["n_steps"] - 20  # from the checkpoint of step 20
+    for name in ("u_l_real", "u_t_real", "kinetic_energy", "dissipated_energy"):
+        np.testing.assert_array_equal(done[name].values, clean[name].values)
