@@ -10,7 +10,7 @@ import time
 import pytest
 
 from granular_sound.cli.main import main
-from granular_sound.dynamics.implicit import choose_integrator
+from granular_sound.dynamics.implicit import IMPLICIT_MIN_EPS, choose_integrator
 from granular_sound.errors import InputError
 from granular_sound.study import costs as costs_mod
 from granular_sound.study.config import StudyConfig, box_length, preset
@@ -310,8 +310,15 @@ def test_choose_integrator_takes_whichever_path_the_model_makes_cheaper():
                              nb=4, eps=0.2, sample_every=1) == "crank-nicolson"
     # without a model: the fixed constants (at 2^18 the factorisation = 9000 explicit steps,
     # an implicit step 50): 9000 + 50 x 200 < 20000 < 9000 + 50 x 230
-    assert choose_integrator(2**18, 20_000, 200) == "crank-nicolson"
-    assert choose_integrator(2**18, 20_000, 230) == "verlet"
+    assert choose_integrator(2**18, 20_000, 200, eps=0.2) == "crank-nicolson"
+    assert choose_integrator(2**18, 20_000, 230, eps=0.2) == "verlet"
+    # below IMPLICIT_MIN_EPS (the undamped weight CN cannot map) Verlet at any cost
+    free = hand_model(cn_step=1e-12, cn_factor=0.0)
+    assert IMPLICIT_MIN_EPS > 0
+    for eps in (0.0, 0.5 * IMPLICIT_MIN_EPS):
+        assert choose_integrator(2**18, 10**7, 10, free, eps=eps) == "verlet"
+        assert choose_integrator(2**18, 10**7, 10, eps=eps) == "verlet"
+    assert choose_integrator(2**18, 10**7, 10, free, eps=IMPLICIT_MIN_EPS) == "crank-nicolson"
 
 
 def test_block_steps_follows_the_model():
@@ -500,7 +507,9 @@ def test_study_measures_once_stores_and_reuses_its_model(tmp_path, monkeypatch, 
     assert len(calls) == 1 and calls[0] == {"nb": 4}
     stored = root / COSTS_NAME
     assert CostModel.load(stored) == cheap_cn
-    assert set(_schemes(root, cfg).values()) == {"crank-nicolson"}  # as the model says
+    # as the model says, where eps allows it (eps 0: Verlet, ``IMPLICIT_MIN_EPS``)
+    assert _schemes(root, cfg) == {(0.0, 1): "verlet", (0.0, 2): "verlet",
+                                   (0.5, 1): "crank-nicolson", (0.5, 2): "crank-nicolson"}
     # resume after a lost run: the stored model, not a new measurement, decides
     before = stored.read_text()
     run_path(root, 0, 0.5, 2).unlink()

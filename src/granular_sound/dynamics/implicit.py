@@ -50,8 +50,9 @@ from granular_sound.operators.products import apply_d
 if TYPE_CHECKING:
     import scipy.sparse as sp
 
-__all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "carried_frequency", "accurate_timestep",
-           "accurate_sample_every", "choose_integrator", "factor_bytes_estimate"]
+__all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "IMPLICIT_MIN_EPS", "carried_frequency",
+           "accurate_timestep", "accurate_sample_every", "choose_integrator",
+           "factor_bytes_estimate"]
 
 STEPS_PER_PERIOD = 30
 """Default accuracy target: steps per period of the highest frequency a block carries. The
@@ -87,6 +88,19 @@ def accurate_sample_every(dt: float, omega: float) -> int:
     return max(1, int(np.floor(np.pi / (4.0 * omega * dt) + 1e-9)))
 
 
+IMPLICIT_MIN_EPS = 0.02
+"""The automatic choice (``choose_integrator``) takes Crank-Nicolson only at eps >= this.
+A standing wave puts part of its weight on modes far above its own frequency; those with
+Omega dt > 2 the scheme carries at frequencies compressed towards its Nyquist frequency
+pi / dt, too many and too close to resolve as poles, so ``analysis.integrator_map.unmap_vaf``
+leaves them as recorded. Undamped they never decay, and at eps = 0 they bias the fitted
+Gamma, the more the lower Omega_L (more of the weight lies above 2 / dt = STEPS_PER_PERIOD
+Omega_L / pi): at N = 65536, eps = 0, n = 2 (k = 0.052) Gamma is off by 1.2e-3 and the VAF
+by 7.8e-3 against fine Verlet (BENCHMARKS.md 4c), outside the goals. Damping removes that
+weight at a rate ~ eps Omega^2 / 2; from eps = 0.02 on every check is within them
+(``benchmarks/verify_steps.py``). Below it the study takes Verlet, whose errors at low k
+are O((Omega dt)^2) of its small, stability-bound step."""
+
 # The fallback cost model of choose_integrator (no measured model given), from `python
 # benchmarks/bench_implicit.py --sizes 14 16 18 --blocks 1 4` (2 vCPU Xeon, CHOLMOD): an
 # implicit step costs 25-50 explicit ones of the same block, the factorisation 1500 (2^14)
@@ -106,7 +120,10 @@ def choose_integrator(n: int, n_explicit: int, n_implicit: int, costs=None, *, n
     ``sample_every`` steps; None: the fixed model above (an implicit step costs
     IMPLICIT_STEP_COST explicit steps, the factorisation FACTOR_COST_2E18 (n / 2^18)^0.8).
     Deterministic: a function of the nominal size ``n``, the step counts and the model's
-    numbers alone, so every sample of a study given one model chooses alike."""
+    numbers alone, so every sample of a study given one model chooses alike. Below
+    ``IMPLICIT_MIN_EPS`` it is "verlet" at any cost."""
+    if eps < IMPLICIT_MIN_EPS:
+        return "verlet"
     if costs is not None:
         explicit = costs.explicit_seconds(n, nb, eps, int(n_explicit),
                                           int(n_explicit) // max(1, int(sample_every)))
