@@ -9,7 +9,8 @@ older rule's 0.0707) on the same record grid; both analysed (both fit models, th
 integrator map). Prints a markdown table of the relative differences of the mapped Omega
 and Gamma and the largest VAF difference (for Crank-Nicolson of its VAF mapped pole by
 pole, ``tests/test_step_accuracy.py``), with both runs' wall times. The fine runs are
-kept in DIR and reused when rerun.
+kept in DIR and reused when rerun. ``--cn-steps-per-period S`` runs Crank-Nicolson at S
+steps per L period instead of the study's rule (the fine run then on that grid).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from test_step_accuracy import FINE_DT, V_L, V_T, _compare  # noqa: E402
 
+from granular_sound.dynamics.implicit import accurate_timestep  # noqa: E402
 from granular_sound.dynamics.simulation import simulate  # noqa: E402
 from granular_sound.dynamics.waves import Mode  # noqa: E402
 from granular_sound.io.loading import load_packing  # noqa: E402
@@ -39,7 +41,12 @@ def main() -> None:
     ap.add_argument("--integrator", nargs="+", default=["verlet", "crank-nicolson"],
                     choices=["verlet", "crank-nicolson"])
     ap.add_argument("--out", type=Path, required=True, help="folder for the run files")
+    ap.add_argument("--cn-steps-per-period", type=float, default=None,
+                    help="Crank-Nicolson's steps per L period instead of the study's "
+                    "implicit.STEPS_PER_PERIOD (>= 4)")
     a = ap.parse_args()
+    if a.cn_steps_per_period is not None and not a.cn_steps_per_period >= 4:
+        ap.error(f"--cn-steps-per-period {a.cn_steps_per_period!r}: must be a number >= 4")
     a.out.mkdir(parents=True, exist_ok=True)
     p, st = load_packing(a.packing, allow_relax=False)
     print(f"N = {p.n}, L = {p.box.lx:.4g}")
@@ -55,7 +62,10 @@ def main() -> None:
                 t_max = min(max(cfg["periods"] * 2 * math.pi / (V_T * k), cfg["t_min"]),
                             cfg["t_cap"])
                 sample_dt = min(2 * math.pi / (V_L * k) / cfg["samples_per_period"], 1.0)
-                dt, every, _ = block_steps(cfg, eps, t_max, sample_dt, p.box.lx / (V_L * n))
+                period_l = p.box.lx / (V_L * n)
+                dt, every, _ = block_steps(cfg, eps, t_max, sample_dt, period_l)
+                if integrator == "crank-nicolson" and a.cn_steps_per_period:
+                    dt = accurate_timestep(2 * math.pi / period_l, a.cn_steps_per_period)
                 interval = dt * every
                 t_max = math.floor(t_max / interval) * interval
                 modes = [Mode(n, pol, "x") for pol in ("L", "T")]
