@@ -10,7 +10,7 @@ import time
 import pytest
 
 from granular_sound.cli.main import main
-from granular_sound.dynamics.implicit import IMPLICIT_MIN_EPS, choose_integrator
+from granular_sound.dynamics.implicit import choose_integrator
 from granular_sound.errors import InputError
 from granular_sound.study import costs as costs_mod
 from granular_sound.study.config import StudyConfig, box_length, preset
@@ -312,13 +312,45 @@ def test_choose_integrator_takes_whichever_path_the_model_makes_cheaper():
     # an implicit step 50): 9000 + 50 x 200 < 20000 < 9000 + 50 x 230
     assert choose_integrator(2**18, 20_000, 200, eps=0.2) == "crank-nicolson"
     assert choose_integrator(2**18, 20_000, 230, eps=0.2) == "verlet"
-    # below IMPLICIT_MIN_EPS (the undamped weight CN cannot map) Verlet at any cost
+
+
+def test_implicit_steps_per_period_makes_the_unmapped_weight_decay():
+    from granular_sound.dynamics.implicit import (
+        MIN_DECAY,
+        STEPS_PER_PERIOD,
+        implicit_steps_per_period,
+    )
+
+    # strong damping or a short period: the accuracy floor
+    assert implicit_steps_per_period(1.0, 0.1) == STEPS_PER_PERIOD
+    # weak damping of a long wave: X = eps s^2 Omega_L / pi = MIN_DECAY exactly
+    for eps, omega in ((0.02, 0.0404), (0.2, 0.0101), (0.05, 0.003)):
+        s = implicit_steps_per_period(eps, omega)
+        assert s > STEPS_PER_PERIOD
+        assert eps * s**2 * omega / math.pi == pytest.approx(MIN_DECAY, rel=1e-12)
+    # the measured miss (N = 65536, eps 0.02, k index 2: X = 0.31 at its step) gets 62
+    assert implicit_steps_per_period(0.02, 0.0404) == pytest.approx(62.4, abs=0.1)
+    assert implicit_steps_per_period(0.0, 0.5) == math.inf  # undamped: never
+    with pytest.raises(InputError, match="eps = -0.1"):
+        implicit_steps_per_period(-0.1, 0.5)
+    with pytest.raises(InputError, match="frequency 0"):
+        implicit_steps_per_period(0.2, 0.0)
+
+
+def test_block_steps_takes_the_decay_rule_and_verlet_at_eps_0():
     free = hand_model(cn_step=1e-12, cn_factor=0.0)
-    assert IMPLICIT_MIN_EPS > 0
-    for eps in (0.0, 0.5 * IMPLICIT_MIN_EPS):
-        assert choose_integrator(2**18, 10**7, 10, free, eps=eps) == "verlet"
-        assert choose_integrator(2**18, 10**7, 10, eps=eps) == "verlet"
-    assert choose_integrator(2**18, 10**7, 10, free, eps=IMPLICIT_MIN_EPS) == "crank-nicolson"
+    cfg = preset("medium").to_dict() | {"integrator": "auto"}
+    period_l = 2 * math.pi / 0.0101  # k index 1 of N = 2^18
+    t_max = 8 * 2 * math.pi / (0.305 * 0.0101 / 0.78)
+    # eps 1: 30 steps per period; eps 0.2: 40 (X = 1); eps 0: Verlet whatever it costs
+    assert block_steps(cfg, 1.0, t_max, 1.0, period_l, free) == (20.7, 1, "crank-nicolson")
+    dt, every, scheme = block_steps(cfg, 0.2, t_max, 1.0, period_l, free)
+    assert scheme == "crank-nicolson" and dt == pytest.approx(period_l / 39.4, rel=1e-2)
+    assert dt <= period_l / 39.4  # rounded down to 3 digits
+    assert block_steps(cfg, 0.0, t_max, 1.0, period_l, free)[2] == "verlet"
+    # asked for by name at eps = 0, it runs at STEPS_PER_PERIOD
+    named = cfg | {"integrator": "crank-nicolson"}
+    assert block_steps(named, 0.0, t_max, 1.0, period_l) == (20.7, 1, "crank-nicolson")
 
 
 def test_block_steps_follows_the_model():
@@ -507,7 +539,7 @@ def test_study_measures_once_stores_and_reuses_its_model(tmp_path, monkeypatch, 
     assert len(calls) == 1 and calls[0] == {"nb": 4}
     stored = root / COSTS_NAME
     assert CostModel.load(stored) == cheap_cn
-    # as the model says, where eps allows it (eps 0: Verlet, ``IMPLICIT_MIN_EPS``)
+    # as the model says, where eps allows it (eps 0: Verlet, ``implicit.MIN_DECAY``)
     assert _schemes(root, cfg) == {(0.0, 1): "verlet", (0.0, 2): "verlet",
                                    (0.5, 1): "crank-nicolson", (0.5, 2): "crank-nicolson"}
     # resume after a lost run: the stored model, not a new measurement, decides

@@ -11,8 +11,8 @@ the Crank-Nicolson VAF keeps the undamped part of the wave's weight above Omega 
 which the scheme carries at compressed frequencies near its Nyquist frequency and the map
 leaves as recorded (docs/PHYSICS.md): there the curves are held to 5e-2, the fits to the
 same limits as everywhere. The same check on N = 65536 (three lowest wave indices and one
-near k = 0.3, eps in {0, 0.2, 1}; Crank-Nicolson only where the study takes it, eps >=
-``implicit.IMPLICIT_MIN_EPS``) runs under the ``validate`` marker.
+near k = 0.3, eps in {0, 0.2, 1}; Crank-Nicolson only where the study may take it, eps >
+0: ``implicit.MIN_DECAY``) runs under the ``validate`` marker.
 """
 
 from __future__ import annotations
@@ -115,13 +115,12 @@ def test_study_steps_match_fine_verlet(packing1024, tmp_path, integrator, eps):
 @pytest.mark.parametrize("integrator", ["verlet", "crank-nicolson"])
 @pytest.mark.parametrize("eps", [0.0, 0.2, 1.0])
 def test_study_steps_match_fine_verlet_at_65536_validate(tmp_path, integrator, eps):
-    from granular_sound.dynamics.implicit import IMPLICIT_MIN_EPS
     from granular_sound.jamming.packing import analyse, make_packing
 
-    if integrator == "crank-nicolson" and eps < IMPLICIT_MIN_EPS:
+    if integrator == "crank-nicolson" and eps == 0:
         # at eps = 0, n = 2 Crank-Nicolson misses the Gamma goal (1.2e-3): the study
-        # takes Verlet there (``implicit.IMPLICIT_MIN_EPS``, BENCHMARKS.md 4c)
-        pytest.skip("below IMPLICIT_MIN_EPS the study's path is Verlet")
+        # takes Verlet there (``implicit.MIN_DECAY``, BENCHMARKS.md 4c)
+        pytest.skip("at eps = 0 the study's path is Verlet")
 
     p = make_packing(65536, seed=0)
     st = analyse(p)

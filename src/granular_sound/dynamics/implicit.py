@@ -50,9 +50,9 @@ from granular_sound.operators.products import apply_d
 if TYPE_CHECKING:
     import scipy.sparse as sp
 
-__all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "IMPLICIT_MIN_EPS", "carried_frequency",
+__all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "MIN_DECAY", "carried_frequency",
            "accurate_timestep", "accurate_sample_every", "choose_integrator",
-           "factor_bytes_estimate"]
+           "factor_bytes_estimate", "implicit_steps_per_period"]
 
 STEPS_PER_PERIOD = 30
 """Default accuracy target: steps per period of the highest frequency a block carries. The
@@ -88,18 +88,37 @@ def accurate_sample_every(dt: float, omega: float) -> int:
     return max(1, int(np.floor(np.pi / (4.0 * omega * dt) + 1e-9)))
 
 
-IMPLICIT_MIN_EPS = 0.02
-"""The automatic choice (``choose_integrator``) takes Crank-Nicolson only at eps >= this.
-A standing wave puts part of its weight on modes far above its own frequency; those with
-Omega dt > 2 the scheme carries at frequencies compressed towards its Nyquist frequency
-pi / dt, too many and too close to resolve as poles, so ``analysis.integrator_map.unmap_vaf``
-leaves them as recorded. Undamped they never decay, and at eps = 0 they bias the fitted
-Gamma, the more the lower Omega_L (more of the weight lies above 2 / dt = STEPS_PER_PERIOD
-Omega_L / pi): at N = 65536, eps = 0, n = 2 (k = 0.052) Gamma is off by 1.2e-3 and the VAF
-by 7.8e-3 against fine Verlet (BENCHMARKS.md 4c), outside the goals. Damping removes that
-weight at a rate ~ eps Omega^2 / 2; from eps = 0.02 on every check is within them
-(``benchmarks/verify_steps.py``). Below it the study takes Verlet, whose errors at low k
-are O((Omega dt)^2) of its small, stability-bound step."""
+MIN_DECAY = 1.0
+"""The least decay, over one period of the block's L mode, of the weight that
+Crank-Nicolson cannot map. A standing wave puts part of its weight on modes far above its
+own frequency; those with Omega h > 2 the scheme carries at frequencies compressed towards
+its Nyquist frequency pi / h, too many and too close to resolve as poles, so
+``analysis.integrator_map.unmap_vaf`` leaves them as recorded, where they bias the fitted
+Gamma unless they have died out. They lie above Omega_k = 2 / h = s Omega_L / pi (s steps
+per L period) and decay at least at Gamma(Omega_k) = eps Omega_k^2 / 2 (B ~ eps D on the
+normal part), so over one L period P = 2 pi / Omega_L by the exponent
+X = Gamma(Omega_k) P = eps s^2 Omega_L / pi. Measured against fine Verlet
+(``benchmarks/verify_steps.py``, BENCHMARKS.md 4c): every block with X >= 0.71 meets the fit
+goals (N = 4096 and 65536, eps 0.02-1), every one with X <= 0.69 misses them (eps 0.02 at
+N = 65536, k index 2, 30 steps per period, X = 0.31: Gamma off by 4.9e-3); at eps = 0
+nothing decays and the bias grows as Omega_L falls (N = 65536, k index 2: 1.2e-3).
+``implicit_steps_per_period`` asks X >= 1."""
+
+
+def implicit_steps_per_period(eps: float, omega: float, steps: float = STEPS_PER_PERIOD,
+                              decay: float = MIN_DECAY) -> float:
+    """Crank-Nicolson's steps per period of ``omega`` (the block's L frequency, 1/t0) at
+    damping ``eps``: ``steps``, or more where the weight the map cannot restore would not
+    decay by e^-decay within one period, s = sqrt(pi decay / (eps omega)) (``MIN_DECAY``);
+    infinite at eps = 0, where it never decays (the study takes Verlet there)."""
+    if not (np.isfinite(omega) and omega > 0):
+        raise InputError(f"frequency {omega!r}: must be a finite number > 0")
+    if not (np.isfinite(eps) and eps >= 0):
+        raise InputError(f"eps = {eps!r}: must be a finite number >= 0")
+    if eps == 0:
+        return float("inf")
+    return max(float(steps), float(np.sqrt(np.pi * decay / (eps * omega))))
+
 
 # The fallback cost model of choose_integrator (no measured model given), from `python
 # benchmarks/bench_implicit.py --sizes 14 16 18 --blocks 1 4` (2 vCPU Xeon, CHOLMOD): an
@@ -120,10 +139,7 @@ def choose_integrator(n: int, n_explicit: int, n_implicit: int, costs=None, *, n
     ``sample_every`` steps; None: the fixed model above (an implicit step costs
     IMPLICIT_STEP_COST explicit steps, the factorisation FACTOR_COST_2E18 (n / 2^18)^0.8).
     Deterministic: a function of the nominal size ``n``, the step counts and the model's
-    numbers alone, so every sample of a study given one model chooses alike. Below
-    ``IMPLICIT_MIN_EPS`` it is "verlet" at any cost."""
-    if eps < IMPLICIT_MIN_EPS:
-        return "verlet"
+    numbers alone, so every sample of a study given one model chooses alike."""
     if costs is not None:
         explicit = costs.explicit_seconds(n, nb, eps, int(n_explicit),
                                           int(n_explicit) // max(1, int(sample_every)))

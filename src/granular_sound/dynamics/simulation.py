@@ -95,6 +95,7 @@ from granular_sound.dynamics.implicit import (
     accurate_timestep,
     carried_frequency,
     factor_bytes_estimate,
+    implicit_steps_per_period,
 )
 from granular_sound.dynamics.run_format import CHECKPOINT_FORMAT, RUN_FORMAT, RUN_FORMAT_VERSION
 from granular_sound.dynamics.schemes import check_scheme, one_step_matrix
@@ -794,7 +795,9 @@ def simulate(
     omega_c = carried_frequency(op, initial_velocities(r0, k, pol_vec, 1.0))
     if implicit:
         if dt is None:
-            dt = accurate_timestep(omega_c, steps_per_period or STEPS_PER_PERIOD)
+            spp = steps_per_period or implicit_steps_per_period(eps, omega_c)
+            # eps = 0: the rule asks for no Crank-Nicolson step; asked for, it runs at 30
+            dt = accurate_timestep(omega_c, spp if math.isfinite(spp) else STEPS_PER_PERIOD)
         if sample_every is None:
             sample_every = accurate_sample_every(float(dt), omega_c)
         check_memory(factor_bytes_estimate(op.n), f"the sparse factorisation of the implicit "

@@ -184,9 +184,10 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
     ``VERLET_STEPS_PER_PERIOD`` steps per period bounded by 0.4 of its stability limit at the
     bounds lambda_max(D) <= LAMBDA_BOUND, lambda_max(B) <= eps LAMBDA_BOUND
     (``dynamics.simulation.accurate_verlet_timestep``), recording every ``sample_dt``;
-    Crank-Nicolson's ``implicit.STEPS_PER_PERIOD`` steps per period, unbounded (A-stable),
-    recording every step (Nyquist at STEPS_PER_PERIOD / 2 times Omega_L: the block's whole
-    spectrum). ``cfg["dt"]`` > 0
+    Crank-Nicolson's ``implicit.implicit_steps_per_period`` (at least STEPS_PER_PERIOD, more
+    at weak damping; none at eps = 0, where "auto" takes Verlet), unbounded (A-stable),
+    recording every step (Nyquist at STEPS_PER_PERIOD / 2 times Omega_L or above: the
+    block's whole spectrum). ``cfg["dt"]`` > 0
     fixes Verlet's step; ``cfg["nonlinear"]`` takes Verlet always. ``cfg["integrator"] =
     "auto"`` takes the cheaper by
     ``dynamics.implicit.choose_integrator`` with the cost model ``costs`` (the study's
@@ -197,6 +198,7 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
         STEPS_PER_PERIOD,
         accurate_timestep,
         choose_integrator,
+        implicit_steps_per_period,
     )
     from granular_sound.dynamics.simulation import accurate_verlet_timestep, stability_limit
 
@@ -207,14 +209,17 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
         dt = accurate_verlet_timestep(stability_limit(LAMBDA_BOUND, eps * LAMBDA_BOUND),
                                       omega_l, cfg.get("steps_per_period", 120.0))
     every = max(1, int(round(sample_dt / dt)))
-    dt_cn = accurate_timestep(omega_l, STEPS_PER_PERIOD)
+    spp = implicit_steps_per_period(eps, omega_l)
+    # eps = 0: no Crank-Nicolson step is accurate enough (implicit.MIN_DECAY); asked for
+    # explicitly, it runs at STEPS_PER_PERIOD
+    dt_cn = accurate_timestep(omega_l, spp if math.isfinite(spp) else STEPS_PER_PERIOD)
     choice = cfg.get("integrator", "verlet")
     if cfg.get("nonlinear"):  # the full contact law: explicit steps only
         choice = "verlet"
     if choice == "auto":
-        choice = choose_integrator(cfg["n"], math.ceil(t_max / dt), math.ceil(t_max / dt_cn),
-                                   costs, nb=len(cfg["pols"]) * len(cfg["dirs"]), eps=eps,
-                                   sample_every=every)
+        choice = "verlet" if not math.isfinite(spp) else choose_integrator(
+            cfg["n"], math.ceil(t_max / dt), math.ceil(t_max / dt_cn), costs,
+            nb=len(cfg["pols"]) * len(cfg["dirs"]), eps=eps, sample_every=every)
     if choice == "crank-nicolson":
         return dt_cn, 1, choice
     return dt, every, choice
