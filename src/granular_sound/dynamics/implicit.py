@@ -98,7 +98,7 @@ Gamma unless they have died out. They lie above Omega_k = 2 / h = s Omega_L / pi
 per L period) and decay at least at Gamma(Omega_k) = eps Omega_k^2 / 2 (B ~ eps D on the
 normal part), so over one L period P = 2 pi / Omega_L by the exponent
 X = Gamma(Omega_k) P = eps s^2 Omega_L / pi. Measured against fine Verlet
-(``benchmarks/verify_steps.py``, BENCHMARKS.md 4c): every block with X >= 0.71 meets the fit
+(``benchmarks/verify_steps.py``, BENCHMARKS.md 4c): every block with X >= 0.77 meets the fit
 goals (N = 4096 and 65536, eps 0.02-1), every one with X <= 0.69 misses them (eps 0.02 at
 N = 65536, k index 2, 30 steps per period, X = 0.31: Gamma off by 4.9e-3); at eps = 0
 nothing decays and the bias grows as Omega_L falls (N = 65536, k index 2: 1.2e-3).
