@@ -283,3 +283,23 @@ def test_a_failed_solve_stops_the_run_and_keeps_the_last_checkpoint(crystal, tmp
     assert resumed["n"] == clean.attrs["n_steps"] - 20  # from the checkpoint of step 20
     for name in ("u_l_real", "u_t_real", "kinetic_energy", "dissipated_energy"):
         np.testing.assert_array_equal(done[name].values, clean[name].values)
+
+
+def test_a_weakly_damped_run_takes_the_decay_rule(crystal, tmp_path):
+    # eps = 0.002 on the crystal's k index 1: X = eps s^2 Omega / pi = 1 asks for more than
+    # STEPS_PER_PERIOD; the run takes and records that rule; eps = 0 takes 30
+    from granular_sound.dynamics.implicit import STEPS_PER_PERIOD, implicit_steps_per_period
+
+    p, st = crystal
+    ds = simulate(p, st, 0.002, [(1, "L", "x")], t_max=50.0, fixed_positions=True,
+                  progress=False, integrator="crank-nicolson", out=tmp_path / "a.nc")
+    omega = float(ds.attrs["carried_frequency"])
+    s = implicit_steps_per_period(0.002, omega)
+    assert s > 1.5 * STEPS_PER_PERIOD
+    # (the step is shortened by a few per cent at most to end on t_max)
+    assert 0.97 < ds.attrs["dt"] / (2 * math.pi / (s * omega)) <= 1
+    assert ds.attrs["dt_rule"].startswith(f"accuracy: {s:.3g} steps per period")
+    ds0 = simulate(p, st, 0.0, [(1, "L", "x")], t_max=50.0, fixed_positions=True,
+                   progress=False, integrator="crank-nicolson", out=tmp_path / "b.nc")
+    assert 0.97 < ds0.attrs["dt"] / (2 * math.pi / (30 * omega)) <= 1
+    assert ds0.attrs["dt_rule"].startswith("accuracy: 30 steps per period")

@@ -52,7 +52,8 @@ if TYPE_CHECKING:
 
 __all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "MIN_DECAY", "carried_frequency",
            "accurate_timestep", "accurate_sample_every", "choose_integrator",
-           "factor_bytes_estimate", "implicit_steps_per_period"]
+           "factor_bytes_estimate", "implicit_steps_per_period", "implicit_timestep",
+           "run_steps_per_period"]
 
 STEPS_PER_PERIOD = 30
 """Default accuracy target: steps per period of the highest frequency a block carries. The
@@ -118,6 +119,22 @@ def implicit_steps_per_period(eps: float, omega: float, steps: float = STEPS_PER
     if eps == 0:
         return float("inf")
     return max(float(steps), float(np.sqrt(np.pi * decay / (eps * omega))))
+
+
+def run_steps_per_period(eps: float, omega: float, steps_per_period: float | None = None
+                         ) -> float:
+    """The steps per period of ``omega`` (the run's L frequency, 1/t0) a Crank-Nicolson run
+    at damping ``eps`` takes: ``steps_per_period`` if given, else
+    ``implicit_steps_per_period``; at eps = 0, where that rule allows no step,
+    STEPS_PER_PERIOD (a run asked for there, with the bias ``MIN_DECAY`` describes)."""
+    s = steps_per_period or implicit_steps_per_period(eps, omega)
+    return float(s) if np.isfinite(s) else float(STEPS_PER_PERIOD)
+
+
+def implicit_timestep(eps: float, omega: float, steps_per_period: float | None = None
+                      ) -> float:
+    """``accurate_timestep`` at ``run_steps_per_period`` (t0)."""
+    return accurate_timestep(omega, run_steps_per_period(eps, omega, steps_per_period))
 
 
 # The fallback cost model of choose_integrator (no measured model given), from `python

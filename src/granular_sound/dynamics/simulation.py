@@ -89,13 +89,13 @@ from granular_sound.dynamics import kernels
 from granular_sound.dynamics.backends import StepState, get_backend
 from granular_sound.dynamics.driver import RunBuffers, _Threads, drive
 from granular_sound.dynamics.implicit import (
-    STEPS_PER_PERIOD,
     CrankNicolson,
     accurate_sample_every,
     accurate_timestep,
     carried_frequency,
     factor_bytes_estimate,
-    implicit_steps_per_period,
+    implicit_timestep,
+    run_steps_per_period,
 )
 from granular_sound.dynamics.run_format import CHECKPOINT_FORMAT, RUN_FORMAT, RUN_FORMAT_VERSION
 from granular_sound.dynamics.schemes import check_scheme, one_step_matrix
@@ -795,9 +795,7 @@ def simulate(
     omega_c = carried_frequency(op, initial_velocities(r0, k, pol_vec, 1.0))
     if implicit:
         if dt is None:
-            spp = steps_per_period or implicit_steps_per_period(eps, omega_c)
-            # eps = 0: the rule asks for no Crank-Nicolson step; asked for, it runs at 30
-            dt = accurate_timestep(omega_c, spp if math.isfinite(spp) else STEPS_PER_PERIOD)
+            dt = implicit_timestep(eps, omega_c, steps_per_period)
         if sample_every is None:
             sample_every = accurate_sample_every(float(dt), omega_c)
         check_memory(factor_bytes_estimate(op.n), f"the sparse factorisation of the implicit "
@@ -845,7 +843,8 @@ def simulate(
         integ = Integrator(op, r0, eps, dt, k, fixed_positions, be)
     nb = len(modes)
     meta = packing.metadata
-    spp_default = steps_per_period or (STEPS_PER_PERIOD if implicit else VERLET_STEPS_PER_PERIOD)
+    spp_default = (run_steps_per_period(eps, omega_c, steps_per_period) if implicit
+                   else steps_per_period or VERLET_STEPS_PER_PERIOD)
     ctx = {
         "modes": modes, "k": k, "box": packing.box, "sample_every": sample_every, "dt": dt,
         "n_steps": n_steps, "t_max": float(t_max), "eps": float(eps),
@@ -857,7 +856,7 @@ def simulate(
         "fingerprint": fingerprint, "scheme": integrator, "integrator": description,
         "positions_all": packing.positions, "diameters": packing.diameters,
         "omega_c": omega_c,
-        "dt_rule": (f"accuracy: {spp_default:g} steps per period of the carried frequency"
+        "dt_rule": (f"accuracy: {spp_default:.3g} steps per period of the carried frequency"
                     + ("" if implicit else f", <= {STABILITY_FRACTION:g} dt_limit")
                     if fit_dt else "given"),
     }

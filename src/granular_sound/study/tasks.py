@@ -195,10 +195,9 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
     of N, the step counts and the model's numbers, so every sample of the block chooses
     alike and their records share one time grid."""
     from granular_sound.dynamics.implicit import (
-        STEPS_PER_PERIOD,
-        accurate_timestep,
         choose_integrator,
         implicit_steps_per_period,
+        implicit_timestep,
     )
     from granular_sound.dynamics.simulation import accurate_verlet_timestep, stability_limit
 
@@ -209,15 +208,15 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
         dt = accurate_verlet_timestep(stability_limit(LAMBDA_BOUND, eps * LAMBDA_BOUND),
                                       omega_l, cfg.get("steps_per_period", 120.0))
     every = max(1, int(round(sample_dt / dt)))
-    spp = implicit_steps_per_period(eps, omega_l)
     # eps = 0: no Crank-Nicolson step is accurate enough (implicit.MIN_DECAY); asked for
-    # explicitly, it runs at STEPS_PER_PERIOD
-    dt_cn = accurate_timestep(omega_l, spp if math.isfinite(spp) else STEPS_PER_PERIOD)
+    # by name, it runs at STEPS_PER_PERIOD
+    accurate = math.isfinite(implicit_steps_per_period(eps, omega_l))
+    dt_cn = implicit_timestep(eps, omega_l)
     choice = cfg.get("integrator", "verlet")
     if cfg.get("nonlinear"):  # the full contact law: explicit steps only
         choice = "verlet"
     if choice == "auto":
-        choice = "verlet" if not math.isfinite(spp) else choose_integrator(
+        choice = "verlet" if not accurate else choose_integrator(
             cfg["n"], math.ceil(t_max / dt), math.ceil(t_max / dt_cn), costs,
             nb=len(cfg["pols"]) * len(cfg["dirs"]), eps=eps, sample_every=every)
     if choice == "crank-nicolson":
