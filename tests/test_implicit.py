@@ -303,3 +303,21 @@ def test_a_weakly_damped_run_takes_the_decay_rule(crystal, tmp_path):
                    progress=False, integrator="crank-nicolson", out=tmp_path / "b.nc")
     assert 0.97 < ds0.attrs["dt"] / (2 * math.pi / (30 * omega)) <= 1
     assert ds0.attrs["dt_rule"].startswith("accuracy: 30 steps per period")
+
+
+@pytest.mark.parametrize("bad", [0, 2.5, float("nan")])
+def test_steps_per_period_below_four_is_refused_before_any_work(crystal, tmp_path, bad,
+                                                                monkeypatch):
+    # 0 is not "the default": it is refused like any other number below 4, before the
+    # operator is built, and a file at the output is left as it was
+    from granular_sound.dynamics import simulation
+
+    p, st = crystal
+    out = tmp_path / "cn.nc"
+    out.write_bytes(b"an earlier run")
+    monkeypatch.setattr(simulation, "build_operator",
+                        lambda *a, **k: pytest.fail("worked before the check"))
+    with pytest.raises(InputError, match="steps_per_period"):
+        simulate(p, st, 0.2, CN_MODES, out=out, overwrite=True, steps_per_period=bad,
+                 **CN_RUN)
+    assert out.read_bytes() == b"an earlier run"

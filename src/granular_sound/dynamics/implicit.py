@@ -52,8 +52,7 @@ if TYPE_CHECKING:
 
 __all__ = ["CrankNicolson", "STEPS_PER_PERIOD", "MIN_DECAY", "carried_frequency",
            "accurate_timestep", "accurate_sample_every", "choose_integrator",
-           "factor_bytes_estimate", "implicit_steps_per_period", "implicit_timestep",
-           "run_steps_per_period"]
+           "factor_bytes_estimate", "implicit_steps_per_period", "run_steps_per_period"]
 
 STEPS_PER_PERIOD = 30
 """Default accuracy target: steps per period of the highest frequency a block carries. The
@@ -106,11 +105,10 @@ nothing decays and the bias grows as Omega_L falls (N = 65536, k index 2: 1.2e-3
 ``implicit_steps_per_period`` asks X >= 1."""
 
 
-def implicit_steps_per_period(eps: float, omega: float, steps: float = STEPS_PER_PERIOD,
-                              decay: float = MIN_DECAY) -> float:
+def implicit_steps_per_period(eps: float, omega: float) -> float:
     """Crank-Nicolson's steps per period of ``omega`` (the block's L frequency, 1/t0) at
-    damping ``eps``: ``steps``, or more where the weight the map cannot restore would not
-    decay by e^-decay within one period, s = sqrt(pi decay / (eps omega)) (``MIN_DECAY``);
+    damping ``eps``: STEPS_PER_PERIOD, or more where the weight the map cannot restore would
+    not decay by e^-MIN_DECAY within one period, s = sqrt(pi MIN_DECAY / (eps omega));
     infinite at eps = 0, where it never decays (the study takes Verlet there)."""
     if not (np.isfinite(omega) and omega > 0):
         raise InputError(f"frequency {omega!r}: must be a finite number > 0")
@@ -118,7 +116,7 @@ def implicit_steps_per_period(eps: float, omega: float, steps: float = STEPS_PER
         raise InputError(f"eps = {eps!r}: must be a finite number >= 0")
     if eps == 0:
         return float("inf")
-    return max(float(steps), float(np.sqrt(np.pi * decay / (eps * omega))))
+    return max(float(STEPS_PER_PERIOD), float(np.sqrt(np.pi * MIN_DECAY / (eps * omega))))
 
 
 def run_steps_per_period(eps: float, omega: float, steps_per_period: float | None = None
@@ -126,15 +124,10 @@ def run_steps_per_period(eps: float, omega: float, steps_per_period: float | Non
     """The steps per period of ``omega`` (the run's L frequency, 1/t0) a Crank-Nicolson run
     at damping ``eps`` takes: ``steps_per_period`` if given, else
     ``implicit_steps_per_period``; at eps = 0, where that rule allows no step,
-    STEPS_PER_PERIOD (a run asked for there, with the bias ``MIN_DECAY`` describes)."""
+    STEPS_PER_PERIOD (a run asked for there, with the bias ``MIN_DECAY`` describes). The
+    step is ``accurate_timestep(omega, run_steps_per_period(...))``."""
     s = steps_per_period or implicit_steps_per_period(eps, omega)
     return float(s) if np.isfinite(s) else float(STEPS_PER_PERIOD)
-
-
-def implicit_timestep(eps: float, omega: float, steps_per_period: float | None = None
-                      ) -> float:
-    """``accurate_timestep`` at ``run_steps_per_period`` (t0)."""
-    return accurate_timestep(omega, run_steps_per_period(eps, omega, steps_per_period))
 
 
 # The fallback cost model of choose_integrator (no measured model given), from `python

@@ -94,7 +94,6 @@ from granular_sound.dynamics.implicit import (
     accurate_timestep,
     carried_frequency,
     factor_bytes_estimate,
-    implicit_timestep,
     run_steps_per_period,
 )
 from granular_sound.dynamics.run_format import CHECKPOINT_FORMAT, RUN_FORMAT, RUN_FORMAT_VERSION
@@ -771,6 +770,8 @@ def simulate(
     check_scheme(integrator)
     implicit = integrator == "crank-nicolson"
     validate_run_parameters(eps, t_max, dt, sample_every, amplitude, snapshot_times)
+    if steps_per_period is not None and not _finite("steps_per_period", steps_per_period) >= 4:
+        raise InputError(f"steps_per_period = {steps_per_period!r}: must be a number >= 4")
     be = get_backend(backend)
     modes = as_modes(modes)
     for m in modes:
@@ -794,8 +795,9 @@ def simulate(
     r0 = packing.positions[op.active]
     omega_c = carried_frequency(op, initial_velocities(r0, k, pol_vec, 1.0))
     if implicit:
+        spp = run_steps_per_period(eps, omega_c, steps_per_period)
         if dt is None:
-            dt = implicit_timestep(eps, omega_c, steps_per_period)
+            dt = accurate_timestep(omega_c, spp)
         if sample_every is None:
             sample_every = accurate_sample_every(float(dt), omega_c)
         check_memory(factor_bytes_estimate(op.n), f"the sparse factorisation of the implicit "
@@ -843,8 +845,7 @@ def simulate(
         integ = Integrator(op, r0, eps, dt, k, fixed_positions, be)
     nb = len(modes)
     meta = packing.metadata
-    spp_default = (run_steps_per_period(eps, omega_c, steps_per_period) if implicit
-                   else steps_per_period or VERLET_STEPS_PER_PERIOD)
+    spp_default = spp if implicit else steps_per_period or VERLET_STEPS_PER_PERIOD
     ctx = {
         "modes": modes, "k": k, "box": packing.box, "sample_every": sample_every, "dt": dt,
         "n_steps": n_steps, "t_max": float(t_max), "eps": float(eps),

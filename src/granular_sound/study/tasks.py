@@ -195,9 +195,10 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
     of N, the step counts and the model's numbers, so every sample of the block chooses
     alike and their records share one time grid."""
     from granular_sound.dynamics.implicit import (
+        accurate_timestep,
         choose_integrator,
         implicit_steps_per_period,
-        implicit_timestep,
+        run_steps_per_period,
     )
     from granular_sound.dynamics.simulation import accurate_verlet_timestep, stability_limit
 
@@ -211,7 +212,7 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
     # eps = 0: no Crank-Nicolson step is accurate enough (implicit.MIN_DECAY); asked for
     # by name, it runs at STEPS_PER_PERIOD
     accurate = math.isfinite(implicit_steps_per_period(eps, omega_l))
-    dt_cn = implicit_timestep(eps, omega_l)
+    dt_cn = accurate_timestep(omega_l, run_steps_per_period(eps, omega_l))
     choice = cfg.get("integrator", "verlet")
     if cfg.get("nonlinear"):  # the full contact law: explicit steps only
         choice = "verlet"
