@@ -22,12 +22,15 @@ import xarray as xr
 from granular_sound.cli.main import main as cli_main
 from granular_sound.dynamics.implicit import carried_frequency
 from granular_sound.dynamics.simulation import (
+    STABILITY_FRACTION,
+    STABILITY_FRACTION_DAMPED,
     Integrator,
     accurate_verlet_timestep,
     default_timestep,
     estimate_bounds,
     open_run,
     simulate,
+    stability_fraction,
     stability_limit,
 )
 from granular_sound.dynamics.waves import as_modes, initial_velocities, mode_block
@@ -120,6 +123,24 @@ def test_stability_limit_and_default_rule():
     assert default_timestep(6.25, 0.0) == 0.08
     assert default_timestep(4.0, 8.0) == pytest.approx(0.25 * stability_limit(4.0, 8.0),
                                                        rel=1e-2)
+
+
+def test_accuracy_step_fraction_of_the_limit():
+    """Verlet's step by accuracy is bounded by 0.4 of the stability limit at eps = 0 (and
+    above eps = 0.5), by 0.8 for 0 < eps <= 0.5; bad fractions and eps are refused."""
+    assert stability_fraction(0.0) == STABILITY_FRACTION == 0.4
+    assert stability_fraction(1e-6) == stability_fraction(0.5) == STABILITY_FRACTION_DAMPED
+    assert STABILITY_FRACTION_DAMPED == 0.8
+    assert stability_fraction(0.5 + 1e-9) == stability_fraction(1.0) == 0.4
+    lim = stability_limit(8.0, 0.0)  # 2 / sqrt(8) = 0.7071
+    assert accurate_verlet_timestep(lim, 1e-3) == 0.282  # 0.4 lim, 3 digits, rounded down
+    assert accurate_verlet_timestep(lim, 1e-3, fraction=0.8) == 0.565
+    assert accurate_verlet_timestep(lim, 1.0, fraction=0.8) == 0.0523  # 2 pi / 120
+    for bad in (0.0, 1.0, -0.1, float("nan")):
+        with pytest.raises(InputError, match="fraction"):
+            accurate_verlet_timestep(lim, 1e-3, fraction=bad)
+    with pytest.raises(InputError, match="eps"):
+        stability_fraction(float("nan"))
 
 
 # ----------------------------------------------------------------- ref1024 reference data

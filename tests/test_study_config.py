@@ -73,28 +73,35 @@ def test_auto_integrator_takes_the_implicit_step_only_where_it_pays():
     from granular_sound.study.config import block_times, box_length
     from granular_sound.study.tasks import block_steps
 
-    def choices(name):
+    def choices(name, eps=1.0):
         cfg = preset(name)
         lx = box_length(cfg.n, cfg.phi)
         out = []
         for k in cfg.k_indices:
             t_max, sample_dt = block_times(cfg.to_dict(), k, lx, 1.0, 0.3)
             period_l = lx / k  # v_L = 1
-            out.append(block_steps(cfg.to_dict(), 0.2, t_max, sample_dt, period_l)[2])
+            out.append(block_steps(cfg.to_dict(), eps, t_max, sample_dt, period_l)[2])
         return out
 
-    assert set(choices("small")) == {"verlet"}  # N = 8192: explicit steps are cheap enough
+    assert set(choices("small", 0.2)) == {"verlet"}  # N = 8192: explicit steps are cheap
     paper = choices("paper")
     assert paper[0] == "crank-nicolson" and paper[-1] == "verlet"  # k_min vs k ~ 3
+    # by the fixed model, at eps = 0.2 Verlet's step of 0.8 dt_lim is cheaper everywhere
+    assert set(choices("paper", 0.2)) == {"verlet"}
     cfg = preset("paper").to_dict() | {"integrator": "verlet"}
     assert block_steps(cfg, 0.2, 40000.0, 1.0, 1400.0)[2] == "verlet"
     cfg = preset("tiny").to_dict() | {"integrator": "crank-nicolson"}
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 100.0)
     assert (dt, every, scheme) == (3.33, 1, "crank-nicolson")  # 30 steps per L period
-    # Verlet at the same block: 120 steps per L period (0.833), under 0.4 dt_lim (0.165)
+    # Verlet at the same block: 120 steps per L period (0.833), under 0.8 dt_lim (0.329:
+    # damped, simulation.stability_fraction); 0.4 dt_lim at eps = 0 and at eps = 1
     cfg["integrator"] = "verlet"
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 100.0)
-    assert (dt, every, scheme) == (0.164, 3, "verlet")
+    assert (dt, every, scheme) == (0.329, 2, "verlet")
+    assert block_steps(cfg, 0.5, 600.0, 0.5, 100.0)[0] == 0.179
+    assert block_steps(cfg, 0.0, 600.0, 0.5, 100.0)[0] == 0.282  # 0.4 * 2 / sqrt(8)
+    assert block_steps(cfg, 1.0, 600.0, 0.5, 100.0)[0] == 0.0485
+    assert block_steps(cfg | {"nonlinear": True}, 0.2, 600.0, 0.5, 100.0)[0] == 0.164
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 10.0)  # 12 steps per t0: accuracy
     assert (dt, every, scheme) == (0.0833, 6, "verlet")
 

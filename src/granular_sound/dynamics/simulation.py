@@ -37,12 +37,13 @@ for a purely damped mode. A dt above dt_lim is refused. The default step is chos
 accuracy on the frequency the block carries, Omega_c = max over its columns of
 sqrt(v0.D v0 / v0.v0) (``implicit.carried_frequency``):
 
-    dt = min(2 pi / (120 Omega_c), 0.4 dt_lim), rounded down to 3 significant digits
+    dt = min(2 pi / (120 Omega_c), f(eps) dt_lim), rounded down to 3 significant digits
 
-(``accurate_verlet_timestep``). The analysis maps the fitted pole of one mode back to
+(``accurate_verlet_timestep``; f = ``stability_fraction(eps)``: 0.4 at eps = 0 and above
+eps = 0.5, 0.8 in between). The analysis maps the fitted pole of one mode back to
 Eq. (1) exactly; what is left is the spread of the band around Omega_c, whose mapped Gamma
 this scheme gets low by at most VERLET_GAMMA_ERROR (Omega_c dt)^2 = 1e-3 at 120 steps
-per period (docs/PHYSICS.md); the bound 0.4 dt_lim keeps the high-frequency part of a
+per period (docs/PHYSICS.md); the bound f dt_lim keeps the high-frequency part of a
 long wave accurate too (tests/test_step_accuracy.py, BENCHMARKS.md 4c). The older rule
 dt = min(0.1 * 2/omega_max, 0.25 * dt_lim) (:func:`default_timestep`, omega_max dt = 0.2)
 is recorded beside it (``dt_default``). At eps = 0 the energy E = E~ + dt^2/8 |D q|^2
@@ -132,6 +133,9 @@ __all__ = [
     "accurate_verlet_timestep",
     "verlet_step",
     "STABILITY_FRACTION",
+    "STABILITY_FRACTION_DAMPED",
+    "DAMPED_FRACTION_EPS",
+    "stability_fraction",
     "VERLET_STEPS_PER_PERIOD",
     "VERLET_GAMMA_ERROR",
     "T_MAX_RTOL",
@@ -272,8 +276,27 @@ def default_timestep(lambda_max: float, beta_max: float) -> float:
     return _floor_sig(min(cands))
 
 
-#: Velocity Verlet's step by accuracy stays below this fraction of its stability limit.
+#: Velocity Verlet's step by accuracy stays below this fraction of its stability limit at
+#: eps = 0: a long wave's weight far above its own frequency never decays there, and the
+#: scheme's phase error on it reaches the fit (0.5 missed the Gamma goal, BENCHMARKS.md 4c).
+#: Also the fraction of the dynamics with rotations and of the nonlinear dynamics.
 STABILITY_FRACTION = 0.4
+#: The fraction where the damping removes that weight early, 0 < eps <= DAMPED_FRACTION_EPS:
+#: the fits' errors then grow as dt^2 from the mode's own band (BENCHMARKS.md 4c: within
+#: the goals at N = 4096 and 65536, eps 0.02-0.5).
+STABILITY_FRACTION_DAMPED = 0.8
+#: Above this eps the strongly damped lines' own O(dt^2) error decides (eps = 1, N = 4096,
+#: k = 0.52: Omega off by 1.0e-4 at 0.8 dt_lim, 2.5e-5 at 0.4), and the fraction is
+#: STABILITY_FRACTION again.
+DAMPED_FRACTION_EPS = 0.5
+
+
+def stability_fraction(eps: float) -> float:
+    """The fraction of the stability limit that bounds velocity Verlet's step by accuracy
+    in the frictionless linear dynamics at damping ``eps``: STABILITY_FRACTION_DAMPED for
+    0 < eps <= DAMPED_FRACTION_EPS, else STABILITY_FRACTION."""
+    eps = _finite("eps", eps)
+    return STABILITY_FRACTION_DAMPED if 0 < eps <= DAMPED_FRACTION_EPS else STABILITY_FRACTION
 #: Velocity Verlet's default accuracy: steps per period of the carried frequency. The map
 #: of a fitted pole (``analysis.integrator_map``) is exact for a damped mode, but a line
 #: broadened by scattering (a spread of undamped modes) widens by dOmega'/dOmega =
@@ -286,27 +309,34 @@ VERLET_GAMMA_ERROR = 0.37
 
 
 def accurate_verlet_timestep(dt_limit: float, omega: float,
-                             steps_per_period: float = VERLET_STEPS_PER_PERIOD) -> float:
+                             steps_per_period: float = VERLET_STEPS_PER_PERIOD,
+                             fraction: float = STABILITY_FRACTION) -> float:
     """Velocity Verlet's step chosen by accuracy (t0): ``steps_per_period`` steps per period
     of the carried frequency ``omega`` (at the default 120 the mapped Omega is exact for
     one mode and the mapped Gamma within VERLET_GAMMA_ERROR (Omega dt)^2 = 1e-3 for a line
-    broadened by scattering), bounded by STABILITY_FRACTION of the stability limit
-    ``dt_limit``; rounded down to 3 significant digits. At the lowest wave numbers the
-    bound decides: 4x the step of :func:`default_timestep` at eps <= 0.3, 1.6x at eps = 1."""
+    broadened by scattering), bounded by ``fraction`` of the stability limit ``dt_limit``
+    (the linear dynamics: :func:`stability_fraction` of its eps); rounded down to 3
+    significant digits. At the lowest wave numbers the bound decides: at 0.4, 4x the step
+    of :func:`default_timestep` at eps <= 0.3, 1.6x at eps = 1."""
     accurate = accurate_timestep(omega, steps_per_period)
     if not (math.isfinite(dt_limit) and dt_limit > 0):
         raise InputError(f"stability limit {dt_limit!r}: must be a finite number > 0")
-    return _floor_sig(min(accurate, STABILITY_FRACTION * dt_limit))
+    if not (_finite("fraction", fraction) > 0 and fraction < 1):
+        raise InputError(f"fraction = {fraction!r} of the stability limit: must be in (0, 1)")
+    return _floor_sig(min(accurate, fraction * dt_limit))
 
 
 def verlet_step(dt: float | None, bounds: SpectralBounds, omega_c: float,
-                steps_per_period: float | None = None, what: str = "integrator") -> float:
+                steps_per_period: float | None = None, what: str = "integrator",
+                fraction: float = STABILITY_FRACTION) -> float:
     """The velocity-Verlet step of a run: ``dt`` if given (refused at or above the
     stability limit of ``bounds``, with the numbers), else :func:`accurate_verlet_timestep`
-    on the carried frequency ``omega_c``. ``what`` names the integrator in the message."""
+    on the carried frequency ``omega_c``, bounded by ``fraction`` of the limit. ``what``
+    names the integrator in the message."""
     lim = bounds.dt_limit
     if dt is None:
-        return accurate_verlet_timestep(lim, omega_c, steps_per_period or VERLET_STEPS_PER_PERIOD)
+        return accurate_verlet_timestep(lim, omega_c, steps_per_period or VERLET_STEPS_PER_PERIOD,
+                                        fraction)
     if dt >= lim:
         raise InputError(
             f"dt = {float(dt)!r} is above the stability limit {lim:.5g} t0 of the {what} for "
@@ -804,7 +834,8 @@ def simulate(
                      f"step for {op.n} active disks")
         lim = math.inf
     else:
-        dt = verlet_step(dt, bounds, omega_c, steps_per_period)
+        dt = verlet_step(dt, bounds, omega_c, steps_per_period,
+                         fraction=stability_fraction(eps))
     dt = float(dt)
     if sample_every is None:
         sample_every = default_sample_every(dt, bounds.omega_max)
@@ -858,7 +889,7 @@ def simulate(
         "positions_all": packing.positions, "diameters": packing.diameters,
         "omega_c": omega_c,
         "dt_rule": (f"accuracy: {spp_default:.3g} steps per period of the carried frequency"
-                    + ("" if implicit else f", <= {STABILITY_FRACTION:g} dt_limit")
+                    + ("" if implicit else f", <= {stability_fraction(eps):g} dt_limit")
                     if fit_dt else "given"),
     }
     records = np.zeros((n_records, kernels.N_REC_FIELDS, nb))

@@ -181,8 +181,9 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
                 period_l: float, costs=None) -> tuple:
     """(dt, sample_every, integrator) of a block, both steps chosen by accuracy on the
     period ``period_l`` of the L mode (the fastest the block carries): velocity Verlet's
-    ``VERLET_STEPS_PER_PERIOD`` steps per period bounded by 0.4 of its stability limit at the
-    bounds lambda_max(D) <= LAMBDA_BOUND, lambda_max(B) <= eps LAMBDA_BOUND
+    ``VERLET_STEPS_PER_PERIOD`` steps per period bounded by ``stability_fraction(eps)`` (0.4
+    or 0.8; nonlinear: 0.4) of its stability limit at the bounds lambda_max(D) <=
+    LAMBDA_BOUND, lambda_max(B) <= eps LAMBDA_BOUND
     (``dynamics.simulation.accurate_verlet_timestep``), recording every ``sample_dt``;
     Crank-Nicolson's ``implicit.implicit_steps_per_period`` (at least STEPS_PER_PERIOD, more
     at weak damping; none at eps = 0, where "auto" takes Verlet), unbounded (A-stable),
@@ -200,14 +201,22 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
         implicit_steps_per_period,
         run_steps_per_period,
     )
-    from granular_sound.dynamics.simulation import accurate_verlet_timestep, stability_limit
+    from granular_sound.dynamics.simulation import (
+        STABILITY_FRACTION,
+        accurate_verlet_timestep,
+        stability_fraction,
+        stability_limit,
+    )
 
     omega_l = 2 * math.pi / period_l
     if cfg.get("dt"):
         dt = float(cfg["dt"])
     else:
         dt = accurate_verlet_timestep(stability_limit(LAMBDA_BOUND, eps * LAMBDA_BOUND),
-                                      omega_l, cfg.get("steps_per_period", 120.0))
+                                      omega_l, cfg.get("steps_per_period", 120.0),
+                                      # the nonlinear dynamics: measured at 0.4 only
+                                      STABILITY_FRACTION if cfg.get("nonlinear")
+                                      else stability_fraction(eps))
     every = max(1, int(round(sample_dt / dt)))
     # eps = 0: no Crank-Nicolson step is accurate enough (implicit.MIN_DECAY); asked for
     # by name, it runs at STEPS_PER_PERIOD
