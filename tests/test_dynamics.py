@@ -126,12 +126,12 @@ def test_stability_limit_and_default_rule():
 
 
 def test_accuracy_step_fraction_of_the_limit():
-    """Verlet's step by accuracy is bounded by 0.4 of the stability limit at eps = 0 (and
-    above eps = 0.5), by 0.8 for 0 < eps <= 0.5; bad fractions and eps are refused."""
-    assert stability_fraction(0.0) == STABILITY_FRACTION == 0.4
-    assert stability_fraction(1e-6) == stability_fraction(0.5) == STABILITY_FRACTION_DAMPED
+    """Verlet's step by accuracy is bounded by 0.8 of the stability limit up to eps = 0.5,
+    by 0.4 above; bad fractions and eps are refused."""
+    assert stability_fraction(0.0) == stability_fraction(0.5) == STABILITY_FRACTION_DAMPED
     assert STABILITY_FRACTION_DAMPED == 0.8
-    assert stability_fraction(0.5 + 1e-9) == stability_fraction(1.0) == 0.4
+    assert stability_fraction(0.5 + 1e-9) == stability_fraction(1.0) == STABILITY_FRACTION
+    assert STABILITY_FRACTION == 0.4
     lim = stability_limit(8.0, 0.0)  # 2 / sqrt(8) = 0.7071
     assert accurate_verlet_timestep(lim, 1e-3) == 0.282  # 0.4 lim, 3 digits, rounded down
     assert accurate_verlet_timestep(lim, 1e-3, fraction=0.8) == 0.565

@@ -93,15 +93,15 @@ def test_auto_integrator_takes_the_implicit_step_only_where_it_pays():
     cfg = preset("tiny").to_dict() | {"integrator": "crank-nicolson"}
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 100.0)
     assert (dt, every, scheme) == (3.33, 1, "crank-nicolson")  # 30 steps per L period
-    # Verlet at the same block: 120 steps per L period (0.833), under 0.8 dt_lim (0.329:
-    # damped, simulation.stability_fraction); 0.4 dt_lim at eps = 0 and at eps = 1
+    # Verlet at the same block: 120 steps per L period (0.833), under 0.8 dt_lim (0.329,
+    # simulation.stability_fraction up to eps = 0.5); 0.4 dt_lim at eps = 1
     cfg["integrator"] = "verlet"
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 100.0)
     assert (dt, every, scheme) == (0.329, 2, "verlet")
     assert block_steps(cfg, 0.5, 600.0, 0.5, 100.0)[0] == 0.179
-    assert block_steps(cfg, 0.0, 600.0, 0.5, 100.0)[0] == 0.282  # 0.4 * 2 / sqrt(8)
+    assert block_steps(cfg, 0.0, 600.0, 0.5, 100.0)[0] == 0.565  # 0.8 * 2 / sqrt(8)
     assert block_steps(cfg, 1.0, 600.0, 0.5, 100.0)[0] == 0.0485
-    assert block_steps(cfg | {"nonlinear": True}, 0.2, 600.0, 0.5, 100.0)[0] == 0.164
+    assert block_steps(cfg | {"nonlinear": True}, 0.2, 600.0, 0.5, 100.0)[0] == 0.329
     dt, every, scheme = block_steps(cfg, 0.2, 600.0, 0.5, 10.0)  # 12 steps per t0: accuracy
     assert (dt, every, scheme) == (0.0833, 6, "verlet")
 

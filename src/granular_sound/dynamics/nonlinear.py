@@ -88,7 +88,6 @@ from granular_sound.dynamics import kernels
 from granular_sound.dynamics.driver import RunBuffers, drive
 from granular_sound.dynamics.implicit import carried_frequency
 from granular_sound.dynamics.simulation import (
-    STABILITY_FRACTION,
     VERLET_STEPS_PER_PERIOD,
     _fingerprint,
     _run_dataset,
@@ -100,6 +99,7 @@ from granular_sound.dynamics.simulation import (
     open_run,
     plan_outputs,
     record_count,
+    stability_fraction,
     validate_run_parameters,
 )
 from granular_sound.dynamics.waves import (
@@ -794,14 +794,14 @@ def simulate_nonlinear(
     fit_dt = dt is None
     spp = steps_per_period or VERLET_STEPS_PER_PERIOD
     if dt is None:
-        dt = accurate_verlet_timestep(lim, omega_c, spp)
+        dt = accurate_verlet_timestep(lim, omega_c, spp, stability_fraction(eps))
     elif dt >= lim:
         raise InputError(
             f"dt = {float(dt)!r} is too large for the stiffest contacts of this packing: the "
             f"stability limit of velocity Verlet on its contact law is {lim:.5g} t0 "
             f"(omega_max = {bounds.omega_max:.5g}, 2/omega_max = {2 / bounds.omega_max:.5g}, "
             f"beta_max = {bounds.beta_max:.4g}); default dt would be "
-            f"{accurate_verlet_timestep(lim, omega_c, spp):.4g}")
+            f"{accurate_verlet_timestep(lim, omega_c, spp, stability_fraction(eps)):.4g}")
     dt = float(dt)
     if sample_every is None:
         sample_every = default_sample_every(dt, bounds.omega_max)
@@ -859,7 +859,7 @@ def simulate_nonlinear(
         "integrator": NONLINEAR_INTEGRATOR, "positions_all": packing.positions,
         "diameters": packing.diameters, "omega_c": omega_c,
         "dt_rule": (f"accuracy: {spp:g} steps per period of the carried frequency, <= "
-                    f"{STABILITY_FRACTION:g} dt_limit" if fit_dt else "given"),
+                    f"{stability_fraction(eps):g} dt_limit" if fit_dt else "given"),
     }
     say(f"nonlinear, eps = {eps:g}, |A| = {float(amplitude):g}, {nb} modes, N_active = "
         f"{len(active)}, {n_init} contacts, dt = {dt:.5g} (limit {lim:.4g}), skin = "

@@ -39,8 +39,8 @@ sqrt(v0.D v0 / v0.v0) (``implicit.carried_frequency``):
 
     dt = min(2 pi / (120 Omega_c), f(eps) dt_lim), rounded down to 3 significant digits
 
-(``accurate_verlet_timestep``; f = ``stability_fraction(eps)``: 0.4 at eps = 0 and above
-eps = 0.5, 0.8 in between). The analysis maps the fitted pole of one mode back to
+(``accurate_verlet_timestep``; f = ``stability_fraction(eps)``: 0.8 up to eps = 0.5,
+0.4 above). The analysis maps the fitted pole of one mode back to
 Eq. (1) exactly; what is left is the spread of the band around Omega_c, whose mapped Gamma
 this scheme gets low by at most VERLET_GAMMA_ERROR (Omega_c dt)^2 = 1e-3 at 120 steps
 per period (docs/PHYSICS.md); the bound f dt_lim keeps the high-frequency part of a
@@ -276,27 +276,26 @@ def default_timestep(lambda_max: float, beta_max: float) -> float:
     return _floor_sig(min(cands))
 
 
-#: Velocity Verlet's step by accuracy stays below this fraction of its stability limit at
-#: eps = 0: a long wave's weight far above its own frequency never decays there, and the
-#: scheme's phase error on it reaches the fit (0.5 missed the Gamma goal, BENCHMARKS.md 4c).
-#: Also the fraction of the dynamics with rotations and of the nonlinear dynamics.
+#: Velocity Verlet's step by accuracy stays below this fraction of its stability limit
+#: where the damping is strong, eps > DAMPED_FRACTION_EPS: the broad lines' own O(dt^2)
+#: error (eps = 1, N = 4096, k = 0.52: Omega off by 2.5e-5 at 0.4 dt_lim, 1.0e-4 at 0.8).
+#: Also the fraction of the dynamics with rotations at every eps (measured there at 0.4
+#: only).
 STABILITY_FRACTION = 0.4
-#: The fraction where the damping removes that weight early, 0 < eps <= DAMPED_FRACTION_EPS:
-#: the fits' errors then grow as dt^2 from the mode's own band (BENCHMARKS.md 4c: within
-#: the goals at N = 4096 and 65536, eps 0.02-0.5).
+#: The fraction at 0 <= eps <= DAMPED_FRACTION_EPS: the fits' errors grow as dt^2 and stay
+#: within the goals there (BENCHMARKS.md 4c: N = 4096, eps 0-0.5, and N = 65536, eps 0,
+#: 0.02 and 0.2, at the longest waves, where this bound decides).
 STABILITY_FRACTION_DAMPED = 0.8
-#: Above this eps the strongly damped lines' own O(dt^2) error decides (eps = 1, N = 4096,
-#: k = 0.52: Omega off by 1.0e-4 at 0.8 dt_lim, 2.5e-5 at 0.4), and the fraction is
-#: STABILITY_FRACTION again.
+#: The largest eps at which STABILITY_FRACTION_DAMPED holds.
 DAMPED_FRACTION_EPS = 0.5
 
 
 def stability_fraction(eps: float) -> float:
     """The fraction of the stability limit that bounds velocity Verlet's step by accuracy
     in the frictionless linear dynamics at damping ``eps``: STABILITY_FRACTION_DAMPED for
-    0 < eps <= DAMPED_FRACTION_EPS, else STABILITY_FRACTION."""
+    eps <= DAMPED_FRACTION_EPS, else STABILITY_FRACTION."""
     eps = _finite("eps", eps)
-    return STABILITY_FRACTION_DAMPED if 0 < eps <= DAMPED_FRACTION_EPS else STABILITY_FRACTION
+    return STABILITY_FRACTION_DAMPED if eps <= DAMPED_FRACTION_EPS else STABILITY_FRACTION
 #: Velocity Verlet's default accuracy: steps per period of the carried frequency. The map
 #: of a fitted pole (``analysis.integrator_map``) is exact for a damped mode, but a line
 #: broadened by scattering (a spread of undamped modes) widens by dOmega'/dOmega =

@@ -181,8 +181,8 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
                 period_l: float, costs=None) -> tuple:
     """(dt, sample_every, integrator) of a block, both steps chosen by accuracy on the
     period ``period_l`` of the L mode (the fastest the block carries): velocity Verlet's
-    ``VERLET_STEPS_PER_PERIOD`` steps per period bounded by ``stability_fraction(eps)`` (0.4
-    or 0.8; nonlinear: 0.4) of its stability limit at the bounds lambda_max(D) <=
+    ``VERLET_STEPS_PER_PERIOD`` steps per period bounded by ``stability_fraction(eps)`` (0.8
+    up to eps = 0.5, 0.4 above) of its stability limit at the bounds lambda_max(D) <=
     LAMBDA_BOUND, lambda_max(B) <= eps LAMBDA_BOUND
     (``dynamics.simulation.accurate_verlet_timestep``), recording every ``sample_dt``;
     Crank-Nicolson's ``implicit.implicit_steps_per_period`` (at least STEPS_PER_PERIOD, more
@@ -202,7 +202,6 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
         run_steps_per_period,
     )
     from granular_sound.dynamics.simulation import (
-        STABILITY_FRACTION,
         accurate_verlet_timestep,
         stability_fraction,
         stability_limit,
@@ -214,9 +213,7 @@ def block_steps(cfg: dict, eps: float, t_max: float, sample_dt: float,
     else:
         dt = accurate_verlet_timestep(stability_limit(LAMBDA_BOUND, eps * LAMBDA_BOUND),
                                       omega_l, cfg.get("steps_per_period", 120.0),
-                                      # the nonlinear dynamics: measured at 0.4 only
-                                      STABILITY_FRACTION if cfg.get("nonlinear")
-                                      else stability_fraction(eps))
+                                      stability_fraction(eps))
     every = max(1, int(round(sample_dt / dt)))
     # eps = 0: no Crank-Nicolson step is accurate enough (implicit.MIN_DECAY); asked for
     # by name, it runs at STEPS_PER_PERIOD
