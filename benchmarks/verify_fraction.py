@@ -25,8 +25,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from test_step_accuracy import _compare  # noqa: E402
+from verify_steps import fit_columns  # noqa: E402
 
 from granular_sound.dynamics.implicit import carried_frequency  # noqa: E402
 from granular_sound.dynamics.simulation import (  # noqa: E402
@@ -83,10 +85,8 @@ def main() -> None:
             simulate(p, st, eps=eps, modes=modes, t_max=intervals * every * dt, dt=dt,
                      sample_every=every, out=run, progress=False, overwrite=True)
             w = _compare(run, ref, "verlet")
-            print(f"| {eps:g} | {n} | {f:g} | {dt:.4g} | "
-                  f"{w['paper fit_omega']:.1e} / {w['dho fit_omega']:.1e} | "
-                  f"{w['paper fit_gamma']:.1e} / {w['dho fit_gamma']:.1e} | "
-                  f"{w['vaf']:.1e} | {time.perf_counter() - t0:.0f} |", flush=True)
+            print(f"| {eps:g} | {n} | {f:g} | {dt:.4g} | {fit_columns(w)} | "
+                  f"{time.perf_counter() - t0:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -33,6 +33,13 @@ from granular_sound.study.config import preset  # noqa: E402
 from granular_sound.study.tasks import block_steps  # noqa: E402
 
 
+def fit_columns(w: dict) -> str:
+    """The table's Omega (paper / dho), Gamma (paper / dho) and VAF columns of one
+    comparison ``w`` (``test_step_accuracy._compare``)."""
+    return (f"{w['paper fit_omega']:.1e} / {w['dho fit_omega']:.1e} | "
+            f"{w['paper fit_gamma']:.1e} / {w['dho fit_gamma']:.1e} | {w['vaf']:.1e}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("packing", type=Path)
@@ -81,10 +88,8 @@ def main() -> None:
                              sample_every=m, out=ref, progress=False)
                 t2 = time.perf_counter()
                 w = _compare(run, ref, integrator)
-                print(f"| {integrator} | {eps:g} | {n} | {dt:.4g} | "
-                      f"{w['paper fit_omega']:.1e} / {w['dho fit_omega']:.1e} | "
-                      f"{w['paper fit_gamma']:.1e} / {w['dho fit_gamma']:.1e} | "
-                      f"{w['vaf']:.1e} | {t1 - t0:.1f} / {t2 - t1:.1f} |", flush=True)
+                print(f"| {integrator} | {eps:g} | {n} | {dt:.4g} | {fit_columns(w)} | "
+                      f"{t1 - t0:.1f} / {t2 - t1:.1f} |", flush=True)
 
 
 if __name__ == "__main__":
