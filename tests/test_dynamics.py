@@ -23,7 +23,7 @@ from granular_sound.cli.main import main as cli_main
 from granular_sound.dynamics.implicit import carried_frequency
 from granular_sound.dynamics.simulation import (
     STABILITY_FRACTION,
-    STABILITY_FRACTION_DAMPED,
+    STABILITY_FRACTION_WEAK_DAMPING,
     Integrator,
     accurate_verlet_timestep,
     default_timestep,
@@ -128,8 +128,8 @@ def test_stability_limit_and_default_rule():
 def test_accuracy_step_fraction_of_the_limit():
     """Verlet's step by accuracy is bounded by 0.8 of the stability limit up to eps = 0.5,
     by 0.4 above; bad fractions and eps are refused."""
-    assert stability_fraction(0.0) == stability_fraction(0.5) == STABILITY_FRACTION_DAMPED
-    assert STABILITY_FRACTION_DAMPED == 0.8
+    assert stability_fraction(0.0) == stability_fraction(0.5) == STABILITY_FRACTION_WEAK_DAMPING
+    assert STABILITY_FRACTION_WEAK_DAMPING == 0.8
     assert stability_fraction(0.5 + 1e-9) == stability_fraction(1.0) == STABILITY_FRACTION
     assert STABILITY_FRACTION == 0.4
     lim = stability_limit(8.0, 0.0)  # 2 / sqrt(8) = 0.7071

@@ -133,8 +133,8 @@ __all__ = [
     "accurate_verlet_timestep",
     "verlet_step",
     "STABILITY_FRACTION",
-    "STABILITY_FRACTION_DAMPED",
-    "DAMPED_FRACTION_EPS",
+    "STABILITY_FRACTION_WEAK_DAMPING",
+    "WEAK_DAMPING_EPS",
     "stability_fraction",
     "VERLET_STEPS_PER_PERIOD",
     "VERLET_GAMMA_ERROR",
@@ -277,25 +277,27 @@ def default_timestep(lambda_max: float, beta_max: float) -> float:
 
 
 #: Velocity Verlet's step by accuracy stays below this fraction of its stability limit
-#: where the damping is strong, eps > DAMPED_FRACTION_EPS: the broad lines' own O(dt^2)
+#: where the damping is strong, eps > WEAK_DAMPING_EPS: the broad lines' own O(dt^2)
 #: error (eps = 1, N = 4096, k = 0.52: Omega off by 2.5e-5 at 0.4 dt_lim, 1.0e-4 at 0.8).
 #: Also the fraction of the dynamics with rotations at every eps (measured there at 0.4
 #: only).
 STABILITY_FRACTION = 0.4
-#: The fraction at 0 <= eps <= DAMPED_FRACTION_EPS: the fits' errors grow as dt^2 and stay
-#: within the goals there (BENCHMARKS.md 4c: N = 4096, eps 0-0.5, and N = 65536, eps 0,
-#: 0.02 and 0.2, at the longest waves, where this bound decides).
-STABILITY_FRACTION_DAMPED = 0.8
-#: The largest eps at which STABILITY_FRACTION_DAMPED holds.
-DAMPED_FRACTION_EPS = 0.5
+#: The fraction at 0 <= eps <= WEAK_DAMPING_EPS (undamped included): the fits' errors grow
+#: as dt^2 and stay within the goals there (BENCHMARKS.md 4c: N = 4096, eps 0-0.5, and
+#: N = 65536, eps 0-0.5, at the longest waves, where this bound decides).
+STABILITY_FRACTION_WEAK_DAMPING = 0.8
+#: The largest eps at which STABILITY_FRACTION_WEAK_DAMPING bounds the step.
+WEAK_DAMPING_EPS = 0.5
 
 
 def stability_fraction(eps: float) -> float:
     """The fraction of the stability limit that bounds velocity Verlet's step by accuracy
-    in the frictionless linear dynamics at damping ``eps``: STABILITY_FRACTION_DAMPED for
-    eps <= DAMPED_FRACTION_EPS, else STABILITY_FRACTION."""
+    in the frictionless dynamics (linear and nonlinear) at damping ``eps``:
+    STABILITY_FRACTION_WEAK_DAMPING for eps <= WEAK_DAMPING_EPS, else STABILITY_FRACTION."""
     eps = _finite("eps", eps)
-    return STABILITY_FRACTION_DAMPED if eps <= DAMPED_FRACTION_EPS else STABILITY_FRACTION
+    return STABILITY_FRACTION_WEAK_DAMPING if eps <= WEAK_DAMPING_EPS else STABILITY_FRACTION
+
+
 #: Velocity Verlet's default accuracy: steps per period of the carried frequency. The map
 #: of a fitted pole (``analysis.integrator_map``) is exact for a damped mode, but a line
 #: broadened by scattering (a spread of undamped modes) widens by dOmega'/dOmega =
