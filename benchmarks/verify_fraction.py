@@ -3,7 +3,8 @@
     python benchmarks/verify_fraction.py PACKING FINE.nc [FINE.nc ...] --fractions 0.4 0.8
 
 For each fine reference run of ``verify_steps.py`` (a block of L and T along x at one eps
-and wave index, Verlet at dt ~ 0.007, its file named ``fine_EPS_N_...``): the same block
+and wave index, Verlet at dt ~ 0.007, on this packing): the same block (its eps and modes
+read from the run file)
 by velocity Verlet at each fraction F of the packing's own stability limit (Lanczos
 bounds of its D and B, ``simulation.estimate_bounds``), bounded by the 120 steps per
 period of the carried frequency (``accurate_verlet_timestep``) and shortened to a whole
@@ -18,8 +19,8 @@ smaller fraction of the packing's own limit (0.86 F for lambda_max = 6).
 from __future__ import annotations
 
 import argparse
+import json
 import math
-import re
 import sys
 import time
 from pathlib import Path
@@ -31,6 +32,7 @@ from test_step_accuracy import _compare  # noqa: E402
 from verify_steps import fit_columns  # noqa: E402
 
 from granular_sound.dynamics.implicit import carried_frequency  # noqa: E402
+from granular_sound.dynamics.run_format import run_complete  # noqa: E402
 from granular_sound.dynamics.simulation import (  # noqa: E402
     VERLET_STEPS_PER_PERIOD,
     accurate_verlet_timestep,
@@ -41,8 +43,6 @@ from granular_sound.dynamics.simulation import (  # noqa: E402
 from granular_sound.dynamics.waves import Mode, initial_velocities, mode_block  # noqa: E402
 from granular_sound.io.loading import load_packing  # noqa: E402
 from granular_sound.operators.contact_operator import build_operator  # noqa: E402
-
-NAME = re.compile(r"fine_([0-9.]+)_([0-9]+)_")
 
 
 def main() -> None:
@@ -56,23 +56,28 @@ def main() -> None:
         if not 0 < f < 1:
             ap.error(f"--fractions {f!r}: each must be in (0, 1)")
     for ref in a.fine:
-        if not ref.is_file() or not NAME.match(ref.name):
-            ap.error(f"{str(ref)!r}: not a fine run of verify_steps.py (fine_EPS_N_...nc)")
-    a.out.mkdir(parents=True, exist_ok=True)
+        if not run_complete(ref):
+            ap.error(f"{str(ref)!r}: not a complete run file")
     p, st = load_packing(a.packing, allow_relax=False)
+    refs = []
+    for ref in a.fine:
+        with open_run(ref) as r:
+            params = json.loads(r.attrs["run_parameters"])
+        if params["packing_id"] != p.identity:
+            ap.error(f"{str(ref)!r} was run on another packing than {str(a.packing)!r}")
+        refs.append((ref, params))
+    a.out.mkdir(parents=True, exist_ok=True)
     op = build_operator(p, st, reorder=True)
     r0 = p.positions[op.active]
     print(f"N = {p.n}, L = {p.box.lx:.4g}")
     print("| eps | n | F | dt | Omega (paper / dho) | Gamma (paper / dho) | VAF | run (s) |")
     print("|---|---|---|---|---|---|---|---|")
-    for ref in a.fine:
-        m = NAME.match(ref.name)
-        eps, n = float(m[1]), int(m[2])
-        with open_run(ref) as r:
-            dt_f, every_f = float(r.attrs["dt"]), int(r.attrs["sample_every"])
-            intervals = int(r.attrs["n_steps"]) // every_f
-        interval = dt_f * every_f
-        modes = [Mode(n, pol, "x") for pol in ("L", "T")]
+    for ref, params in refs:
+        eps, every_f = params["eps"], params["sample_every"]
+        intervals = params["n_steps"] // every_f
+        interval = params["dt"] * every_f
+        modes = [Mode(*m) for m in params["modes"]]
+        n = modes[0].k_index
         k, pol_vec = mode_block(p.box, modes)
         omega_c = carried_frequency(op, initial_velocities(r0, k, pol_vec, 1.0))
         lim = estimate_bounds(op, eps, positions=r0).dt_limit

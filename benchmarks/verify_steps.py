@@ -10,7 +10,9 @@ integrator map). Prints a markdown table of the relative differences of the mapp
 and Gamma and the largest VAF difference (for Crank-Nicolson of its VAF mapped pole by
 pole, ``tests/test_step_accuracy.py``), with both runs' wall times. The fine runs are
 kept in DIR and reused when rerun. ``--cn-steps-per-period S`` runs Crank-Nicolson at S
-steps per L period instead of the study's rule (the fine run then on that grid).
+steps per L period instead of the study's rule (the fine run then on that grid);
+``--verlet-fraction F`` bounds Verlet's step by F of its stability limit instead of the
+study's ``simulation.stability_fraction(eps)``.
 """
 
 from __future__ import annotations
@@ -26,11 +28,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_step_accuracy import FINE_DT, V_L, V_T, _compare  # noqa: E402
 
 from granular_sound.dynamics.implicit import accurate_timestep  # noqa: E402
-from granular_sound.dynamics.simulation import simulate  # noqa: E402
+from granular_sound.dynamics.simulation import (  # noqa: E402
+    accurate_verlet_timestep,
+    simulate,
+    stability_limit,
+)
 from granular_sound.dynamics.waves import Mode  # noqa: E402
 from granular_sound.io.loading import load_packing  # noqa: E402
 from granular_sound.study.config import preset  # noqa: E402
-from granular_sound.study.tasks import block_steps  # noqa: E402
+from granular_sound.study.tasks import LAMBDA_BOUND, block_steps  # noqa: E402
 
 
 def fit_columns(w: dict) -> str:
@@ -51,9 +57,14 @@ def main() -> None:
     ap.add_argument("--cn-steps-per-period", type=float, default=None,
                     help="Crank-Nicolson's steps per L period instead of the study's "
                     "implicit.STEPS_PER_PERIOD (>= 4)")
+    ap.add_argument("--verlet-fraction", type=float, default=None,
+                    help="bound Verlet's step by this fraction of its stability limit "
+                    "instead of the study's simulation.stability_fraction(eps), in (0, 1)")
     a = ap.parse_args()
     if a.cn_steps_per_period is not None and not a.cn_steps_per_period >= 4:
         ap.error(f"--cn-steps-per-period {a.cn_steps_per_period!r}: must be a number >= 4")
+    if a.verlet_fraction is not None and not 0 < a.verlet_fraction < 1:
+        ap.error(f"--verlet-fraction {a.verlet_fraction!r}: must be in (0, 1)")
     a.out.mkdir(parents=True, exist_ok=True)
     p, st = load_packing(a.packing, allow_relax=False)
     print(f"N = {p.n}, L = {p.box.lx:.4g}")
@@ -73,6 +84,11 @@ def main() -> None:
                 dt, every, _ = block_steps(cfg, eps, t_max, sample_dt, period_l)
                 if integrator == "crank-nicolson" and a.cn_steps_per_period:
                     dt = accurate_timestep(2 * math.pi / period_l, a.cn_steps_per_period)
+                if integrator == "verlet" and a.verlet_fraction:  # the study's limit, bound
+                    dt = accurate_verlet_timestep(
+                        stability_limit(LAMBDA_BOUND, eps * LAMBDA_BOUND),
+                        2 * math.pi / period_l, cfg["steps_per_period"], a.verlet_fraction)
+                    every = max(1, int(round(sample_dt / dt)))
                 interval = dt * every
                 t_max = math.floor(t_max / interval) * interval
                 modes = [Mode(n, pol, "x") for pol in ("L", "T")]

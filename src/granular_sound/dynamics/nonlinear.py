@@ -793,15 +793,16 @@ def simulate_nonlinear(
     omega_c = carried_frequency(op, initial_velocities(r0, k, pol_vec, 1.0))
     fit_dt = dt is None
     spp = steps_per_period or VERLET_STEPS_PER_PERIOD
+    fraction = stability_fraction(eps)
     if dt is None:
-        dt = accurate_verlet_timestep(lim, omega_c, spp, stability_fraction(eps))
+        dt = accurate_verlet_timestep(lim, omega_c, spp, fraction)
     elif dt >= lim:
         raise InputError(
             f"dt = {float(dt)!r} is too large for the stiffest contacts of this packing: the "
             f"stability limit of velocity Verlet on its contact law is {lim:.5g} t0 "
             f"(omega_max = {bounds.omega_max:.5g}, 2/omega_max = {2 / bounds.omega_max:.5g}, "
             f"beta_max = {bounds.beta_max:.4g}); default dt would be "
-            f"{accurate_verlet_timestep(lim, omega_c, spp, stability_fraction(eps)):.4g}")
+            f"{accurate_verlet_timestep(lim, omega_c, spp, fraction):.4g}")
     dt = float(dt)
     if sample_every is None:
         sample_every = default_sample_every(dt, bounds.omega_max)
@@ -859,7 +860,7 @@ def simulate_nonlinear(
         "integrator": NONLINEAR_INTEGRATOR, "positions_all": packing.positions,
         "diameters": packing.diameters, "omega_c": omega_c,
         "dt_rule": (f"accuracy: {spp:g} steps per period of the carried frequency, <= "
-                    f"{stability_fraction(eps):g} dt_limit" if fit_dt else "given"),
+                    f"{fraction:g} dt_limit" if fit_dt else "given"),
     }
     say(f"nonlinear, eps = {eps:g}, |A| = {float(amplitude):g}, {nb} modes, N_active = "
         f"{len(active)}, {n_init} contacts, dt = {dt:.5g} (limit {lim:.4g}), skin = "

@@ -316,7 +316,7 @@ def accurate_verlet_timestep(dt_limit: float, omega: float,
     of the carried frequency ``omega`` (at the default 120 the mapped Omega is exact for
     one mode and the mapped Gamma within VERLET_GAMMA_ERROR (Omega dt)^2 = 1e-3 for a line
     broadened by scattering), bounded by ``fraction`` of the stability limit ``dt_limit``
-    (the linear dynamics: :func:`stability_fraction` of its eps); rounded down to 3
+    (the frictionless dynamics: :func:`stability_fraction` of its eps); rounded down to 3
     significant digits. At the lowest wave numbers the bound decides: at 0.4, 4x the step
     of :func:`default_timestep` at eps <= 0.3, 1.6x at eps = 1."""
     accurate = accurate_timestep(omega, steps_per_period)
@@ -825,6 +825,7 @@ def simulate(
     k, pol_vec = mode_block(packing.box, modes)
     r0 = packing.positions[op.active]
     omega_c = carried_frequency(op, initial_velocities(r0, k, pol_vec, 1.0))
+    fraction = stability_fraction(eps)  # Verlet's bound by accuracy
     if implicit:
         spp = run_steps_per_period(eps, omega_c, steps_per_period)
         if dt is None:
@@ -835,8 +836,7 @@ def simulate(
                      f"step for {op.n} active disks")
         lim = math.inf
     else:
-        dt = verlet_step(dt, bounds, omega_c, steps_per_period,
-                         fraction=stability_fraction(eps))
+        dt = verlet_step(dt, bounds, omega_c, steps_per_period, fraction=fraction)
     dt = float(dt)
     if sample_every is None:
         sample_every = default_sample_every(dt, bounds.omega_max)
@@ -890,7 +890,7 @@ def simulate(
         "positions_all": packing.positions, "diameters": packing.diameters,
         "omega_c": omega_c,
         "dt_rule": (f"accuracy: {spp_default:.3g} steps per period of the carried frequency"
-                    + ("" if implicit else f", <= {stability_fraction(eps):g} dt_limit")
+                    + ("" if implicit else f", <= {fraction:g} dt_limit")
                     if fit_dt else "given"),
     }
     records = np.zeros((n_records, kernels.N_REC_FIELDS, nb))
